@@ -1,0 +1,1 @@
+"""Warp kernels of nonprehensile, one file per concern; installed as ``nonprehensile.kernels``."""
