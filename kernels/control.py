@@ -74,7 +74,7 @@ def eval_mass_and_gravity(p: ArmParams, q: vec7, gravity: wp.vec3):
         rot[i] = wp.vec4(r[0], r[1], r[2], r[3])
     # From the tip: composite mass m_c, first moment h_c and inertia about the world origin j_c of bodies
     # j..6; column j of M and g[j] follow from the composite of body j.
-    m_c = float(0.0)
+    m_c = 0.0
     h_c = wp.vec3(0.0)
     j_c = wp.mat33(0.0)
     mass = mat77()

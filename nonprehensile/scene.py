@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import newton
 import numpy as np
 import torch
 import warp as wp
 
-import newton
 from nonprehensile.config import ContactConfig, ControlConfig, SimConfig
 from nonprehensile.kernels import contact as contact_k
 from nonprehensile.kernels import control as control_k
@@ -192,9 +192,10 @@ class Scene:
                 self.ball_coord, self.ball_dof]  # fmt: skip
 
     def physics_step(self, set_target: bool, with_control: bool = True) -> None:
-        """One 2 ms step: impacts, joint torques, solver; swaps the states."""
+        """One 2 ms step: impacts, joint torques, solver; swaps the states. ``with_control=False`` is the
+        bare solver step (the benchmark's baseline; joint torques stay as they were)."""
         m, s = self.model, self.state_0
-        if self.sim_cfg.solver == "mujoco":
+        if with_control and self.sim_cfg.solver == "mujoco":
             wp.launch(
                 contact_k.apply_ball_tray_impacts,
                 dim=self.num_worlds,
@@ -229,7 +230,8 @@ class Scene:
         is set from ``action`` at the first physics step, unless ``hold_target`` (tests drive it)."""
         for k in range(self.sim_cfg.decimation):
             self.physics_step(set_target=(k == 0 and not hold_target), with_control=with_control)
-        self.read_state()
+        if with_control:
+            self.read_state()
 
     def capture(self, with_control: bool = True) -> None:
         """Record one control step as a CUDA graph (no-op on CPU). Run one step first so modules load."""
