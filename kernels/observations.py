@@ -1,0 +1,139 @@
+"""The 52-value observation (SPEC section 5), in the order and scales of ``layout.OBS_PARTS``.
+
+One thread per world; ``compute_observations`` runs last in the step, after the env has reset the
+done worlds, so a reset world's observation is the first of its new episode (launch order in
+kernels/stages.py). ``advance_noise_counter`` (one thread) moves the noise stream on; launch it once
+per step after ``compute_observations`` when noise is on.
+
+``compute_observations`` in:
+    params                     TaskParams (noise_std, noise_seed, release_point)
+    last_action (N, 7) float32 the action applied this step: the policy's "previous action" next step
+    joint_q, joint_qd (N, 7) float32
+    q_limit (7,) float32       symmetric position limits: joint_pos part = q / q_limit
+    tray_pos, tray_quat, tray_vel, ball_pos, ball_vel, target, v_req (N,)   as for update_stages
+    stage (N,) int32           the stage after this step's update (or C after a reset)
+    noise_counter (1,) int32   noise draw k of world w uses wp.rand_init(noise_seed, w + N·counter)
+out:
+    obs_out (N, 52) float32
+target_minus_ball is zero before MT, release_minus_ball and vreq_minus_ball_vel are zero before TB.
+The tray quaternion is passed as given (no sign canonicalization: it is continuous in time as
+integrated). Non-finite values are written as 0 (such a world is terminated and reset anyway).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
+
+from .stages import NUM_STAGES, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK
+from .task_math import TaskParams
+
+O_PREV_ACTION = wp.constant(OBS["prev_action"].start)
+O_JOINT_POS = wp.constant(OBS["joint_pos"].start)
+O_JOINT_VEL = wp.constant(OBS["joint_vel"].start)
+O_BALL_POS = wp.constant(OBS["ball_pos"].start)
+O_TRAY_POS = wp.constant(OBS["tray_pos"].start)
+O_BALL_VEL = wp.constant(OBS["ball_vel"].start)
+O_TRAY_VEL = wp.constant(OBS["tray_vel"].start)
+O_TRAY_QUAT = wp.constant(OBS["tray_quat"].start)
+O_TARGET = wp.constant(OBS["target_minus_ball"].start)
+O_RELEASE = wp.constant(OBS["release_minus_ball"].start)
+O_VREQ = wp.constant(OBS["vreq_minus_ball_vel"].start)
+O_STAGE = wp.constant(OBS["stage_onehot"].start)
+O_NOISE_END = wp.constant(OBS["stage_onehot"].start)
+NUM_OBS = wp.constant(OBS_DIM)
+
+S_PREV_ACTION = wp.constant(OBS_SCALE["prev_action"])
+S_JOINT_POS = wp.constant(OBS_SCALE["joint_pos"])
+S_JOINT_VEL = wp.constant(OBS_SCALE["joint_vel"])
+S_BALL_POS = wp.constant(OBS_SCALE["ball_pos"])
+S_TRAY_POS = wp.constant(OBS_SCALE["tray_pos"])
+S_BALL_VEL = wp.constant(OBS_SCALE["ball_vel"])
+S_TRAY_VEL = wp.constant(OBS_SCALE["tray_vel"])
+S_TRAY_QUAT = wp.constant(OBS_SCALE["tray_quat"])
+S_TARGET = wp.constant(OBS_SCALE["target_minus_ball"])
+S_RELEASE = wp.constant(OBS_SCALE["release_minus_ball"])
+S_VREQ = wp.constant(OBS_SCALE["vreq_minus_ball_vel"])
+S_STAGE = wp.constant(OBS_SCALE["stage_onehot"])
+
+JOINTS = wp.constant(7)
+# Parts whose layout the kernel hard-codes (sizes); a test checks them against layout.OBS_PARTS.
+assert OBS["prev_action"].stop - OBS["prev_action"].start == 7
+assert OBS["tray_quat"].stop - OBS["tray_quat"].start == 4
+
+
+@wp.func
+def _finite_or_zero(x: float) -> float:
+    return wp.where(wp.isfinite(x), x, 0.0)
+
+
+@wp.func
+def _put3(obs: wp.array2d(dtype=wp.float32), worldid: int, start: int, v: wp.vec3, scale: float):
+    for i in range(3):
+        obs[worldid, start + i] = _finite_or_zero(v[i] * scale)
+
+
+@wp.kernel(enable_backward=False)
+def compute_observations(
+    # In:
+    params: TaskParams,
+    last_action: wp.array2d(dtype=wp.float32),
+    joint_q: wp.array2d(dtype=wp.float32),
+    joint_qd: wp.array2d(dtype=wp.float32),
+    q_limit: wp.array(dtype=wp.float32),
+    tray_pos: wp.array(dtype=wp.vec3),
+    tray_quat: wp.array(dtype=wp.quat),
+    tray_vel: wp.array(dtype=wp.vec3),
+    ball_pos: wp.array(dtype=wp.vec3),
+    ball_vel: wp.array(dtype=wp.vec3),
+    target: wp.array(dtype=wp.vec3),
+    v_req: wp.array(dtype=wp.vec3),
+    stage: wp.array(dtype=wp.int32),
+    noise_counter: wp.array(dtype=wp.int32),
+    # Out:
+    obs_out: wp.array2d(dtype=wp.float32),
+):
+    worldid = wp.tid()
+    s = stage[worldid]
+    pb = ball_pos[worldid]
+    vb = ball_vel[worldid]
+
+    for j in range(JOINTS):
+        obs_out[worldid, O_PREV_ACTION + j] = _finite_or_zero(last_action[worldid, j] * S_PREV_ACTION)
+        obs_out[worldid, O_JOINT_POS + j] = _finite_or_zero(joint_q[worldid, j] / q_limit[j] * S_JOINT_POS)
+        obs_out[worldid, O_JOINT_VEL + j] = _finite_or_zero(joint_qd[worldid, j] * S_JOINT_VEL)
+    _put3(obs_out, worldid, O_BALL_POS, pb, S_BALL_POS)
+    _put3(obs_out, worldid, O_TRAY_POS, tray_pos[worldid], S_TRAY_POS)
+    _put3(obs_out, worldid, O_BALL_VEL, vb, S_BALL_VEL)
+    _put3(obs_out, worldid, O_TRAY_VEL, tray_vel[worldid], S_TRAY_VEL)
+    q = tray_quat[worldid]
+    for i in range(4):
+        obs_out[worldid, O_TRAY_QUAT + i] = _finite_or_zero(q[i] * S_TRAY_QUAT)
+
+    zero = wp.vec3(0.0)
+    target_active = s >= STAGE_MOVE_TO_TARGET
+    throw_active = s >= STAGE_THROW_BACK
+    _put3(obs_out, worldid, O_TARGET, wp.where(target_active, target[worldid] - pb, zero), S_TARGET)
+    _put3(obs_out, worldid, O_RELEASE, wp.where(throw_active, params.release_point - pb, zero), S_RELEASE)
+    _put3(obs_out, worldid, O_VREQ, wp.where(throw_active, v_req[worldid] - vb, zero), S_VREQ)
+    for k in range(NUM_STAGES):
+        obs_out[worldid, O_STAGE + k] = wp.where(k == s, S_STAGE, 0.0)
+
+    if params.noise_std > 0.0:
+        rng = wp.rand_init(params.noise_seed, worldid + obs_out.shape[0] * noise_counter[0])
+        for i in range(O_JOINT_POS, O_NOISE_END):
+            active = True
+            if i >= O_TARGET and i < O_RELEASE:
+                active = target_active
+            elif i >= O_RELEASE:
+                active = throw_active
+            noise = params.noise_std * wp.randn(rng)
+            if active:
+                obs_out[worldid, i] = obs_out[worldid, i] + noise
+
+
+@wp.kernel(enable_backward=False)
+def advance_noise_counter(counter: wp.array(dtype=wp.int32)):
+    """One thread: move the observation noise stream on by one step."""
+    counter[0] = counter[0] + 1

@@ -1,0 +1,229 @@
+"""The stage machine (SPEC section 4): the only code that writes ``stage``.
+
+One thread per world. The env launches, in every control step after physics:
+
+    (env: episode_step += 1, tray/ball states into their buffers)
+    update_stages → evaluate_terminations → compute_rewards
+    (env: prev_action ← action; reset the done worlds: reset_stages with done_out, throw, joint state,
+     episode_step = 0, action and prev_action rows = 0)
+    update_joint_history(reset = done_out) → compute_observations(last_action = action)
+    → advance_noise_counter (when observation noise is on)
+
+All buffers come from the caller and are written in place; nothing reads back to the host, so the
+sequence can sit inside a captured CUDA graph. One TaskParams (make_task_params) serves every kernel.
+
+``update_stages`` in:
+    params           TaskParams (kernels/task_math.py)
+    tray_pos (N,) vec3     centre of the tray's top face, m
+    tray_quat (N,) quat    tray orientation (x, y, z, w); normal = rotate(q, +z)
+    tray_vel (N,) vec3     linear velocity of the tray frame, m/s
+    ball_pos, ball_vel (N,) vec3
+    target (N,) vec3       MT/HT target point, m
+    launch_point (N,) vec3 where the ball was thrown from (the throw-back goal), m
+    v_req (N,) vec3        required throw-back velocity, m/s (possibly capped in magnitude)
+    vreq_capped (N,) int32 1 where v_req was capped (the launch point is out of range)
+    gravity (1,), (N,) or (N+1,) vec3  per-world gravity, m/s² (Newton's model.gravity fits)
+in/out (the stage machine's state, zeroed for a world by ``reset_stages``):
+    stage (N,) int32          current stage, STAGE_*
+    hold_steps (N,) int32     consecutive qualifying steps in H or HT (the entry step counts if stable)
+    hover_point (N,) vec3     ball position when S ended (the H reference)
+    completed_mask (N,) int32 bit k set once stage k was completed this episode
+out (events of this step, overwritten every step):
+    stage_prev_out (N,) int32      the stage at the start of the step (the reward row of this step)
+    completed_out (N,) int32       the stage completed this step, or -1
+    first_completion_out (N,) int32  1 where that completion is the first of its stage this episode
+    reverted_out (N,) int32        1 where the world dropped back one stage this step
+    throw_result_out (N,) int32    THROW_NONE, THROW_SUCCESS or THROW_FAILED (TB: the ball left the tray)
+    throw_miss_out (N,) float32    closest approach of the predicted free flight to the launch point at
+                                   the step the ball left the tray in TB, m; -1 until then (reset)
+
+Transitions, at most one per world and step (on = ball_on_tray, stable = ball_stable, task_math.py):
+    C:  on → S (completes C, "caught").
+    S:  not on → C (reversion). stable → H; hover point = ball position, hold = 1 (completes S, no bonus).
+    H:  not on, or farther than hover_radius from the hover point, or unstable after having been stable
+        (hold > 0) → S (reversion, hold = 0). Otherwise stable → hold += 1; hold ≥ hover_steps → MT
+        (completes H). On the tray, near, not yet stable (only after MT→H): wait.
+    MT: not on → H (reversion, hold = 0). Within target_radius of the target → HT, hold = 1 if stable
+        else 0 (completes MT).
+    HT: like H, around the target, falling back to MT; hold ≥ target_hover_steps → TB (completes HT).
+    TB: the ball leaving the tray (not on) is the throw: success when it leaves within release_radius
+        of the release point with |v_ball - v_req| < throw_speed_tolerance·|v_req| and, where v_req is
+        not capped, the predicted free flight passes within launch_radius of the launch point
+        (completes TB); otherwise THROW_FAILED (a termination). There is no reversion from TB.
+A ball that leaves the tray in MT drops one stage per step (MT → H → S → C) unless it lands back.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import warp as wp
+
+from .task_math import TaskParams, ball_on_tray, ball_stable, flight_closest_approach, tray_normal, world_gravity
+
+STAGE_CATCH = wp.constant(0)
+STAGE_STABILIZE = wp.constant(1)
+STAGE_HOVER = wp.constant(2)
+STAGE_MOVE_TO_TARGET = wp.constant(3)
+STAGE_HOVER_AT_TARGET = wp.constant(4)
+STAGE_THROW_BACK = wp.constant(5)
+NUM_STAGES = wp.constant(6)
+
+
+class ThrowResult(IntEnum):
+    """Host mirror of the ``THROW_*`` constants (``throw_result_out``)."""
+
+    NONE = 0
+    SUCCESS = 1
+    FAILED = 2
+
+
+THROW_NONE = wp.constant(0)
+THROW_SUCCESS = wp.constant(1)
+THROW_FAILED = wp.constant(2)
+
+
+@wp.kernel(enable_backward=False)
+def update_stages(
+    # In:
+    params: TaskParams,
+    tray_pos: wp.array(dtype=wp.vec3),
+    tray_quat: wp.array(dtype=wp.quat),
+    tray_vel: wp.array(dtype=wp.vec3),
+    ball_pos: wp.array(dtype=wp.vec3),
+    ball_vel: wp.array(dtype=wp.vec3),
+    target: wp.array(dtype=wp.vec3),
+    launch_point: wp.array(dtype=wp.vec3),
+    v_req: wp.array(dtype=wp.vec3),
+    vreq_capped: wp.array(dtype=wp.int32),
+    gravity: wp.array(dtype=wp.vec3),
+    # In/Out:
+    stage: wp.array(dtype=wp.int32),
+    hold_steps: wp.array(dtype=wp.int32),
+    hover_point: wp.array(dtype=wp.vec3),
+    completed_mask: wp.array(dtype=wp.int32),
+    # Out:
+    stage_prev_out: wp.array(dtype=wp.int32),
+    completed_out: wp.array(dtype=wp.int32),
+    first_completion_out: wp.array(dtype=wp.int32),
+    reverted_out: wp.array(dtype=wp.int32),
+    throw_result_out: wp.array(dtype=wp.int32),
+    throw_miss_out: wp.array(dtype=wp.float32),
+):
+    worldid = wp.tid()
+    s = stage[worldid]
+    stage_prev_out[worldid] = s
+
+    pb = ball_pos[worldid]
+    vb = ball_vel[worldid]
+    pt = tray_pos[worldid]
+    n = tray_normal(tray_quat[worldid])
+    on = ball_on_tray(params, pb, pt, n)
+    stable = ball_stable(params, on, vb, tray_vel[worldid])
+    hold = hold_steps[worldid]
+
+    new_s = s
+    completed = wp.int32(-1)
+    reverted = wp.int32(0)
+    throw_result = THROW_NONE
+
+    if s == STAGE_CATCH:
+        if on:
+            new_s = STAGE_STABILIZE
+            completed = STAGE_CATCH
+    elif s == STAGE_STABILIZE:
+        if not on:
+            new_s = STAGE_CATCH
+            reverted = 1
+        elif stable:
+            new_s = STAGE_HOVER
+            completed = STAGE_STABILIZE
+            hover_point[worldid] = pb
+            hold = 1
+    elif s == STAGE_HOVER:
+        near = wp.length(pb - hover_point[worldid]) <= params.hover_radius
+        if (not on) or (not near) or ((not stable) and hold > 0):
+            new_s = STAGE_STABILIZE
+            reverted = 1
+            hold = 0
+        elif stable:
+            hold += 1
+            if hold >= params.hover_steps:
+                new_s = STAGE_MOVE_TO_TARGET
+                completed = STAGE_HOVER
+                hold = 0
+    elif s == STAGE_MOVE_TO_TARGET:
+        if not on:
+            new_s = STAGE_HOVER
+            reverted = 1
+            hold = 0
+        elif wp.length(pb - target[worldid]) <= params.target_radius:
+            new_s = STAGE_HOVER_AT_TARGET
+            completed = STAGE_MOVE_TO_TARGET
+            hold = wp.where(stable, 1, 0)
+    elif s == STAGE_HOVER_AT_TARGET:
+        near = wp.length(pb - target[worldid]) <= params.target_radius
+        if (not on) or (not near) or ((not stable) and hold > 0):
+            new_s = STAGE_MOVE_TO_TARGET
+            reverted = 1
+            hold = 0
+        elif stable:
+            hold += 1
+            if hold >= params.target_hover_steps:
+                new_s = STAGE_THROW_BACK
+                completed = STAGE_HOVER_AT_TARGET
+                hold = 0
+    elif s == STAGE_THROW_BACK:
+        if not on:
+            vr = v_req[worldid]
+            g = world_gravity(gravity, worldid)
+            miss = flight_closest_approach(pb, vb, g, launch_point[worldid], params.throw_horizon)
+            throw_miss_out[worldid] = miss
+            at_release = wp.length(pb - params.release_point) <= params.release_radius
+            fast_enough = wp.length(vb - vr) < params.throw_speed_tolerance * wp.length(vr)
+            reaches = vreq_capped[worldid] != 0 or miss <= params.launch_radius
+            if at_release and fast_enough and reaches:
+                throw_result = THROW_SUCCESS
+                completed = STAGE_THROW_BACK
+            else:
+                throw_result = THROW_FAILED
+
+    first = wp.int32(0)
+    if completed >= 0:
+        bit = 1 << completed
+        mask = completed_mask[worldid]
+        if (mask & bit) == 0:
+            first = 1
+        completed_mask[worldid] = mask | bit
+
+    stage[worldid] = new_s
+    hold_steps[worldid] = hold
+    completed_out[worldid] = completed
+    first_completion_out[worldid] = first
+    reverted_out[worldid] = reverted
+    throw_result_out[worldid] = throw_result
+
+
+@wp.kernel(enable_backward=False)
+def reset_stages(
+    # In:
+    reset: wp.array(dtype=wp.int32),
+    ball_pos: wp.array(dtype=wp.vec3),
+    # Out:
+    stage_out: wp.array(dtype=wp.int32),
+    hold_steps_out: wp.array(dtype=wp.int32),
+    hover_point_out: wp.array(dtype=wp.vec3),
+    completed_mask_out: wp.array(dtype=wp.int32),
+    throw_miss_out: wp.array(dtype=wp.float32),
+):
+    """Start the stage machine of every world with ``reset[w] != 0`` in C (hover point = the ball's
+    current position, a placeholder until S ends). The event outputs of ``update_stages`` are not
+    touched; they are rewritten by the next update."""
+    worldid = wp.tid()
+    if reset[worldid] == 0:
+        return
+    stage_out[worldid] = STAGE_CATCH
+    hold_steps_out[worldid] = 0
+    hover_point_out[worldid] = ball_pos[worldid]
+    completed_mask_out[worldid] = 0
+    throw_miss_out[worldid] = -1.0

@@ -1,0 +1,184 @@
+"""Task knobs as one ``@wp.struct`` and the geometry shared by the stage, termination, reward and
+observation kernels.
+
+``TaskParams`` holds every scalar knob of the four task kernels (TaskConfig, TerminationConfig,
+RewardConfig, ObservationConfig and the control step); build it once with ``make_task_params`` and
+pass the same struct to every launch. Frames: robot base frame = world frame, world up is +Z;
+quaternions are Warp's (x, y, z, w). Gravity is never assumed here: kernels that need it read the
+per-world gravity array.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
+
+
+@wp.struct
+class TaskParams:
+    # Stage machine and throw test (TaskConfig).
+    ball_radius: float
+    tray_radius: float
+    catch_gap: float
+    stable_speed: float
+    stable_rel_speed: float
+    hover_radius: float
+    hover_steps: int
+    target_radius: float
+    target_hover_steps: int
+    release_point: wp.vec3
+    release_radius: float
+    throw_speed_tolerance: float
+    launch_radius: float
+    throw_horizon: float
+    # Terminations (TerminationConfig).
+    term_joint_pos_fraction: float
+    term_joint_vel_fraction: float
+    min_tray_height: float
+    drop_depth: float
+    miss_margin: float
+    time_out_steps: int
+    # Rewards (RewardConfig).
+    control_dt: float
+    penalty_joint_pos_fraction: float
+    penalty_joint_vel_fraction: float
+    softshrink: float
+    target_sharpness: float
+    bonus_once: int
+    # Observations (ObservationConfig).
+    noise_std: float
+    noise_seed: int
+
+
+def make_task_params(
+    task: TaskConfig | None = None,
+    terminations: TerminationConfig | None = None,
+    rewards: RewardConfig | None = None,
+    observations: ObservationConfig | None = None,
+    control_dt: float = 0.004,
+) -> TaskParams:
+    """The struct every task kernel takes, from the four configs (defaults where None) and the control
+    step in s (SimConfig.control_dt)."""
+    task = task or TaskConfig()
+    terminations = terminations or TerminationConfig()
+    rewards = rewards or RewardConfig()
+    observations = observations or ObservationConfig()
+    p = TaskParams()
+    p.ball_radius = task.ball_radius
+    p.tray_radius = task.tray_radius
+    p.catch_gap = task.catch_gap
+    p.stable_speed = task.stable_speed
+    p.stable_rel_speed = task.stable_rel_speed
+    p.hover_radius = task.hover_radius
+    p.hover_steps = task.hover_steps
+    p.target_radius = task.target_radius
+    p.target_hover_steps = task.target_hover_steps
+    p.release_point = wp.vec3(*task.release_point)
+    p.release_radius = task.release_radius
+    p.throw_speed_tolerance = task.throw_speed_tolerance
+    p.launch_radius = task.launch_radius
+    p.throw_horizon = task.throw_horizon
+    p.term_joint_pos_fraction = terminations.joint_pos_fraction
+    p.term_joint_vel_fraction = terminations.joint_vel_fraction
+    p.min_tray_height = terminations.min_tray_height
+    p.drop_depth = terminations.drop_depth
+    p.miss_margin = terminations.miss_margin
+    p.time_out_steps = terminations.time_out_steps
+    p.control_dt = control_dt
+    p.penalty_joint_pos_fraction = rewards.joint_pos_fraction
+    p.penalty_joint_vel_fraction = rewards.joint_vel_fraction
+    p.softshrink = rewards.softshrink
+    p.target_sharpness = rewards.target_sharpness
+    p.bonus_once = int(rewards.bonus_once)
+    p.noise_std = observations.noise_std
+    p.noise_seed = observations.noise_seed
+    return p
+
+
+@wp.func
+def tray_normal(q: wp.quat) -> wp.vec3:
+    """Unit normal of the tray's top face (the tray frame's +z axis)."""
+    return wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))
+
+
+@wp.func
+def ball_height(ball_pos: wp.vec3, tray_pos: wp.vec3, n: wp.vec3) -> float:
+    """Height of the ball centre above the tray's top face along the normal, m (= ball radius at rest)."""
+    return wp.dot(ball_pos - tray_pos, n)
+
+
+@wp.func
+def ball_radial(ball_pos: wp.vec3, tray_pos: wp.vec3, n: wp.vec3) -> float:
+    """Distance of the ball centre from the normal through the tray centre, m."""
+    d = ball_pos - tray_pos
+    return wp.length(d - wp.dot(d, n) * n)
+
+
+@wp.func
+def ball_on_tray(p: TaskParams, ball_pos: wp.vec3, tray_pos: wp.vec3, n: wp.vec3) -> bool:
+    """The ball touches (or nearly touches) the top face: gap along the normal <= catch_gap, centre not
+    below the face (a ball under or through the tray is not on it) and inside the disc radius."""
+    h = ball_height(ball_pos, tray_pos, n)
+    r = ball_radial(ball_pos, tray_pos, n)
+    return h >= 0.0 and h - p.ball_radius <= p.catch_gap and r <= p.tray_radius
+
+
+@wp.func
+def ball_stable(p: TaskParams, on_tray: bool, ball_vel: wp.vec3, tray_vel: wp.vec3) -> bool:
+    return on_tray and wp.length(ball_vel) < p.stable_speed and wp.length(ball_vel - tray_vel) < p.stable_rel_speed
+
+
+@wp.func
+def world_gravity(gravity: wp.array(dtype=wp.vec3), worldid: int) -> wp.vec3:
+    """Gravity of a world: one shared entry (shape 1) or one per world (shape N, or Newton's N + 1 with
+    the global world last)."""
+    if gravity.shape[0] == 1:
+        return gravity[0]
+    return gravity[worldid]
+
+
+@wp.func
+def _flight_distance(p0: wp.vec3, v0: wp.vec3, g: wp.vec3, goal: wp.vec3, t: float) -> float:
+    return wp.length(p0 + v0 * t + (0.5 * t * t) * g - goal)
+
+
+FLIGHT_GRID = wp.constant(64)
+FLIGHT_REFINE = wp.constant(24)
+
+
+@wp.func
+def flight_closest_approach(p0: wp.vec3, v0: wp.vec3, g: wp.vec3, goal: wp.vec3, horizon: float) -> float:
+    """Smallest distance between ``goal`` and the free ballistic flight p0 + v0 t + g t²/2, t in
+    [0, horizon], m. A grid of FLIGHT_GRID samples brackets the minimum, then golden-section search in
+    the bracket: fixed work, no state, accurate to about 1e-5 of the horizon in time."""
+    dt = horizon / float(FLIGHT_GRID)
+    best = _flight_distance(p0, v0, g, goal, 0.0)
+    best_t = wp.float32(0.0)  # a dynamic variable: reassigned in the loop
+    for i in range(1, FLIGHT_GRID + 1):
+        t = float(i) * dt
+        d = _flight_distance(p0, v0, g, goal, t)
+        if d < best:
+            best = d
+            best_t = t
+    lo = wp.max(best_t - dt, 0.0)
+    hi = wp.min(best_t + dt, horizon)
+    phi = 0.6180339887
+    a = hi - phi * (hi - lo)
+    b = lo + phi * (hi - lo)
+    fa = _flight_distance(p0, v0, g, goal, a)
+    fb = _flight_distance(p0, v0, g, goal, b)
+    for _k in range(FLIGHT_REFINE):
+        if fa < fb:
+            hi = b
+            b = a
+            fb = fa
+            a = hi - phi * (hi - lo)
+            fa = _flight_distance(p0, v0, g, goal, a)
+        else:
+            lo = a
+            a = b
+            fa = fb
+            b = lo + phi * (hi - lo)
+            fb = _flight_distance(p0, v0, g, goal, b)
+    return wp.min(best, wp.min(fa, fb))

@@ -1,0 +1,394 @@
+"""NumPy twins of the reward and observation kernels, and a small harness that builds world states
+and launches the task kernels on them (shared by the task tests)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import warp as wp
+from nonprehensile.kernels import observations, rewards, stages, terminations
+from nonprehensile.kernels.task_math import make_task_params
+
+from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
+from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, Stage
+from nonprehensile.robots import IIWA7
+
+Q_LIMIT, QD_LIMIT, _ = IIWA7.limits()
+TRAY_POS = np.array([0.55, 0.0, 0.9])
+BALL_RADIUS = 0.04
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate v (..., 3) by unit quaternions q (..., 4) in (x, y, z, w) order."""
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def quat_from_axis_angle(axis, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    return np.concatenate([axis * np.sin(angle / 2.0), [np.cos(angle / 2.0)]])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > 1e-6, v / np.maximum(n, 1e-30), 0.0)
+
+
+def _softshrink(x: np.ndarray, lam: float) -> np.ndarray:
+    return np.sign(x) * np.maximum(np.abs(x) - lam, 0.0)
+
+
+@dataclass
+class World:
+    """Per-world inputs of the task kernels as NumPy arrays (float64 here, float32 on the device).
+
+    Default: a level tray in front of the robot with the ball resting on it, everything at rest."""
+
+    n: int
+    joint_q: np.ndarray = None
+    joint_qd: np.ndarray = None
+    tray_pos: np.ndarray = None
+    tray_quat: np.ndarray = None
+    tray_vel: np.ndarray = None
+    ball_pos: np.ndarray = None
+    ball_vel: np.ndarray = None
+    target: np.ndarray = None
+    launch_point: np.ndarray = None
+    v_req: np.ndarray = None
+    vreq_capped: np.ndarray = None
+    episode_step: np.ndarray = None
+    action: np.ndarray = None
+    prev_action: np.ndarray = None
+    qd_prev: np.ndarray = None
+    qdd_prev: np.ndarray = None
+    gravity: np.ndarray = field(default_factory=lambda: np.array([[0.0, 0.0, -9.81]]))
+
+    def __post_init__(self):
+        n = self.n
+        defaults = {
+            "joint_q": np.zeros((n, 7)),
+            "joint_qd": np.zeros((n, 7)),
+            "tray_pos": np.tile(TRAY_POS, (n, 1)),
+            "tray_quat": np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
+            "tray_vel": np.zeros((n, 3)),
+            "ball_pos": np.tile(TRAY_POS + [0.0, 0.0, BALL_RADIUS], (n, 1)),
+            "ball_vel": np.zeros((n, 3)),
+            "target": np.tile([0.6, 0.25, 1.0], (n, 1)),
+            "launch_point": np.tile([2.8, 0.0, 1.2], (n, 1)),
+            "v_req": np.tile([4.0, 0.5, 3.0], (n, 1)),
+            "vreq_capped": np.zeros(n, dtype=np.int32),
+            "episode_step": np.ones(n, dtype=np.int32),
+            "action": np.zeros((n, 7)),
+            "prev_action": np.zeros((n, 7)),
+            "qd_prev": np.zeros((n, 7)),
+            "qdd_prev": np.zeros((n, 7)),
+        }
+        for name, value in defaults.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+
+    def device(self) -> dict[str, wp.array]:
+        """The inputs as Warp arrays with the kernels' dtypes."""
+        vec = {"tray_pos", "tray_vel", "ball_pos", "ball_vel", "target", "launch_point", "v_req", "gravity"}
+        out = {}
+        for f in fields(self):
+            if f.name == "n":
+                continue
+            value = getattr(self, f.name)
+            if f.name in vec:
+                out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.vec3)
+            elif f.name == "tray_quat":
+                out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.quat)
+            elif f.name in ("vreq_capped", "episode_step"):
+                out[f.name] = wp.array(np.asarray(value, dtype=np.int32), dtype=wp.int32)
+            else:
+                out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.float32)
+        return out
+
+
+def random_world(n: int, rng: np.random.Generator) -> World:
+    """Random but plausible states: tilted trays, the ball near the tray, joints spread over (and a few
+    past 97% of) their limits, random actions."""
+    axis = rng.normal(size=(n, 3))
+    angle = rng.uniform(0.0, 0.8, size=n)
+    quat = np.stack([quat_from_axis_angle(a, t) for a, t in zip(axis, angle, strict=True)])
+    tray_pos = TRAY_POS + rng.uniform(-0.3, 0.3, size=(n, 3))
+    return World(
+        n=n,
+        joint_q=rng.uniform(-1.0, 1.0, size=(n, 7)) * Q_LIMIT,
+        joint_qd=rng.uniform(-1.0, 1.0, size=(n, 7)) * QD_LIMIT,
+        tray_pos=tray_pos,
+        tray_quat=quat,
+        tray_vel=rng.normal(scale=0.8, size=(n, 3)),
+        ball_pos=tray_pos + rng.normal(scale=0.3, size=(n, 3)),
+        ball_vel=rng.normal(scale=2.0, size=(n, 3)),
+        target=TRAY_POS + rng.uniform(-0.3, 0.3, size=(n, 3)),
+        v_req=rng.normal(scale=2.0, size=(n, 3)),
+        action=rng.uniform(-1.0, 1.0, size=(n, 7)),
+        prev_action=rng.uniform(-1.0, 1.0, size=(n, 7)),
+        qd_prev=rng.uniform(-1.0, 1.0, size=(n, 7)) * QD_LIMIT,
+        qdd_prev=rng.normal(scale=50.0, size=(n, 7)),
+    )
+
+
+# --- twins ------------------------------------------------------------------------------------------
+
+
+def reward_twin(
+    w: World,
+    stage_prev: np.ndarray,
+    completed: np.ndarray,
+    first_completion: np.ndarray,
+    reverted: np.ndarray,
+    terminated: np.ndarray,
+    cause: np.ndarray,
+    cfg: RewardConfig | None = None,
+    task: TaskConfig | None = None,
+    control_dt: float = 0.004,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(reward_terms (N, NUM_TERMS), reward (N,), qdd (N, 7)) as compute_rewards defines them."""
+    cfg = cfg or RewardConfig()
+    task = task or TaskConfig()
+    names = rewards.TERM_NAMES
+    table = rewards.reward_weight_table(cfg).astype(np.float64)
+    z = quat_rotate(w.tray_quat, np.array([0.0, 0.0, 1.0]))
+    d2 = np.sum((w.tray_pos - w.ball_pos) ** 2, axis=-1)
+    dv2 = np.sum((w.tray_vel - w.ball_vel) ** 2, axis=-1)
+    qdd = (w.joint_qd - w.qd_prev) / control_dt
+    qddd = (qdd - w.qdd_prev) / control_dt
+    flips = _softshrink(w.action, cfg.softshrink) * _softshrink(w.prev_action, cfg.softshrink) < 0.0
+    paid = (completed >= 0) & ((first_completion != 0) | (not cfg.bonus_once))
+    raw = {
+        "reward_distance": 1.0 / (1.0 + d2),
+        "reward_orientation": -np.sum(z * _unit(w.ball_vel), axis=-1),
+        "reward_orientation_held": np.ones(w.n),
+        "reward_relvel": np.exp(-d2) / (1.0 + dv2),
+        "reward_stability": 1.0 / (1.0 + np.linalg.norm(w.ball_vel, axis=-1)),
+        "reward_gravity": z[:, 2],
+        "reward_target": 1.0 / (1.0 + cfg.target_sharpness * np.sum((w.target - w.ball_pos) ** 2, axis=-1)),
+        "reward_throw_velocity": 1.0 / (1.0 + np.sum((w.tray_vel - w.v_req) ** 2, axis=-1)),
+        "reward_throw_position": 1.0 / (1.0 + np.sum((w.tray_pos - np.array(task.release_point)) ** 2, axis=-1)),
+        "reward_throw_orientation": np.sum(_unit(w.v_req) * _unit(w.ball_vel), axis=-1),
+        "reward_awake": np.ones(w.n),
+        "reward_completion": paid.astype(np.float64),
+        "cost_termination": (terminated != 0).astype(np.float64),
+        "cost_reversion": (reverted != 0).astype(np.float64),
+        "cost_joint_pos_limit": np.sum(np.abs(w.joint_q) >= cfg.joint_pos_fraction * Q_LIMIT, axis=-1) * 1.0,
+        "cost_joint_vel_limit": np.sum(np.abs(w.joint_qd) >= cfg.joint_vel_fraction * QD_LIMIT, axis=-1) * 1.0,
+        "cost_action_sign_change": np.sum(flips, axis=-1) * 1.0,
+        "cost_joint_acc": np.linalg.norm(qdd, axis=-1),
+        "cost_joint_jerk": np.linalg.norm(qddd, axis=-1),
+    }
+    terms = np.stack([raw[name] for name in names], axis=-1)
+    bad = cause == int(terminations.Termination.NON_FINITE)
+    terms[bad] = 0.0
+    terms[bad, names.index("cost_termination")] = 1.0
+    reward = np.sum(table[stage_prev] * terms, axis=-1)
+    qdd = np.where(bad[:, None], 0.0, qdd)
+    return terms, reward, qdd
+
+
+def observation_twin(w: World, stage: np.ndarray, task: TaskConfig | None = None) -> np.ndarray:
+    """obs (N, 52) as compute_observations defines it, without noise."""
+    task = task or TaskConfig()
+    obs = np.zeros((w.n, OBS_DIM))
+
+    def put(name, value, active=True):
+        obs[:, OBS[name]] = np.where(np.asarray(active)[..., None], value * OBS_SCALE[name], 0.0)
+
+    put("prev_action", w.action)
+    put("joint_pos", w.joint_q / Q_LIMIT)
+    put("joint_vel", w.joint_qd)
+    put("ball_pos", w.ball_pos)
+    put("tray_pos", w.tray_pos)
+    put("ball_vel", w.ball_vel)
+    put("tray_vel", w.tray_vel)
+    put("tray_quat", w.tray_quat)
+    put("target_minus_ball", w.target - w.ball_pos, stage >= Stage.MOVE_TO_TARGET)
+    put("release_minus_ball", np.array(task.release_point) - w.ball_pos, stage >= Stage.THROW_BACK)
+    put("vreq_minus_ball_vel", w.v_req - w.ball_vel, stage >= Stage.THROW_BACK)
+    put("stage_onehot", np.eye(NUM_STAGES)[stage])
+    return np.where(np.isfinite(obs), obs, 0.0)
+
+
+def flight_closest_approach_twin(p0, v0, g, goal, horizon: float, samples: int = 200_001) -> float:
+    t = np.linspace(0.0, horizon, samples)[:, None]
+    path = p0 + v0 * t + 0.5 * g * t**2
+    return float(np.min(np.linalg.norm(path - goal, axis=-1)))
+
+
+# --- harness ----------------------------------------------------------------------------------------
+
+
+class Task:
+    """Buffers of the task kernels for n worlds, and one method per launch, in the env's order."""
+
+    def __init__(
+        self,
+        n: int,
+        task: TaskConfig | None = None,
+        term: TerminationConfig | None = None,
+        reward: RewardConfig | None = None,
+        obs: ObservationConfig | None = None,
+    ):
+        self.n = n
+        self.params = make_task_params(task, term, reward, obs)
+        self.weights = rewards.make_reward_weights(reward)
+        self.q_limit = wp.array(Q_LIMIT, dtype=wp.float32)
+        self.qd_limit = wp.array(QD_LIMIT, dtype=wp.float32)
+
+        def i32(value=0, size=n):
+            return wp.array(np.full(size, value, dtype=np.int32), dtype=wp.int32)
+
+        self.stage = i32()
+        self.hold_steps = i32()
+        self.hover_point = wp.zeros(n, dtype=wp.vec3)
+        self.completed_mask = i32()
+        self.stage_prev = i32()
+        self.completed = i32(-1)
+        self.first_completion = i32()
+        self.reverted = i32()
+        self.throw_result = i32()
+        self.throw_miss = wp.array(np.full(n, -1.0, dtype=np.float32), dtype=wp.float32)
+        self.cause = i32()
+        self.terminated = i32()
+        self.time_out = i32()
+        self.success = i32()
+        self.done = i32()
+        self.end_count = i32(0, terminations.NUM_END_COUNTS)
+        self.reward_terms = wp.zeros((n, rewards.NUM_TERMS), dtype=wp.float32)
+        self.reward = wp.zeros(n, dtype=wp.float32)
+        self.qdd = wp.zeros((n, 7), dtype=wp.float32)
+        self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
+        self.noise_counter = i32(0, 1)
+
+    def set_stage(self, stage, hold=None, hover_point=None, completed_mask=None):
+        self.stage.assign(np.broadcast_to(np.asarray(stage, dtype=np.int32), (self.n,)).copy())
+        if hold is not None:
+            self.hold_steps.assign(np.broadcast_to(np.asarray(hold, dtype=np.int32), (self.n,)).copy())
+        if hover_point is not None:
+            hp = np.broadcast_to(np.asarray(hover_point, dtype=np.float32), (self.n, 3)).copy()
+            self.hover_point.assign(wp.array(hp, dtype=wp.vec3))
+        if completed_mask is not None:
+            cm = np.broadcast_to(np.asarray(completed_mask, dtype=np.int32), (self.n,)).copy()
+            self.completed_mask.assign(cm)
+
+    def update_stages(self, d: dict[str, wp.array]):
+        wp.launch(
+            stages.update_stages,
+            dim=self.n,
+            inputs=[
+                self.params,
+                d["tray_pos"],
+                d["tray_quat"],
+                d["tray_vel"],
+                d["ball_pos"],
+                d["ball_vel"],
+                d["target"],
+                d["launch_point"],
+                d["v_req"],
+                d["vreq_capped"],
+                d["gravity"],
+                self.stage,
+                self.hold_steps,
+                self.hover_point,
+                self.completed_mask,
+            ],
+            outputs=[
+                self.stage_prev,
+                self.completed,
+                self.first_completion,
+                self.reverted,
+                self.throw_result,
+                self.throw_miss,
+            ],
+        )
+
+    def reset_stages(self, reset: np.ndarray, d: dict[str, wp.array]):
+        wp.launch(
+            stages.reset_stages,
+            dim=self.n,
+            inputs=[wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32), d["ball_pos"]],
+            outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.throw_miss],
+        )
+
+    def evaluate_terminations(self, d: dict[str, wp.array]):
+        wp.launch(
+            terminations.evaluate_terminations,
+            dim=self.n,
+            inputs=[
+                self.params,
+                d["joint_q"],
+                d["joint_qd"],
+                self.q_limit,
+                self.qd_limit,
+                d["tray_pos"],
+                d["tray_quat"],
+                d["tray_vel"],
+                d["ball_pos"],
+                d["ball_vel"],
+                self.stage,
+                self.stage_prev,
+                self.throw_result,
+                d["episode_step"],
+            ],
+            outputs=[self.cause, self.terminated, self.time_out, self.success, self.done, self.end_count],
+        )
+
+    def compute_rewards(self, d: dict[str, wp.array]):
+        wp.launch(
+            rewards.compute_rewards,
+            dim=self.n,
+            inputs=[
+                self.params,
+                self.weights,
+                d["joint_q"],
+                d["joint_qd"],
+                d["qd_prev"],
+                d["qdd_prev"],
+                self.q_limit,
+                self.qd_limit,
+                d["action"],
+                d["prev_action"],
+                d["tray_pos"],
+                d["tray_quat"],
+                d["tray_vel"],
+                d["ball_pos"],
+                d["ball_vel"],
+                d["target"],
+                d["v_req"],
+                self.stage_prev,
+                self.completed,
+                self.first_completion,
+                self.reverted,
+                self.terminated,
+                self.cause,
+            ],
+            outputs=[self.reward_terms, self.reward, self.qdd],
+        )
+
+    def compute_observations(self, d: dict[str, wp.array]):
+        wp.launch(
+            observations.compute_observations,
+            dim=self.n,
+            inputs=[
+                self.params,
+                d["action"],
+                d["joint_q"],
+                d["joint_qd"],
+                self.q_limit,
+                d["tray_pos"],
+                d["tray_quat"],
+                d["tray_vel"],
+                d["ball_pos"],
+                d["ball_vel"],
+                d["target"],
+                d["v_req"],
+                self.stage,
+                self.noise_counter,
+            ],
+            outputs=[self.obs],
+        )

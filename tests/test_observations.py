@@ -1,0 +1,106 @@
+"""The 52-value observation against its NumPy twin, stage masking and noise (kernels/observations.py)."""
+
+import numpy as np
+import warp as wp
+from nonprehensile.kernels import observations
+from task_twin import Q_LIMIT, Task, World, observation_twin, random_world
+
+from nonprehensile.config import ObservationConfig
+from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_PARTS, Stage
+
+PER_STAGE = 64
+MASKED = ("target_minus_ball", "release_minus_ball", "vreq_minus_ball_vel")
+
+
+def _observe(w: World, stage, obs_cfg=None, counter=0):
+    t = Task(w.n, obs=obs_cfg)
+    t.set_stage(stage)
+    t.noise_counter.assign(np.array([counter], dtype=np.int32))
+    t.compute_observations(w.device())
+    return t.obs.numpy().copy()
+
+
+def _stages(n):
+    return np.repeat(np.arange(NUM_STAGES), n // NUM_STAGES).astype(np.int32)
+
+
+def test_kernel_offsets_follow_the_layout():
+    assert int(observations.NUM_OBS) == OBS_DIM == 52
+    starts = {name: OBS[name].start for name, _, _ in OBS_PARTS}
+    assert int(observations.O_PREV_ACTION) == starts["prev_action"]
+    assert int(observations.O_TARGET) == starts["target_minus_ball"]
+    assert int(observations.O_VREQ) == starts["vreq_minus_ball_vel"]
+    assert int(observations.O_STAGE) == starts["stage_onehot"] == OBS_DIM - NUM_STAGES
+
+
+def test_kernel_matches_twin_in_every_stage():
+    rng = np.random.default_rng(7)
+    n = PER_STAGE * NUM_STAGES
+    w = random_world(n, rng)
+    stage = _stages(n)
+    got = _observe(w, stage)
+    np.testing.assert_allclose(got, observation_twin(w, stage), rtol=1e-5, atol=1e-6)
+
+
+def test_parts_zeroed_by_stage_and_one_hot():
+    rng = np.random.default_rng(8)
+    n = 2 * NUM_STAGES
+    w = random_world(n, rng)
+    stage = _stages(n)
+    got = _observe(w, stage)
+    target_on = np.any(got[:, OBS["target_minus_ball"]] != 0, axis=1)
+    throw_on = np.any(got[:, OBS["release_minus_ball"]] != 0, axis=1)
+    vreq_on = np.any(got[:, OBS["vreq_minus_ball_vel"]] != 0, axis=1)
+    assert target_on.tolist() == (stage >= Stage.MOVE_TO_TARGET).tolist()
+    assert throw_on.tolist() == vreq_on.tolist() == (stage == Stage.THROW_BACK).tolist()
+    np.testing.assert_array_equal(got[:, OBS["stage_onehot"]], np.eye(NUM_STAGES)[stage])
+
+
+def test_joint_positions_scaled_to_unit_range_by_the_limits():
+    w = World(n=2)
+    w.joint_q[0] = Q_LIMIT
+    w.joint_q[1] = -0.5 * Q_LIMIT
+    got = _observe(w, Stage.CATCH)
+    np.testing.assert_allclose(got[:, OBS["joint_pos"]], [[1.0] * 7, [-0.5] * 7], rtol=1e-6)
+
+
+def test_non_finite_values_are_written_as_zero():
+    w = World(n=1)
+    w.ball_pos[0] = [np.nan, 1.0, np.inf]
+    got = _observe(w, Stage.THROW_BACK)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got[0, OBS["ball_pos"]], [0.0, 0.25, 0.0])
+
+
+def test_noise_is_seeded_per_world_and_step_and_spares_fixed_parts():
+    rng = np.random.default_rng(9)
+    n = PER_STAGE * NUM_STAGES
+    w = random_world(n, rng)
+    stage = _stages(n)
+    clean = observation_twin(w, stage)
+    cfg = ObservationConfig(noise_std=0.05, noise_seed=123)
+    a = _observe(w, stage, cfg, counter=4)
+    b = _observe(w, stage, cfg, counter=4)
+    c = _observe(w, stage, cfg, counter=5)
+    np.testing.assert_array_equal(a, b)
+    assert np.mean(a != c) > 0.5
+    noise = a - clean
+    # Untouched: previous action, stage one-hot, and the parts the stage zeroes.
+    np.testing.assert_allclose(noise[:, OBS["prev_action"]], 0.0, atol=1e-6)
+    np.testing.assert_allclose(noise[:, OBS["stage_onehot"]], 0.0, atol=0)
+    for name in MASKED:
+        np.testing.assert_array_equal(a[clean[:, OBS[name]].any(axis=1) == 0, OBS[name]], 0.0)
+    # Noisy: everything measured, with the configured std; worlds differ.
+    measured = noise[:, OBS["joint_pos"].start : OBS["tray_quat"].stop]
+    np.testing.assert_allclose(measured.std(), 0.05, rtol=0.05)
+    assert abs(measured.mean()) < 0.005
+    assert not np.allclose(measured[0], measured[1])
+    active_target = noise[stage >= Stage.MOVE_TO_TARGET][:, OBS["target_minus_ball"]]
+    np.testing.assert_allclose(active_target.std(), 0.05, rtol=0.15)
+
+
+def test_noise_counter_advances():
+    t = Task(1)
+    for _ in range(3):
+        wp.launch(observations.advance_noise_counter, dim=1, inputs=[t.noise_counter])
+    assert t.noise_counter.numpy()[0] == 3
