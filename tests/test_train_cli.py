@@ -1,0 +1,143 @@
+"""`nonprehensile train` through typer: a smoke run on the toy env, resume, Ctrl-C, and bad input (one line on
+stderr, a non-zero exit, nothing written). The last test runs the real env once it exists."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from test_runner import ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse fixture)
+from typer.testing import CliRunner
+
+from nonprehensile import runner
+from nonprehensile.cli import app
+
+made: list[ToyReachEnv] = []
+
+
+@pytest.fixture
+def toy_env(monkeypatch):
+    """Replace the task env with the toy env; record what the command asked for."""
+    made.clear()
+
+    def create_env(num_envs, device, seed, robot, **kw):
+        env = ToyReachEnv(num_envs, device=device, seed=seed, **kw)
+        env.robot, env.seed = robot, seed
+        made.append(env)
+        return env
+
+    monkeypatch.setattr(runner, "create_env", create_env)
+    return create_env
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(app, ["train", *args])
+
+
+def assert_one_line_error(result, *words: str) -> None:
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    assert "Traceback" not in result.output
+
+
+def test_train_smoke_writes_checkpoints_config_and_events(tmp_path, toy_env):
+    result = invoke("--envs", "8", "--iterations", "2", "--device", "cpu", "--log-dir", str(tmp_path))
+    assert result.exit_code == 0, result.output
+    (run_dir,) = tmp_path.iterdir()
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["model_000002.pt"]
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["run"]["num_envs"] == 8 and config["ppo"]["gamma"] == 0.995
+    assert made[0].num_envs == 8 and made[0].robot == "iiwa7" and made[0].closed
+    ckpt = runner.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
+    assert ckpt["iteration"] == 2 and ckpt["layout_version"] == "v1-52"
+
+
+def test_train_defaults_to_few_worlds_on_the_cpu_with_a_warning(tmp_path, toy_env):
+    result = invoke("--iterations", "1", "--log-dir", str(tmp_path), "--run-name", "cpu")
+    assert result.exit_code == 0, result.output
+    assert made[0].num_envs == runner.CPU_DEFAULT_ENVS and str(made[0].device) == "cpu"
+    assert "warning:" in result.stderr and "--envs" in result.stderr
+
+
+def test_train_resume_continues_the_run(tmp_path, toy_env):
+    common = ("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path))
+    assert invoke(*common, "--iterations", "2", "--run-name", "r", "--save-interval", "1").exit_code == 0
+    result = invoke(*common, "--resume", "r", "--iterations", "3")
+    assert result.exit_code == 0, result.output
+    names = sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir())
+    assert names == ["model_000001.pt", "model_000002.pt", "model_000003.pt"]
+    config = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert config["resumed"][0]["from_iteration"] == 2
+    assert made[1].seed == 1 + 2  # the resumed run does not replay the first throws
+    # Already at the target: refused, nothing written.
+    before = sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir())
+    assert_one_line_error(invoke(*common, "--resume", "r"), "already completed 3")
+    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == before
+    # Resuming from a checkpoint file into a new run folder.
+    ckpt = tmp_path / "r" / "checkpoints" / "model_000001.pt"
+    result = invoke(*common, "--resume", str(ckpt), "--run-name", "branch", "--iterations", "2")
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (tmp_path / "branch" / "checkpoints").iterdir()) == ["model_000002.pt"]
+
+
+def test_train_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, toy_env, monkeypatch):
+    monkeypatch.setattr(runner, "create_env", lambda *a: toy_env(*a, interrupt_at=30))  # iteration 2 of 24 steps
+    result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "c")
+    assert result.exit_code == 130, result.output
+    assert "Traceback" not in result.output and "interrupted at iteration 1" in result.output
+    assert (tmp_path / "c" / "checkpoints" / "model_000001.pt").is_file()
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("--envs", "0"), ("--envs",)),
+        (("--envs", "-3"), ("--envs",)),
+        (("--iterations", "0"), ("--iterations",)),
+        (("--device", "tpu:0"), ("unknown device",)),
+        (("--device", "cuda:7"), ("cuda:7",)),
+        (("--robot", "ur5"), ("ur5", "iiwa7")),
+        (("--run-name", "a/b"), ("--run-name",)),
+        (("--resume", "no-such-run"), ("no-such-run",)),
+    ],
+)
+def test_train_bad_input_is_one_line_and_writes_nothing(tmp_path, toy_env, args, words):
+    log_dir = tmp_path / "runs"
+    assert_one_line_error(invoke("--log-dir", str(log_dir), *args), *words)
+    assert not log_dir.exists() and not made
+
+
+def test_train_refuses_corrupt_and_foreign_checkpoints(tmp_path, toy_env):
+    corrupt = tmp_path / "model_000005.pt"
+    corrupt.write_bytes(b"\x00garbage")
+    log_dir = tmp_path / "runs"
+    assert_one_line_error(invoke("--log-dir", str(log_dir), "--resume", str(corrupt)), "not a readable checkpoint")
+    empty_run = log_dir / "empty"
+    empty_run.mkdir(parents=True)
+    assert_one_line_error(invoke("--log-dir", str(log_dir), "--resume", "empty"), "holds no checkpoint")
+
+    ok = invoke("--envs", "8", "--device", "cpu", "--iterations", "1", "--log-dir", str(log_dir), "--run-name", "ok")
+    assert ok.exit_code == 0, ok.output
+    path = log_dir / "ok" / "checkpoints" / "model_000001.pt"
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["layout_version"] = "v0-48"
+    old = tmp_path / "old.pt"
+    torch.save(ckpt, old)
+    assert_one_line_error(invoke("--log-dir", str(log_dir), "--resume", str(old)), "layout v0-48")
+    assert_one_line_error(invoke("--log-dir", str(log_dir), "--run-name", "ok"), "already exists")
+    assert sorted(p.name for p in log_dir.iterdir()) == ["empty", "ok"]
+
+
+def test_train_with_the_real_env(tmp_path):
+    pytest.importorskip("nonprehensile.env", reason="nonprehensile.env is not written yet")
+    result = invoke(
+        "--envs", "8", "--iterations", "2", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "e"
+    )
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "e" / "checkpoints" / "model_000002.pt").is_file()
+    assert list((tmp_path / "e").glob("events.out.tfevents.*"))
