@@ -3,7 +3,10 @@
 - ``physics``: the bare solver step (2 physics steps per control step, no impacts, no control law,
   no state read-out) — the baseline every other number is divided by;
 - ``world``: + ball–tray impact law + computed-torque impedance law + state read-out (issue 2);
-- ``env`` and ``train`` rows are added once the task and trainer exist.
+- ``env``: the full task step (``Env.step``: + action noise/clip, stage machine, terminations, rewards,
+  reset of finished worlds, observations), one CUDA graph, driven from PyTorch with zero actions;
+- ``train``: one PPO iteration (24 steps of policy + env per world, then the update) at the given world
+  count; reported as env steps per second end to end and the share of the iteration spent in the update.
 Each row is a CUDA graph replayed ``steps`` times after a warm-up (on CPU: plain launches).
 """
 
@@ -44,7 +47,78 @@ def _time_scene(scene: Scene, with_control: bool, steps: int) -> float:
     return steps * scene.num_worlds / dt
 
 
-def run(counts: list[int], device: str | None, robot: str, steps: int, json_out: str | None) -> list[dict]:
+def _time_env(n: int, dev, robot: str, steps: int) -> float:
+    import torch
+
+    from nonprehensile.env import EnvConfig, make_env
+
+    env = make_env(n, device=str(dev), seed=0, config=EnvConfig(sim=SimConfig(robot=robot)))
+    env.reset()
+    actions = torch.zeros((n, 7), device=env.device)
+    for _ in range(10):
+        env.step(actions)
+    _sync(env.device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(actions)
+    _sync(env.device)
+    return steps * n / (time.perf_counter() - t0)
+
+
+def _sync(device) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dict:
+    """Env steps per second of whole PPO iterations (rollout + update) and the update's share of the time."""
+    import torch
+
+    from nonprehensile.config import PPOConfig
+    from nonprehensile.env import EnvConfig, make_env
+    from nonprehensile.ppo import PPO
+
+    env = make_env(n, device=str(dev), seed=0, config=EnvConfig(sim=SimConfig(robot=robot)))
+    cfg = PPOConfig()
+    algo = PPO(cfg, n, env.device)
+    obs = env.reset()
+    rollout_s = update_s = 0.0
+    for it in range(iterations + 1):  # the first iteration warms up (graph capture, kernel loads)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            for _ in range(cfg.steps_per_env):
+                actions = algo.act(obs)
+                obs, reward, done, time_out, info = env.step(actions)
+                algo.record(reward, done, time_out)
+            algo.compute_returns(obs)
+        _sync(env.device)
+        t1 = time.perf_counter()
+        algo.update(it)
+        _sync(env.device)
+        t2 = time.perf_counter()
+        if it > 0:
+            rollout_s += t1 - t0
+            update_s += t2 - t1
+    total = rollout_s + update_s
+    return {
+        "worlds": n,
+        "steps_per_s": iterations * cfg.steps_per_env * n / total,
+        "update_share": update_s / total,
+        "rollout_s_per_iteration": rollout_s / iterations,
+        "update_s_per_iteration": update_s / iterations,
+    }
+
+
+def run(
+    counts: list[int],
+    device: str | None,
+    robot: str,
+    steps: int,
+    json_out: str | None,
+    train_worlds: int | None = 4096,
+) -> list[dict]:
     if not counts or any(n < 1 for n in counts):
         raise ValueError(f"--envs needs world counts of at least 1, got {counts}")
     if steps < 1:
@@ -58,17 +132,30 @@ def run(counts: list[int], device: str | None, robot: str, steps: int, json_out:
         scene = Scene(n, device=str(dev), sim=SimConfig(robot=robot))
         physics = _time_scene(scene, with_control=False, steps=steps)
         world = _time_scene(scene, with_control=True, steps=steps)
-        rows.append({"worlds": n, "physics_sps": physics, "world_sps": world, "world_over_physics": physics / world})
-        console.print(f"  {n:>6} worlds: physics {physics:,.0f} steps/s, world {world:,.0f} steps/s")
         del scene
+        env = _time_env(n, dev, robot, steps)
+        rows.append({"worlds": n, "physics_sps": physics, "world_sps": world, "env_sps": env,
+                     "world_over_physics": physics / world, "env_over_physics": physics / env})  # fmt: skip
+        console.print(f"  {n:>6} worlds: physics {physics:,.0f}, world {world:,.0f}, env {env:,.0f} steps/s")
     table = Table(title=f"control steps per second (all worlds) on {name}")
-    for col in ("worlds", "bare physics", "physics + impacts + control law", "cost ratio"):
+    for col in ("worlds", "bare physics", "+ impacts + control law", "full env step", "world / physics",
+                "env / physics"):  # fmt: skip
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(str(r["worlds"]), f"{r['physics_sps']:,.0f}", f"{r['world_sps']:,.0f}",
-                      f"{r['world_over_physics']:.3f}×")  # fmt: skip
+        table.add_row(str(r["worlds"]), f"{r['physics_sps']:,.0f}", f"{r['world_sps']:,.0f}", f"{r['env_sps']:,.0f}",
+                      f"{r['world_over_physics']:.3f}×", f"{r['env_over_physics']:.3f}×")  # fmt: skip
     console.print(table)
+    console.print("(ratios are time per step relative to the bare physics step)")
+    train = None
+    if train_worlds:
+        train = time_training_iteration(train_worlds, dev, robot)
+        console.print(
+            f"training iteration at {train_worlds} worlds: {train['steps_per_s']:,.0f} env steps/s end to end, "
+            f"update {100 * train['update_share']:.1f}% of the iteration "
+            f"(rollout {train['rollout_s_per_iteration']:.3f} s, update {train['update_s_per_iteration']:.3f} s)"
+        )
     if json_out:
         with open(json_out, "w") as f:
-            json.dump({"device": str(dev), "card": name, "robot": robot, "steps": steps, "rows": rows}, f, indent=2)
+            out = {"device": str(dev), "card": name, "robot": robot, "steps": steps, "rows": rows, "train": train}
+            json.dump(out, f, indent=2)
     return rows

@@ -113,12 +113,400 @@ class ContactConfig:
 
 
 # === task: stages, terminations, rewards, observations (kernels/stages.py, rewards.py, ...) ===
+@dataclass(frozen=True, kw_only=True)
+class TaskConfig:
+    """The stage machine and the throw-back test (SPEC sections 3 and 4; kernels/stages.py).
+
+    "On the tray" means: the ball's gap to the top face along the tray normal,
+    ``dot(p_ball - p_tray, n) - ball_radius``, is at most ``catch_gap``, the ball's centre is not below
+    the top face, and its distance from the normal through the tray centre is at most ``tray_radius``.
+    "Stable" means on the tray with |v_ball| < ``stable_speed`` and |v_ball - v_tray| < ``stable_rel_speed``.
+    """
+
+    ball_radius: float = 0.04
+    """Ball radius, m (must match the ball in assets/)."""
+    tray_radius: float = 0.15
+    """Tray disc radius, m (must match the tray in assets/)."""
+    catch_gap: float = 0.02
+    """Largest gap between ball and tray top face, along the normal, that still counts as on the tray, m."""
+    stable_speed: float = 0.3
+    """Ball speed below which the ball counts as stable, m/s."""
+    stable_rel_speed: float = 0.3
+    """Ball speed relative to the tray below which the ball counts as stable, m/s."""
+    hover_radius: float = 0.05
+    """H: the ball must stay within this distance of the hover point (where S ended), m."""
+    hover_steps: int = 250
+    """H→MT after this many consecutive stable control steps near the hover point (the S→H step counts)."""
+    target_radius: float = 0.05
+    """MT→HT when the ball is within this distance of the target; HT must stay within it, m."""
+    target_hover_steps: int = 60
+    """HT→TB after this many consecutive stable control steps near the target."""
+    release_point: tuple[float, float, float] = (0.2, -0.35, 0.9)
+    """Throw-back release point in the robot base frame, m (paper); v_req is computed from it."""
+    release_radius: float = 0.15
+    """TB: the ball must leave the tray within this distance of the release point, m."""
+    throw_speed_tolerance: float = 0.25
+    """TB: |v_ball - v_req| must be below this fraction of |v_req| when the ball leaves the tray."""
+    launch_radius: float = 0.15
+    """TB, where v_req is not capped: the predicted free flight must pass this close to the launch point, m."""
+    throw_horizon: float = 2.0
+    """Length of predicted free flight searched for the closest approach to the launch point, s."""
+
+    def validate(self) -> None:
+        for name in (
+            "ball_radius",
+            "tray_radius",
+            "stable_speed",
+            "stable_rel_speed",
+            "hover_radius",
+            "target_radius",
+            "release_radius",
+            "throw_speed_tolerance",
+            "launch_radius",
+            "throw_horizon",
+        ):
+            _check_positive(f"task.{name}", getattr(self, name))
+        _check_nonnegative("task.catch_gap", self.catch_gap)
+        if self.hover_steps < 1 or self.target_hover_steps < 1:
+            raise ConfigError("task.hover_steps / task.target_hover_steps: must be >= 1")
+        if len(self.release_point) != 3 or not all(math.isfinite(x) for x in self.release_point):
+            raise ConfigError(f"task.release_point: need 3 finite values, got {self.release_point}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TerminationConfig:
+    """Episode ends other than success (SPEC sections 3 and 4; kernels/terminations.py)."""
+
+    joint_pos_fraction: float = 0.98
+    """Terminate when a joint reaches this fraction of its position limit."""
+    joint_vel_fraction: float = 0.98
+    """Terminate when a joint reaches this fraction of its velocity limit."""
+    min_tray_height: float = 0.30
+    """Terminate when the tray's top-face centre is lower than this, m."""
+    drop_depth: float = 0.10
+    """After the catch (stage S or later): terminate when the ball centre is this far below the tray
+    centre in world z, m (the paper's "more than 10 cm" reading, SPEC section 4)."""
+    miss_margin: float = 0.0
+    """In C: terminate when the ball is falling and its centre is more than this below the tray's
+    top-face centre in world z, m (the ball can no longer be caught)."""
+    time_out_steps: int = 2500
+    """Time-out after this many control steps (10 s at 250 Hz); not a failure, bootstrapped."""
+
+    def validate(self) -> None:
+        for name in ("joint_pos_fraction", "joint_vel_fraction"):
+            value = getattr(self, name)
+            if not 0.0 < value <= 1.0:
+                raise ConfigError(f"terminations.{name}: must lie in (0, 1], got {value}")
+        _check_nonnegative("terminations.min_tray_height", self.min_tray_height)
+        _check_nonnegative("terminations.drop_depth", self.drop_depth)
+        _check_nonnegative("terminations.miss_margin", self.miss_margin)
+        if self.time_out_steps < 1:
+            raise ConfigError(f"terminations.time_out_steps: must be >= 1, got {self.time_out_steps}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RewardConfig:
+    """Knobs of the fused reward kernel (SPEC section 6; kernels/rewards.py). The stage × term weight
+    table is ``REWARD_TABLE`` in kernels/rewards.py; ``weight_overrides`` replaces rows of it by name."""
+
+    weight_overrides: tuple[tuple[str, tuple[float, ...]], ...] = ()
+    """(term name, six weights for C, S, H, MT, HT, TB) rows replacing the defaults of ``REWARD_TABLE``,
+    e.g. ``(("cost_joint_jerk", (-1e-6,) * 6),)``. Unknown names are refused when the table is built."""
+    joint_pos_fraction: float = 0.97
+    """Penalize each joint at or beyond this fraction of its position limit."""
+    joint_vel_fraction: float = 0.97
+    """Penalize each joint at or beyond this fraction of its velocity limit."""
+    softshrink: float = 0.05
+    """λ of SoftShrink for the action sign-change penalty; smaller actions count as zero."""
+    target_sharpness: float = 5.0
+    """k in r_target = 1 / (1 + k |p_target - p_ball|²), 1/m²."""
+    bonus_once: bool = True
+    """Pay each task-completion bonus at most once per episode, so that a reversion followed by the same
+    completion (e.g. bounce off and re-catch) cannot farm bonuses."""
+
+    def validate(self) -> None:
+        for name in ("joint_pos_fraction", "joint_vel_fraction"):
+            value = getattr(self, name)
+            if not 0.0 < value <= 1.0:
+                raise ConfigError(f"rewards.{name}: must lie in (0, 1], got {value}")
+        _check_nonnegative("rewards.softshrink", self.softshrink)
+        _check_nonnegative("rewards.target_sharpness", self.target_sharpness)
+        for row in self.weight_overrides:
+            if len(row) != 2 or len(row[1]) != 6 or not all(math.isfinite(w) for w in row[1]):
+                raise ConfigError(f"rewards.weight_overrides: need (name, 6 finite weights), got {row!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObservationConfig:
+    """The 52-value observation (SPEC section 5; layout in nonprehensile/layout.py)."""
+
+    noise_std: float = 0.0
+    """Std of Gaussian noise added to the scaled observation (policy units) of the measured parts:
+    joint positions and velocities, ball and tray states, and the active task vectors. Not added to the
+    previous action, the stage one-hot, or parts zeroed by the stage. 0 disables."""
+    noise_seed: int = 0
+    """Seed of the observation noise."""
+
+    def validate(self) -> None:
+        _check_nonnegative("observations.noise_std", self.noise_std)
+
+
 # (TASK-CONFIG-END)
 
 # === randomization and throws (kernels/randomize.py, nonprehensile/throws.py) ===
+_Vec3 = tuple[float, float, float]
+
+
+def _check_box3(name: str, lo: _Vec3, hi: _Vec3) -> None:
+    if len(lo) != 3 or len(hi) != 3:
+        raise ConfigError(f"{name}: lo and hi need 3 values each, got {lo}, {hi}")
+    for axis, a, b in zip("xyz", lo, hi, strict=True):
+        _check_range(f"{name} {axis}", (a, b))
+
+
+def _box3_inside(inner_lo: _Vec3, inner_hi: _Vec3, outer_lo: _Vec3, outer_hi: _Vec3) -> bool:
+    return all(o <= i for i, o in zip(inner_lo, outer_lo, strict=True)) and all(
+        i <= o for i, o in zip(inner_hi, outer_hi, strict=True)
+    )
+
+
+def _farthest_corner_distance(lo: _Vec3, hi: _Vec3, point: _Vec3) -> float:
+    return math.sqrt(sum(max(abs(a - p), abs(b - p)) ** 2 for a, b, p in zip(lo, hi, point, strict=True)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class RandomizationConfig:
+    """Per-world draws at reset (SPEC section 7, paper Table IV), made by ``kernels/randomize.py``.
+    Ball–tray friction and restitution are drawn from the ranges in ``ContactConfig``."""
+
+    ball_mass_scale: tuple[float, float] = (0.8, 1.2)
+    """Factor on the ball's nominal mass (and inertia), uniform."""
+    gravity: _Vec3 = (0.0, 0.0, -9.81)
+    """Nominal gravity, m/s²; each world gets this plus the perturbation."""
+    gravity_noise: float = 0.05
+    """Gravity perturbation, m/s², uniform in ±this on each axis."""
+    joint_q_noise: float = 0.05
+    """Initial joint positions: the robot's home pose plus uniform ±this on each joint, rad."""
+    launch_pos_noise: _Vec3 = (0.1, 0.05, 0.05)
+    """Ball launch position perturbation, m, uniform in ±this per axis, added after the ballistic solve."""
+    launch_vel_noise: _Vec3 = (0.1, 0.1, 0.1)
+    """Ball launch velocity perturbation, m/s, uniform in ±this per axis, added after the ballistic solve."""
+
+    def validate(self) -> None:
+        _check_range("randomization.ball_mass_scale", self.ball_mass_scale, 0.0)
+        if self.ball_mass_scale[0] <= 0.0:
+            raise ConfigError(f"randomization.ball_mass_scale: min must be > 0, got {self.ball_mass_scale[0]}")
+        if len(self.gravity) != 3 or not all(math.isfinite(g) for g in self.gravity):
+            raise ConfigError(f"randomization.gravity: need 3 finite values, got {self.gravity}")
+        if math.hypot(*self.gravity) <= 0.0:
+            raise ConfigError("randomization.gravity: must not be zero (the throws are ballistic)")
+        _check_nonnegative("randomization.gravity_noise", self.gravity_noise)
+        if math.sqrt(3.0) * self.gravity_noise >= math.hypot(*self.gravity):
+            raise ConfigError(f"randomization.gravity_noise: {self.gravity_noise} could cancel gravity")
+        _check_nonnegative("randomization.joint_q_noise", self.joint_q_noise)
+        for name in ("launch_pos_noise", "launch_vel_noise"):
+            value = getattr(self, name)
+            if len(value) != 3:
+                raise ConfigError(f"randomization.{name}: need 3 values, got {value}")
+            for axis, v in zip("xyz", value, strict=True):
+                _check_nonnegative(f"randomization.{name} {axis}", v)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ThrowConfig:
+    """Where throws come from and go to (SPEC section 3), robot base frame (+x towards the thrower, +z up).
+
+    The catch workspace is the box ``workspace_lo..hi`` cut by the ball of radius ``workspace_reach``
+    around ``workspace_reach_center``: the arm's reach with a level tray (the wrist centre sits below the
+    tray frame, so the sphere is the shoulder's reach moved up by the flange length). Every point of it
+    takes the tray frame level with the joints inside 95% of their limits (tests/test_throws.py, IK on the
+    MJCF of both robots). Catch points and targets are ball-centre points, sampled in boxes inside it.
+    """
+
+    workspace_lo: _Vec3 = (0.35, -0.25, 0.55)
+    """Catch workspace box, lower corner, m (tray frame)."""
+    workspace_hi: _Vec3 = (0.75, 0.25, 1.00)
+    """Catch workspace box, upper corner, m (tray frame)."""
+    workspace_reach_center: _Vec3 = (0.0, 0.0, 0.49)
+    """Centre of the reach sphere that cuts the workspace box, m: iiwa 7 shoulder (0.34) + wrist-to-tray
+    (0.146), rounded up."""
+    workspace_reach: float = 0.75
+    """Radius of the reach sphere, m: 94% of the iiwa 7's shoulder-to-wrist 0.8, so the elbow stays bent
+    by at least ~40° (away from the stretched-arm singularity)."""
+    catch_lo: _Vec3 = (0.45, -0.12, 0.75)
+    """Box the catch point (where the unperturbed flight puts the ball centre) is drawn from, lower corner, m.
+    Kept well inside the workspace so that the paper's launch perturbations, which move the flight by up
+    to ~0.25 m at the catch height, still leave it crossing the workspace."""
+    catch_hi: _Vec3 = (0.60, 0.12, 0.90)
+    """Catch point box, upper corner, m."""
+    flight_time: tuple[float, float] = (0.6, 0.9)
+    """Time from launch to the catch point, s, uniform. With the launch box below, catch speeds are
+    4.5–6 m/s, arriving at 35–60° below the horizontal."""
+    launch_lo: _Vec3 = (2.5, -0.25, 1.0)
+    """Nominal launch point box (the thrower's hand, before the perturbation), lower corner, m."""
+    launch_hi: _Vec3 = (3.0, 0.25, 1.5)
+    """Nominal launch point box, upper corner, m."""
+    target_lo: _Vec3 = (0.40, -0.20, 0.65)
+    """Box the move-to-target point (for the ball centre) is drawn from, lower corner, m."""
+    target_hi: _Vec3 = (0.58, 0.20, 0.90)
+    """Target box, upper corner, m."""
+    target_min_distance: float = 0.15
+    """The target is at least this far from the catch point (a stand-in for the hover point, which is
+    known only once S ends), m: MT always asks for a move (its threshold is 0.05 m)."""
+    release_point: _Vec3 = (0.2, -0.35, 0.9)
+    """Throw-back release reference, m (paper IV-C)."""
+    throw_speed_fraction: float = 0.8
+    """v_max = this × the tray's top speed along v_req's direction at the release pose (joint velocity
+    limits through the Jacobian)."""
+
+    def validate(self) -> None:
+        _check_box3("throw.workspace", self.workspace_lo, self.workspace_hi)
+        _check_box3("throw.catch", self.catch_lo, self.catch_hi)
+        _check_box3("throw.launch", self.launch_lo, self.launch_hi)
+        _check_box3("throw.target", self.target_lo, self.target_hi)
+        _check_positive("throw.workspace_reach", self.workspace_reach)
+        for name, lo, hi in (("catch", self.catch_lo, self.catch_hi), ("target", self.target_lo, self.target_hi)):
+            if not _box3_inside(lo, hi, self.workspace_lo, self.workspace_hi):
+                raise ConfigError(f"throw.{name}_lo/hi: box {lo}..{hi} leaves the workspace box")
+            reach = _farthest_corner_distance(lo, hi, self.workspace_reach_center)
+            if reach > self.workspace_reach:
+                raise ConfigError(
+                    f"throw.{name}_lo/hi: a corner lies {reach:.3f} m from the reach centre, beyond "
+                    f"workspace_reach {self.workspace_reach}"
+                )
+        _check_range("throw.flight_time", self.flight_time, 0.0)
+        _check_positive("throw.flight_time min", self.flight_time[0])
+        if self.launch_lo[0] <= self.workspace_hi[0]:
+            raise ConfigError("throw.launch_lo: the launch box must lie in front of (+x) the workspace")
+        # The ball must come down onto the tray: at the catch point, v_z = Δz/T - g T/2 < 0. Checked for the
+        # highest catch point, the lowest launch point and the shortest flight, with g = 9 m/s² (below any
+        # gravity the randomization gives) and 1 m/s to spare for the launch perturbations.
+        t0 = self.flight_time[0]
+        vz = (self.catch_hi[2] - self.launch_lo[2]) / t0 - 0.5 * 9.0 * t0
+        if vz > -1.0:
+            raise ConfigError(
+                f"throw.flight_time: the ball would reach the catch point rising or flat (v_z = {vz:.2f} m/s); "
+                "lengthen the flight or lower the catch box"
+            )
+        _check_positive("throw.target_min_distance", self.target_min_distance)
+        half_diagonal = 0.5 * math.dist(self.target_lo, self.target_hi)
+        if self.target_min_distance > half_diagonal:
+            # The sampler's fallback, the target-box corner farthest from the catch point, is always at least
+            # half the box diagonal away; a larger minimum could not be guaranteed.
+            raise ConfigError(
+                f"throw.target_min_distance: {self.target_min_distance} exceeds half the target box diagonal "
+                f"{half_diagonal:.3f}"
+            )
+        if len(self.release_point) != 3 or not all(math.isfinite(v) for v in self.release_point):
+            raise ConfigError(f"throw.release_point: need 3 finite values, got {self.release_point}")
+        if not 0.0 < self.throw_speed_fraction <= 1.0:
+            raise ConfigError(f"throw.throw_speed_fraction: must lie in (0, 1], got {self.throw_speed_fraction}")
+
+
 # (RANDOMIZATION-CONFIG-END)
 
 # === learning (nonprehensile/ppo.py, nonprehensile/runner.py) ===
+
+
+@dataclass(frozen=True, kw_only=True)
+class PPOConfig:
+    """PPO and the network (SPEC section 8, paper Table II). The paper's PPO table is blank; the
+    defaults are rsl_rl's, except γ."""
+
+    steps_per_env: int = 24
+    """Control steps each world runs per iteration (rollout length)."""
+    num_epochs: int = 5
+    """Passes over one rollout per iteration."""
+    num_minibatches: int = 4
+    """Minibatches per epoch."""
+    gamma: float = 0.995
+    """Discount per control step. At 250 Hz, γ = 0.99 looks only 1/(1-γ) = 100 steps = 0.4 s ahead, shorter
+    than one hover (250 steps = 1 s) whose completion bonus the policy must work towards; 0.995 doubles the
+    horizon to 200 steps = 0.8 s (a reward 1 s away still counts 0.29) without the value-variance of 0.999."""
+    lam: float = 0.95
+    """GAE λ."""
+    clip_ratio: float = 0.2
+    """Clip range of the policy ratio and of the value change."""
+    value_coef: float = 1.0
+    """Weight of the value loss."""
+    clip_value_loss: bool = True
+    """Clip the value loss (rsl_rl's ``use_clipped_value_loss``)."""
+    learning_rate: float = 1e-3
+    """Initial Adam learning rate."""
+    adaptive_lr: bool = True
+    """Adapt the learning rate to ``desired_kl`` (rsl_rl's "adaptive" schedule) after each minibatch."""
+    desired_kl: float = 0.01
+    """KL target: above 2× it the learning rate is divided by 1.5, below 1/2 of it multiplied by 1.5."""
+    lr_bounds: tuple[float, float] = (1e-5, 1e-2)
+    """Range of the adaptive learning rate."""
+    max_grad_norm: float = 1.0
+    """Gradients are clipped to this global norm."""
+    normalize_advantages: bool = True
+    """Normalize the advantages over the whole rollout (zero mean, unit std)."""
+    init_std: float = 1.0
+    """Initial action standard deviation (actions span [-1, 1])."""
+    std_bounds: tuple[float, float] = (0.05, 1.5)
+    """The action std is clamped to this range (its log-std parameter too), so it can neither collapse nor
+    explode."""
+    entropy_coef_min: float = 0.001
+    """c_min of the dynamic entropy coefficient (paper IV-G): its value at a large std."""
+    entropy_coef_max: float = 0.01
+    """c_max: its value as the std approaches 0."""
+    entropy_std_center: float = 0.75
+    """Mean std at which the coefficient is halfway between c_min and c_max."""
+    entropy_std_sharpness: float = 10.0
+    """Slope of the logistic in the mean std: c = c_min + (c_max - c_min) / (1 + exp(k (std - center)))."""
+    entropy_cutoff_iteration: int = 3500
+    """The coefficient is 0 for iterations after this one (iterations count from 0)."""
+    hidden_sizes: tuple[int, ...] = (256, 128, 64, 64)
+    """Hidden layers of the actor and of the critic (ELU)."""
+    stage_embedding_size: int = 9
+    """Width of the linear embedding of the stage one-hot."""
+
+    def validate(self) -> None:
+        for name in ("steps_per_env", "num_epochs", "num_minibatches", "stage_embedding_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"ppo.{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ConfigError(f"ppo.gamma: must lie in (0, 1], got {self.gamma}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise ConfigError(f"ppo.lam: must lie in [0, 1], got {self.lam}")
+        for name in ("clip_ratio", "learning_rate", "desired_kl", "max_grad_norm", "init_std"):
+            _check_positive(f"ppo.{name}", getattr(self, name))
+        _check_nonnegative("ppo.value_coef", self.value_coef)
+        _check_range("ppo.lr_bounds", self.lr_bounds, 0.0)
+        _check_range("ppo.std_bounds", self.std_bounds, 0.0)
+        if self.lr_bounds[0] <= 0.0 or self.std_bounds[0] <= 0.0:
+            raise ConfigError("ppo.lr_bounds / ppo.std_bounds: the lower bound must be > 0")
+        if not self.std_bounds[0] <= self.init_std <= self.std_bounds[1]:
+            raise ConfigError(f"ppo.init_std: {self.init_std} lies outside ppo.std_bounds {self.std_bounds}")
+        _check_range("ppo.entropy_coef_min/max", (self.entropy_coef_min, self.entropy_coef_max), 0.0)
+        _check_nonnegative("ppo.entropy_std_sharpness", self.entropy_std_sharpness)
+        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
+            raise ConfigError(f"ppo.hidden_sizes: need at least one layer, all >= 1, got {self.hidden_sizes}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunnerConfig:
+    """The training loop around PPO: length, checkpoints, logging."""
+
+    num_iterations: int = 5000
+    """Iterations a run trains for in total (a resumed run counts the iterations it already has)."""
+    save_interval: int = 100
+    """A checkpoint every this many iterations, and one at the end."""
+    log_root: str = "runs"
+    """Folder holding one folder per run (``<log_root>/<run-name>/``)."""
+    print_interval: int = 10
+    """When the console is not a terminal (a log file), one progress line every this many iterations."""
+
+    def validate(self) -> None:
+        for name in ("num_iterations", "save_interval", "print_interval"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"runner.{name}: must be >= 1, got {getattr(self, name)}")
+        if not self.log_root:
+            raise ConfigError("runner.log_root: must not be empty")
+
+
 # (LEARNING-CONFIG-END)
 
 

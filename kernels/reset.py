@@ -1,0 +1,123 @@
+"""Writing the draws of ``randomize.py`` into the simulation for the worlds that reset, and the
+per-episode bookkeeping. One thread per world; worlds whose ``reset`` flag is 0 are left untouched.
+
+Physics parameters go straight into MuJoCo Warp's per-world model arrays (exact, inside the graph, no
+``notify_model_changed``): geom friction of tray and ball, gravity, and the ball's mass with the
+quantities MuJoCo derives from it (inertia, subtree mass, inverse weight). Restitution, friction and
+ball mass are also kept in the scene's buffers, which the impact law reads.
+"""
+
+import warp as wp
+
+
+@wp.kernel
+def apply_world_resets(
+    # In:
+    reset: wp.array(dtype=wp.int32),
+    joint_q0: wp.array2d(dtype=wp.float32),
+    ball_pos0: wp.array(dtype=wp.vec3),
+    ball_vel0: wp.array(dtype=wp.vec3),
+    restitution_draw: wp.array(dtype=wp.float32),
+    friction_draw: wp.array(dtype=wp.float32),
+    ball_mass_scale: wp.array(dtype=wp.float32),
+    gravity_draw: wp.array(dtype=wp.vec3),
+    nominal_ball_mass: float,
+    nominal_ball_inertia: wp.vec3,
+    nominal_ball_invweight: wp.vec2,
+    coords_per_world: int,
+    dofs_per_world: int,
+    ball_coord: int,
+    ball_dof: int,
+    mjc_ball_body: int,
+    mjc_ball_geom: int,
+    mjc_tray_geom: int,
+    # Out (state, per-world scene buffers, MuJoCo Warp model arrays):
+    joint_q_out: wp.array(dtype=wp.float32),
+    joint_qd_out: wp.array(dtype=wp.float32),
+    joint_target_out: wp.array2d(dtype=wp.float32),
+    action_out: wp.array2d(dtype=wp.float32),
+    prev_action_out: wp.array2d(dtype=wp.float32),
+    episode_step_out: wp.array(dtype=wp.int32),
+    restitution_out: wp.array(dtype=wp.float32),
+    friction_out: wp.array(dtype=wp.float32),
+    ball_mass_out: wp.array(dtype=wp.float32),
+    gravity_out: wp.array(dtype=wp.vec3),
+    world_mask_out: wp.array(dtype=wp.bool),
+    mjw_gravity: wp.array(dtype=wp.vec3),
+    mjw_geom_friction: wp.array2d(dtype=wp.vec3),
+    mjw_body_mass: wp.array2d(dtype=wp.float32),
+    mjw_body_subtreemass: wp.array2d(dtype=wp.float32),
+    mjw_body_inertia: wp.array2d(dtype=wp.vec3),
+    mjw_body_invweight0: wp.array2d(dtype=wp.vec2),
+):
+    w = wp.tid()
+    flag = reset[w] != 0
+    world_mask_out[w] = flag
+    if not flag:
+        return
+    qo = w * coords_per_world
+    do = w * dofs_per_world
+    for i in range(7):
+        joint_q_out[qo + i] = joint_q0[w, i]
+        joint_qd_out[do + i] = 0.0
+        joint_target_out[w, i] = joint_q0[w, i]
+        action_out[w, i] = 0.0
+        prev_action_out[w, i] = 0.0
+    p = ball_pos0[w]
+    v = ball_vel0[w]
+    for k in range(3):
+        joint_q_out[qo + ball_coord + k] = p[k]
+        joint_qd_out[do + ball_dof + k] = v[k]
+        joint_qd_out[do + ball_dof + 3 + k] = 0.0
+    joint_q_out[qo + ball_coord + 3] = 0.0
+    joint_q_out[qo + ball_coord + 4] = 0.0
+    joint_q_out[qo + ball_coord + 5] = 0.0
+    joint_q_out[qo + ball_coord + 6] = 1.0
+    episode_step_out[w] = 0
+
+    e = restitution_draw[w]
+    mu = friction_draw[w]
+    s = ball_mass_scale[w]
+    g = gravity_draw[w]
+    restitution_out[w] = e
+    friction_out[w] = mu
+    ball_mass_out[w] = nominal_ball_mass * s
+    gravity_out[w] = g
+    mjw_gravity[w] = g
+    # MuJoCo takes the max of the pair: both geoms get the drawn value, so the contact uses exactly it
+    fb = mjw_geom_friction[w, mjc_ball_geom]
+    ft = mjw_geom_friction[w, mjc_tray_geom]
+    mjw_geom_friction[w, mjc_ball_geom] = wp.vec3(mu, fb[1], fb[2])
+    mjw_geom_friction[w, mjc_tray_geom] = wp.vec3(mu, ft[1], ft[2])
+    # a free body: scaling its mass scales its inertia and inverse weights exactly
+    mjw_body_mass[w, mjc_ball_body] = nominal_ball_mass * s
+    mjw_body_subtreemass[w, mjc_ball_body] = nominal_ball_mass * s
+    mjw_body_inertia[w, mjc_ball_body] = nominal_ball_inertia * s
+    mjw_body_invweight0[w, mjc_ball_body] = nominal_ball_invweight / s
+
+
+@wp.kernel
+def count_episode_ends(
+    # In:
+    done: wp.array(dtype=wp.int32),
+    completed_mask: wp.array(dtype=wp.int32),
+    throw_miss: wp.array(dtype=wp.float32),
+    num_stages: int,
+    # Out (cumulative, never cleared here):
+    reached_out: wp.array(dtype=wp.int32),
+    throw_miss_sum_out: wp.array(dtype=wp.float32),
+    throw_count_out: wp.array(dtype=wp.int32),
+):
+    """For each episode that ends this step: which stages it reached (C always; stage k once stage k−1
+    was completed) and, where the ball was thrown back, how close its flight came to the launch point."""
+    w = wp.tid()
+    if done[w] == 0:
+        return
+    mask = completed_mask[w]
+    wp.atomic_add(reached_out, 0, 1)
+    for k in range(1, num_stages):
+        if (mask >> (k - 1)) & 1 != 0:
+            wp.atomic_add(reached_out, k, 1)
+    if throw_miss[w] >= 0.0:
+        wp.atomic_add(throw_miss_sum_out, 0, throw_miss[w])
+        wp.atomic_add(throw_count_out, 0, 1)

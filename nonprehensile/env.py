@@ -1,0 +1,352 @@
+"""The six-stage task as a vectorized environment: ``reset()`` and ``step(actions)`` on N worlds.
+
+Contract (rsl_rl / Isaac Lab style), all torch tensors on ``env.device``:
+
+    obs = env.reset()                                         # (N, 52)
+    obs, reward, done, time_out, info = env.step(actions)     # actions (N, 7) in [-1, 1] (clipped here)
+
+``done`` = terminated | time-out | success. Worlds that are done are reset inside the step and ``obs``
+holds their new episode's first observation. ``time_out`` marks the episodes cut by the 10 s limit
+(bootstrap them). The returned tensors are views of buffers that the next step overwrites.
+``info["reward_terms"]`` is the per-term mean over worlds this step (names in ``env.term_names``);
+episode statistics accumulate on the device (``env.episode_counters()``), read once per iteration.
+
+One step is launches only: action noise and clip, 2 physics steps (impacts, impedance law, solver),
+state read-out, stage machine, terminations, rewards, the reset of finished worlds (draws, state,
+per-world physics parameters, MuJoCo buffers), observations. On CUDA it is one captured graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+import newton
+from nonprehensile import throws
+from nonprehensile.config import (
+    ConfigError,
+    ContactConfig,
+    ControlConfig,
+    ObservationConfig,
+    RandomizationConfig,
+    RewardConfig,
+    SimConfig,
+    TaskConfig,
+    TerminationConfig,
+    ThrowConfig,
+)
+from nonprehensile.kernels import observations as obs_k
+from nonprehensile.kernels import reset as reset_k
+from nonprehensile.kernels import rewards as reward_k
+from nonprehensile.kernels import stages as stage_k
+from nonprehensile.kernels import task_math
+from nonprehensile.kernels import terminations as term_k
+from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS
+from nonprehensile.scene import Scene
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+    sim: SimConfig = field(default_factory=SimConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    termination: TerminationConfig = field(default_factory=TerminationConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    throw: ThrowConfig = field(default_factory=ThrowConfig)
+    action_noise_std: float = 0.0
+    """Std of Gaussian noise added to the policy's actions before the clip to [-1, 1]; 0 disables."""
+
+    def validate(self) -> None:
+        for part in (self.sim, self.control, self.contact, self.task, self.termination, self.reward,
+                     self.observation, self.randomization, self.throw):  # fmt: skip
+            part.validate()
+        if not (np.isfinite(self.action_noise_std) and self.action_noise_std >= 0.0):
+            raise ConfigError(f"action_noise_std: must be >= 0, got {self.action_noise_std}")
+
+
+@wp.kernel
+def _prepare_actions(
+    actions_in: wp.array2d(dtype=wp.float32),
+    noise_std: float,
+    seed: int,
+    counter: wp.array(dtype=wp.int32),
+    action: wp.array2d(dtype=wp.float32),
+    prev_action_out: wp.array2d(dtype=wp.float32),
+    episode_step: wp.array(dtype=wp.int32),
+):
+    w, j = wp.tid()
+    prev_action_out[w, j] = action[w, j]
+    a = actions_in[w, j]
+    if noise_std > 0.0:
+        rng = wp.rand_init(seed, (counter[0] * action.shape[0] + w) * 7 + j)
+        a = a + noise_std * wp.randn(rng)
+    # non-finite actions are zeroed, not propagated into the physics
+    if not wp.isfinite(a):
+        a = 0.0
+    action[w, j] = wp.clamp(a, -1.0, 1.0)
+    if j == 0:
+        episode_step[w] = episode_step[w] + 1
+
+
+@wp.kernel
+def _advance_counter(counter: wp.array(dtype=wp.int32)):
+    counter[0] = counter[0] + 1
+
+
+class Env:
+    def __init__(self, num_envs: int, device: str | None = None, seed: int = 0, config: EnvConfig | None = None):
+        self.cfg = cfg = config or EnvConfig()
+        cfg.validate()
+        self.scene = Scene(num_envs, device=device, sim=cfg.sim, control=cfg.control, contact=cfg.contact)
+        self.num_envs = n = self.scene.num_worlds
+        self.wp_device = self.scene.device
+        self.device = torch.device(str(self.wp_device).replace("cuda", "cuda") if self.wp_device.is_cuda else "cpu")
+        self.seed = int(seed)
+        self.control_dt = cfg.sim.control_dt
+        self.episode_length_s = cfg.termination.time_out_steps * self.control_dt
+        self.term_names = reward_k.TERM_NAMES
+        self.info_vector_names = {"reward_terms": tuple(f"reward/{name}" for name in reward_k.TERM_NAMES)}
+        self.end_count_labels = term_k.END_COUNT_LABELS
+        self.graph = None
+        with wp.ScopedDevice(self.wp_device):
+            self._allocate(n)
+
+    # --- buffers ------------------------------------------------------------------------------------
+
+    def _allocate(self, n: int) -> None:
+        cfg, sc = self.cfg, self.scene
+        i32 = wp.int32
+
+        def zeros_i(size=n):
+            return wp.zeros(size, dtype=i32)
+
+        self.params = task_math.make_task_params(
+            cfg.task, cfg.termination, cfg.reward, cfg.observation, control_dt=self.control_dt
+        )
+        self.weights = reward_k.make_reward_weights(cfg.reward, self.wp_device)
+        q_lim, qd_lim, _ = sc.robot.limits()
+        self.q_limit = wp.array(q_lim, dtype=wp.float32)
+        self.qd_limit = wp.array(qd_lim, dtype=wp.float32)
+
+        # reset draws (kernels/randomize.py through throws.ResetSampler)
+        self.sampler = throws.ResetSampler(sc.robot, n, seed=self.seed, contact=cfg.contact,
+                                           randomization=cfg.randomization, throw=cfg.throw,
+                                           device=self.wp_device)  # fmt: skip
+        self.draws = throws.ResetDraws.allocate(n, self.wp_device)
+        self.world_mask = wp.zeros(n + 1, dtype=wp.bool)
+
+        # task state
+        self.actions_in = wp.zeros((n, ACTION_DIM), dtype=wp.float32)
+        self.prev_action = wp.zeros((n, ACTION_DIM), dtype=wp.float32)
+        self.episode_step = zeros_i()
+        self.stage = zeros_i()
+        self.hold_steps = zeros_i()
+        self.hover_point = wp.zeros(n, dtype=wp.vec3)
+        self.completed_mask = zeros_i()
+        self.stage_prev = zeros_i()
+        self.completed = zeros_i()
+        self.first_completion = zeros_i()
+        self.reverted = zeros_i()
+        self.throw_result = zeros_i()
+        self.throw_miss = wp.full(n, -1.0, dtype=wp.float32)
+        self.cause = zeros_i()
+        self.terminated = zeros_i()
+        self.time_out = zeros_i()
+        self.success = zeros_i()
+        self.done = zeros_i()
+        self.qd_prev = wp.zeros((n, 7), dtype=wp.float32)
+        self.qdd_prev = wp.zeros((n, 7), dtype=wp.float32)
+        self.qdd = wp.zeros((n, 7), dtype=wp.float32)
+        self.reward_terms = wp.zeros((n, reward_k.NUM_TERMS), dtype=wp.float32)
+        self.reward = wp.zeros(n, dtype=wp.float32)
+        self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
+        self.noise_counter = zeros_i(1)
+        self.action_noise_counter = zeros_i(1)
+        # cumulative episode statistics
+        self.end_count = zeros_i(term_k.NUM_END_COUNTS)
+        self.reached_count = zeros_i(NUM_STAGES)
+        self.throw_miss_sum = wp.zeros(1, dtype=wp.float32)
+        self.throw_count = zeros_i(1)
+
+        # MuJoCo Warp indices of the ball and tray (same in every world) and the ball's nominal constants
+        solver = sc.solver
+        self.mjw = solver.mjw_model if cfg.sim.solver == "mujoco" else None
+        if self.mjw is not None:
+            body_map = solver.mjc_body_to_newton.numpy()[0]
+            geom_map = solver.mjc_geom_to_newton_shape.numpy()[0]
+            labels = [s.rsplit("/", 1)[-1] for s in sc.model.shape_label]
+            self.mjc_ball_body = int(np.where(body_map == sc.ball_body)[0][0])
+            self.mjc_ball_geom = int(np.where(geom_map == labels.index("ball"))[0][0])
+            self.mjc_tray_geom = int(np.where(geom_map == labels.index("tray"))[0][0])
+            self.ball_inertia0 = wp.vec3(*self.mjw.body_inertia.numpy()[0, self.mjc_ball_body])
+            self.ball_invweight0 = wp.vec2(*self.mjw.body_invweight0.numpy()[0, self.mjc_ball_body])
+        self.ball_mass0 = float(sc.model.body_mass.numpy()[sc.ball_body])
+
+        t = wp.to_torch
+        self._obs_t = t(self.obs)
+        self._reward_t = t(self.reward)
+        self._done_t = t(self.done)
+        self._time_out_t = t(self.time_out)
+        self._actions_in_t = t(self.actions_in)
+        self._reward_terms_t = t(self.reward_terms)
+        self.stage_t = t(self.stage)
+        self.cause_t = t(self.cause)
+        self.success_t = t(self.success)
+        self.throw_miss_t = t(self.throw_miss)
+        self.target_t = t(self.draws.target)
+        self.launch_point_t = t(self.draws.ball_pos)
+        self.v_req_t = t(self.draws.v_req)
+        self.episode_step_t = t(self.episode_step)
+
+    # --- the step -----------------------------------------------------------------------------------
+
+    def _reset_worlds(self, flags: wp.array) -> None:
+        """Draw, write and settle the worlds whose flag is set (launches only)."""
+        sc, n = self.scene, self.num_envs
+        self.sampler.launch(flags, self.draws)
+        d = self.draws
+        mjw = self.mjw
+        for s in (sc.state_0, sc.state_1):
+            wp.launch(
+                reset_k.apply_world_resets,
+                dim=n,
+                inputs=[flags, d.joint_q0, d.ball_pos, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
+                        d.gravity, self.ball_mass0,
+                        self.ball_inertia0, self.ball_invweight0, sc.coords_per_world, sc.dofs_per_world,
+                        sc.ball_coord, sc.ball_dof, self.mjc_ball_body, self.mjc_ball_geom, self.mjc_tray_geom],
+                outputs=[s.joint_q, s.joint_qd, sc.joint_target, sc.action, self.prev_action, self.episode_step,
+                         sc.restitution, sc.friction, sc.ball_mass, sc.gravity, self.world_mask, mjw.opt.gravity,
+                         mjw.geom_friction, mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia,
+                         mjw.body_invweight0],
+            )  # fmt: skip
+        s = sc.state_0
+        newton.eval_fk(sc.model, s.joint_q, s.joint_qd, s)
+        sc.solver.reset(s, self.world_mask, flags=newton.StateFlags.NONE)
+        sc.read_state()
+        wp.launch(
+            stage_k.reset_stages,
+            dim=n,
+            inputs=[flags, sc.ball_pos],
+            outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.throw_miss],
+        )
+
+    def _task_inputs(self) -> list:
+        sc = self.scene
+        return [sc.tray_pos, sc.tray_quat, sc.tray_vel, sc.ball_pos, sc.ball_vel]
+
+    def _observe(self, reset_flags: wp.array) -> None:
+        sc, n = self.scene, self.num_envs
+        wp.launch(reward_k.update_joint_history, dim=(n, 7), inputs=[sc.joint_vel, self.qdd, reset_flags],
+                  outputs=[self.qd_prev, self.qdd_prev])  # fmt: skip
+        wp.launch(
+            obs_k.compute_observations,
+            dim=n,
+            inputs=[self.params, sc.action, sc.joint_pos, sc.joint_vel, self.q_limit, *self._task_inputs(),
+                    self.draws.target, self.draws.v_req, self.stage, self.noise_counter],
+            outputs=[self.obs],
+        )  # fmt: skip
+        if self.cfg.observation.noise_std > 0.0:
+            wp.launch(obs_k.advance_noise_counter, dim=1, inputs=[self.noise_counter])
+
+    def _simulate(self) -> None:
+        sc, n = self.scene, self.num_envs
+        wp.launch(_prepare_actions, dim=(n, ACTION_DIM),
+                  inputs=[self.actions_in, self.cfg.action_noise_std, self.seed + 7919, self.action_noise_counter],
+                  outputs=[sc.action, self.prev_action, self.episode_step])  # fmt: skip
+        if self.cfg.action_noise_std > 0.0:
+            wp.launch(_advance_counter, dim=1, inputs=[self.action_noise_counter])
+        sc.simulate()
+        wp.launch(
+            stage_k.update_stages,
+            dim=n,
+            inputs=[self.params, *self._task_inputs(), self.draws.target, self.draws.ball_pos,
+                    self.draws.v_req, self.draws.v_req_capped, sc.gravity, self.stage, self.hold_steps, self.hover_point,
+                    self.completed_mask],
+            outputs=[self.stage_prev, self.completed, self.first_completion, self.reverted, self.throw_result,
+                     self.throw_miss],
+        )  # fmt: skip
+        wp.launch(
+            term_k.evaluate_terminations,
+            dim=n,
+            inputs=[self.params, sc.joint_pos, sc.joint_vel, self.q_limit, self.qd_limit, *self._task_inputs(),
+                    self.stage, self.stage_prev, self.throw_result, self.episode_step],
+            outputs=[self.cause, self.terminated, self.time_out, self.success, self.done, self.end_count],
+        )  # fmt: skip
+        wp.launch(
+            reward_k.compute_rewards,
+            dim=n,
+            inputs=[self.params, self.weights, sc.joint_pos, sc.joint_vel, self.qd_prev, self.qdd_prev,
+                    self.q_limit, self.qd_limit, sc.action, self.prev_action, *self._task_inputs(),
+                    self.draws.target, self.draws.v_req, self.stage_prev, self.completed, self.first_completion, self.reverted,
+                    self.terminated, self.cause],
+            outputs=[self.reward_terms, self.reward, self.qdd],
+        )  # fmt: skip
+        wp.launch(
+            reset_k.count_episode_ends,
+            dim=n,
+            inputs=[self.done, self.completed_mask, self.throw_miss, NUM_STAGES],
+            outputs=[self.reached_count, self.throw_miss_sum, self.throw_count],
+        )
+        self._reset_worlds(self.done)
+        self._observe(self.done)
+
+    # --- public API ---------------------------------------------------------------------------------
+
+    def reset(self) -> torch.Tensor:
+        """Reset every world (new draws) and return the first observations (N, 52)."""
+        with wp.ScopedDevice(self.wp_device):
+            ones = wp.ones(self.num_envs, dtype=wp.int32)
+            self._reset_worlds(ones)
+            self._observe(ones)
+        return self._obs_t
+
+    def capture(self) -> None:
+        """Record ``step`` as one CUDA graph (no-op on CPU)."""
+        if not self.wp_device.is_cuda or self.graph is not None:
+            return
+        with wp.ScopedDevice(self.wp_device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+            self._simulate()  # loads every module before the capture
+            with wp.ScopedCapture() as cap:
+                self._simulate()
+            self.graph = cap.graph
+
+    def step(self, actions: torch.Tensor):
+        if actions.shape != (self.num_envs, ACTION_DIM):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {ACTION_DIM}), got {tuple(actions.shape)}")
+        self._actions_in_t.copy_(actions)
+        with wp.ScopedDevice(self.wp_device):
+            if self.wp_device.is_cuda:
+                if self.graph is None:
+                    self.capture()
+                with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+                    wp.capture_launch(self.graph)
+            else:
+                self._simulate()
+        info = {"reward_terms": self._reward_terms_t.mean(dim=0)}
+        return self._obs_t, self._reward_t, self._done_t.bool(), self._time_out_t.bool(), info
+
+    def episode_counters(self) -> dict[str, torch.Tensor]:
+        """Cumulative device counters since construction: episode ends by cause (``end_count``, labels in
+        ``end_count_labels``), episodes that reached each stage (``reached``, C…TB), and the throw-back
+        closest-approach sum and count."""
+        t = wp.to_torch
+        return {
+            "end_count": t(self.end_count),
+            "reached": t(self.reached_count),
+            "throw_miss_sum": t(self.throw_miss_sum),
+            "throw_count": t(self.throw_count),
+        }
+
+    @property
+    def stage_labels(self) -> tuple[str, ...]:
+        return STAGE_LABELS
+
+
+def make_env(num_envs: int, device: str | None = None, seed: int = 0, config: EnvConfig | None = None) -> Env:
+    return Env(num_envs, device=device, seed=seed, config=config)

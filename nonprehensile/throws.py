@@ -1,0 +1,397 @@
+"""Throws and throw-backs (SPEC section 3), on the host, once at start.
+
+- The catch workspace: where a level tray can be put (``ThrowConfig``: a box cut by a reach sphere;
+  ``in_workspace``), checked by inverse kinematics on the robot's MJCF (``solve_tray_ik``).
+- The ballistic throw: launch velocity through a catch point in a given flight time
+  (``ballistic_velocity``), then the paper's launch perturbations (in the reset kernel).
+- The throw-back: the lowest-speed ballistic velocity from the release point to the launch point
+  (``min_speed_velocity``), capped at a speed budget from the Jacobian of the tray at the release pose and
+  the joint velocity limits (``throw_back_budget``, ``cap_velocity``).
+- ``ResetSampler``: the per-world reset draws of ``kernels/randomize.py`` with their parameters, counters
+  and a graph-capturable launch.
+
+The NumPy functions here are the twins of the ``@wp.func``s in ``kernels/randomize.py``; the tests compare
+them. Frames: robot base frame = world frame of each world (+x towards the thrower, +z up), SI units.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import warp as wp
+
+from nonprehensile.config import ContactConfig, RandomizationConfig, ThrowConfig
+from nonprehensile.kernels.randomize import ResetParams, sample_resets
+from nonprehensile.robots import NUM_JOINTS, RobotSpec
+
+TRAY_BODY = "tray"
+"""MJCF body whose frame is the tray frame (centre of the tray's top face, +z its normal)."""
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Ballistics (twins of kernels/randomize.py). Arrays broadcast: points (..., 3), times (...).
+
+
+def ballistic_velocity(catch_point, launch_point, flight_time, gravity) -> np.ndarray:
+    """Launch velocity, m/s, that takes a ball from ``launch_point`` to ``catch_point`` in ``flight_time`` s
+    under ``gravity`` (a vector, m/s²): v0 = (c - p0 - g T²/2) / T."""
+    c, p0, g = (np.asarray(a, dtype=np.float64) for a in (catch_point, launch_point, gravity))
+    t = np.asarray(flight_time, dtype=np.float64)[..., None]
+    return (c - p0 - 0.5 * g * t**2) / t
+
+
+def ballistic_position(p0, v0, gravity, t) -> np.ndarray:
+    """Position of a ball launched at p0 with v0 after t seconds (t broadcasts against the leading axes)."""
+    p0, v0, g = (np.asarray(a, dtype=np.float64) for a in (p0, v0, gravity))
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    return p0 + v0 * t + 0.5 * g * t**2
+
+
+def min_speed_velocity(start, goal, gravity) -> np.ndarray:
+    """The slowest ballistic launch velocity from ``start`` that reaches ``goal``, m/s.
+
+    In the plane of d = goal - start and gravity, with h = d·up (up = -g/|g|), L = |d| and elevation θ,
+    the speed needed is v² = |g| (L² - h²) / (2 cos²θ (sqrt(L² - h²) tanθ - h)); its minimum is at
+    tanθ = (h + L) / sqrt(L² - h²) with v² = |g| (L + h). The velocity vector is then simply
+    sqrt(|g| / (2L)) (d + L up), and the flight takes sqrt(2L / |g|). Exact for tilted gravity too.
+    """
+    s, goal, g = (np.asarray(a, dtype=np.float64) for a in (start, goal, gravity))
+    d = goal - s
+    dist = np.linalg.norm(d, axis=-1, keepdims=True)
+    g_norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    up = -g / g_norm
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.sqrt(g_norm / (2.0 * dist)) * (d + dist * up)
+    return np.where(dist > 1e-9, v, 0.0)
+
+
+def top_speed(direction, jacobian, qd_limit) -> np.ndarray:
+    """Top speed of the tray point along unit vector(s) ``direction`` (..., 3), m/s: every joint at its
+    velocity limit with the helpful sign, sum_i |direction · J[:, i]| qd_limit[i] (J: 3x7, m/rad)."""
+    u = np.asarray(direction, dtype=np.float64)
+    return np.abs(u @ np.asarray(jacobian, dtype=np.float64)) @ np.asarray(qd_limit, dtype=np.float64)
+
+
+def cap_velocity(v, jacobian, qd_limit, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """(v scaled down to ``fraction`` × the top speed along its direction where it is faster, capped?)."""
+    v = np.asarray(v, dtype=np.float64)
+    speed = np.linalg.norm(v, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(speed[..., None] > 0.0, v / speed[..., None], 0.0)
+    v_max = fraction * top_speed(u, jacobian, qd_limit)
+    capped = speed > v_max
+    scale = np.where(capped, v_max / np.where(capped, speed, 1.0), 1.0)
+    return v * scale[..., None], capped
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Workspace
+
+
+def in_workspace(points, cfg: ThrowConfig) -> np.ndarray:
+    """Whether tray-frame positions (..., 3) lie in the catch workspace (box ∩ reach sphere)."""
+    p = np.asarray(points, dtype=np.float64)
+    in_box = np.all((p >= cfg.workspace_lo) & (p <= cfg.workspace_hi), axis=-1)
+    in_reach = np.linalg.norm(p - np.asarray(cfg.workspace_reach_center), axis=-1) <= cfg.workspace_reach
+    return in_box & in_reach
+
+
+def workspace_extremes(cfg: ThrowConfig) -> np.ndarray:
+    """The outermost points of the catch workspace, (K, 3): the box corners, each one outside the reach
+    sphere pulled along the line to the box centre onto the sphere, and the centres of the box faces
+    (pulled in the same way)."""
+    lo, hi = np.asarray(cfg.workspace_lo), np.asarray(cfg.workspace_hi)
+    mid = 0.5 * (lo + hi)
+    corners = np.array([[(lo, hi)[(k >> a) & 1][a] for a in range(3)] for k in range(8)])
+    faces = np.repeat(mid[None], 6, axis=0)
+    for a in range(3):
+        faces[2 * a, a], faces[2 * a + 1, a] = lo[a], hi[a]
+    points = np.concatenate([corners, faces])
+    centre, radius = np.asarray(cfg.workspace_reach_center), cfg.workspace_reach
+    for i, p in enumerate(points):
+        if np.linalg.norm(p - centre) > radius:
+            # Solve |mid + s (p - mid) - centre| = radius for s in (0, 1).
+            d, m = p - mid, mid - centre
+            a, b, c = d @ d, 2.0 * d @ m, m @ m - radius**2
+            s = (-b + np.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
+            points[i] = mid + (s - 1e-6) * d
+    return points
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Kinematics on the MJCF (MuJoCo, CPU)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_model(mjcf_path: str) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(mjcf_path)
+
+
+@dataclass(frozen=True)
+class TrayIK:
+    """A solution of ``solve_tray_ik``."""
+
+    q: np.ndarray
+    """Joint positions, rad (7)."""
+    position_error: float
+    """|tray frame - point|, m."""
+    tilt: float
+    """Angle between the tray normal and +z, rad."""
+    collides: bool
+    """Whether the arm or tray touches itself at q (MuJoCo contacts other than the ball's)."""
+    converged: bool
+    """Error below the tolerances, joints inside the limit fraction, no self-contact."""
+
+
+def _kinematics(model: mujoco.MjModel, data: mujoco.MjData, q: np.ndarray) -> None:
+    data.qpos[:NUM_JOINTS] = q
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+
+
+def tray_jacobian(robot: RobotSpec, q) -> np.ndarray:
+    """Translational Jacobian of the tray frame's origin with respect to the 7 joints at q, (3, 7), m/rad."""
+    model = _load_model(robot.mjcf_path)
+    data = mujoco.MjData(model)
+    _kinematics(model, data, np.asarray(q, dtype=np.float64))
+    jacp = np.zeros((3, model.nv))
+    mujoco.mj_jacBody(model, data, jacp, None, model.body(TRAY_BODY).id)
+    return jacp[:, :NUM_JOINTS].copy()
+
+
+def _self_contact(model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+    mujoco.mj_collision(model, data)
+    ball = model.body("ball").id
+    for c in data.contact[: data.ncon]:
+        if model.geom_bodyid[c.geom1] != ball and model.geom_bodyid[c.geom2] != ball and c.dist < 0.0:
+            return True
+    return False
+
+
+def solve_tray_ik(
+    robot: RobotSpec,
+    point,
+    *,
+    q_start=None,
+    limit_fraction: float = 0.95,
+    iterations: int = 400,
+    position_tolerance: float = 1e-4,
+    tilt_tolerance: float = 1e-3,
+) -> TrayIK:
+    """Joint positions that put the tray frame at ``point`` (m, base frame) with the tray level.
+
+    Damped least squares on five rows (3 position, 2 tilt: the tray's yaw is free), the null space pulled
+    towards the start pose, joints clipped to ``limit_fraction`` of their limits at every step. The start
+    pose defaults to home with joint 1 turned towards the point.
+    """
+    model = _load_model(robot.mjcf_path)
+    data = mujoco.MjData(model)
+    body = model.body(TRAY_BODY).id
+    target = np.asarray(point, dtype=np.float64)
+    q_max = limit_fraction * np.asarray(robot.q_limit)
+    if q_start is None:
+        q_start = np.asarray(robot.home, dtype=np.float64).copy()
+        q_start[0] = np.arctan2(target[1], target[0])
+    q = np.clip(np.asarray(q_start, dtype=np.float64), -q_max, q_max)
+    q_rest = q.copy()
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    z = np.array([0.0, 0.0, 1.0])
+    for _ in range(iterations):
+        _kinematics(model, data, q)
+        rot = data.xmat[body].reshape(3, 3)
+        normal = rot[:, 2]
+        error_pos = target - data.xpos[body]
+        # Rotation that levels the tray, expressed on the tray's own x and y axes (no yaw row).
+        error_rot = np.cross(normal, z)
+        mujoco.mj_jacBody(model, data, jacp, jacr, body)
+        jac = np.vstack([jacp[:, :NUM_JOINTS], rot[:, :2].T @ jacr[:, :NUM_JOINTS]])
+        error = np.concatenate([error_pos, rot[:, :2].T @ error_rot])
+        if np.linalg.norm(error_pos) < 0.1 * position_tolerance and np.linalg.norm(error_rot) < 0.1 * tilt_tolerance:
+            break
+        jac_pinv = jac.T @ np.linalg.inv(jac @ jac.T + 1e-4 * np.eye(5))
+        dq = jac_pinv @ error + (np.eye(NUM_JOINTS) - jac_pinv @ jac) @ (0.1 * (q_rest - q))
+        step = np.linalg.norm(dq)
+        if step > 0.3:
+            dq *= 0.3 / step
+        q = np.clip(q + dq, -q_max, q_max)
+    _kinematics(model, data, q)
+    position_error = float(np.linalg.norm(target - data.xpos[body]))
+    tilt = float(np.arccos(np.clip(data.xmat[body].reshape(3, 3)[2, 2], -1.0, 1.0)))
+    collides = _self_contact(model, data)
+    converged = position_error < position_tolerance and tilt < tilt_tolerance and not collides
+    return TrayIK(q=q, position_error=position_error, tilt=tilt, collides=collides, converged=converged)
+
+
+@dataclass(frozen=True)
+class ThrowBackBudget:
+    """What the arm can give a ball at the release point: v_max(u) = fraction × sum_i |u · J_i| qd_max_i."""
+
+    q_release: np.ndarray
+    """Release pose: tray level at the release point, rad (7)."""
+    jacobian: np.ndarray
+    """Translational Jacobian of the tray frame at q_release, (3, 7), m/rad."""
+    qd_limit: np.ndarray
+    """Joint velocity limits, rad/s (7)."""
+    fraction: float
+    """Share of the top speed that v_req may ask for."""
+
+    def v_max(self, direction) -> np.ndarray:
+        """Speed budget along unit vector(s) ``direction`` (..., 3), m/s."""
+        return self.fraction * top_speed(direction, self.jacobian, self.qd_limit)
+
+
+def throw_back_budget(robot: RobotSpec, release_point, fraction: float = 0.8) -> ThrowBackBudget:
+    """The throw-back speed budget at ``release_point`` (tray level there, joints inside 95% of limits).
+    Raises ValueError when the release point cannot be reached level."""
+    ik = solve_tray_ik(robot, release_point)
+    if not ik.converged:
+        raise ValueError(
+            f"{robot.name}: release point {tuple(release_point)} not reachable with a level tray "
+            f"(error {ik.position_error:.4f} m, tilt {ik.tilt:.4f} rad, self-contact {ik.collides})"
+        )
+    return ThrowBackBudget(
+        q_release=ik.q,
+        jacobian=tray_jacobian(robot, ik.q),
+        qd_limit=np.asarray(robot.qd_limit, dtype=np.float64),
+        fraction=fraction,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The reset kernel's parameters, outputs and launch
+
+
+def make_reset_params(contact: ContactConfig, randomization: RandomizationConfig, throw: ThrowConfig) -> ResetParams:
+    """The ``ResetParams`` struct of kernels/randomize.py from the validated configs."""
+    for cfg in (contact, randomization, throw):
+        cfg.validate()
+    p = ResetParams()
+    p.restitution = wp.vec2(*contact.restitution)
+    p.friction = wp.vec2(*contact.friction)
+    p.ball_mass_scale = wp.vec2(*randomization.ball_mass_scale)
+    p.gravity = wp.vec3(*randomization.gravity)
+    p.gravity_noise = wp.vec3(randomization.gravity_noise, randomization.gravity_noise, randomization.gravity_noise)
+    p.joint_q_noise = randomization.joint_q_noise
+    p.catch_lo, p.catch_hi = wp.vec3(*throw.catch_lo), wp.vec3(*throw.catch_hi)
+    p.flight_time = wp.vec2(*throw.flight_time)
+    p.launch_lo, p.launch_hi = wp.vec3(*throw.launch_lo), wp.vec3(*throw.launch_hi)
+    p.launch_pos_noise = wp.vec3(*randomization.launch_pos_noise)
+    p.launch_vel_noise = wp.vec3(*randomization.launch_vel_noise)
+    p.target_lo, p.target_hi = wp.vec3(*throw.target_lo), wp.vec3(*throw.target_hi)
+    p.target_min_distance = throw.target_min_distance
+    p.release_point = wp.vec3(*throw.release_point)
+    p.throw_speed_fraction = throw.throw_speed_fraction
+    return p
+
+
+@dataclass
+class ResetDraws:
+    """Outputs of ``sample_resets``, one row per world; allocate once, the kernel writes reset worlds only."""
+
+    restitution: wp.array
+    """(N,) float32, coefficient of restitution ball–tray."""
+    friction: wp.array
+    """(N,) float32, Coulomb friction for tray and ball shapes."""
+    ball_mass_scale: wp.array
+    """(N,) float32, factor on the ball's nominal mass and inertia."""
+    gravity: wp.array
+    """(N,) vec3, m/s²."""
+    joint_q0: wp.array
+    """(N, 7) float32, initial joint positions, rad."""
+    catch_point: wp.array
+    """(N,) vec3, m: the unperturbed flight's ball centre at flight_time."""
+    flight_time: wp.array
+    """(N,) float32, s."""
+    launch_nominal: wp.array
+    """(N,) vec3, m: launch point before the perturbation."""
+    ball_pos: wp.array
+    """(N,) vec3, m: ball launch position (perturbed); also the throw-back goal."""
+    ball_vel: wp.array
+    """(N,) vec3, m/s: ball launch velocity (perturbed)."""
+    target: wp.array
+    """(N,) vec3, m: move-to-target point for the ball centre."""
+    v_req: wp.array
+    """(N,) vec3, m/s: throw-back velocity the ball should leave the tray with."""
+    v_req_capped: wp.array
+    """(N,) int32: 1 where v_req was cut to the speed budget (the free flight falls short of ball_pos)."""
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> ResetDraws:
+        def scalars(dtype=wp.float32):
+            return wp.zeros(num_worlds, dtype=dtype, device=device)
+
+        def vectors():
+            return wp.zeros(num_worlds, dtype=wp.vec3, device=device)
+
+        return cls(
+            restitution=scalars(),
+            friction=scalars(),
+            ball_mass_scale=scalars(),
+            gravity=vectors(),
+            joint_q0=wp.zeros((num_worlds, NUM_JOINTS), dtype=wp.float32, device=device),
+            catch_point=vectors(),
+            flight_time=scalars(),
+            launch_nominal=vectors(),
+            ball_pos=vectors(),
+            ball_vel=vectors(),
+            target=vectors(),
+            v_req=vectors(),
+            v_req_capped=scalars(wp.int32),
+        )
+
+
+class ResetSampler:
+    """The reset draws of every world: parameters, the release Jacobian and per-world reset counters on the
+    device; ``launch`` is one kernel launch, capturable in a CUDA graph."""
+
+    def __init__(
+        self,
+        robot: RobotSpec,
+        num_worlds: int,
+        *,
+        seed: int = 0,
+        contact: ContactConfig | None = None,
+        randomization: RandomizationConfig | None = None,
+        throw: ThrowConfig | None = None,
+        device=None,
+    ):
+        contact = contact or ContactConfig()
+        randomization = randomization or RandomizationConfig()
+        throw = throw or ThrowConfig()
+        self.num_worlds = num_worlds
+        self.seed = int(seed)
+        self.device = wp.get_device(device)
+        self.params = make_reset_params(contact, randomization, throw)
+        self.budget = throw_back_budget(robot, throw.release_point, throw.throw_speed_fraction)
+        self.home_q = wp.array(np.asarray(robot.home), dtype=wp.float32, device=self.device)
+        self.release_jacobian = wp.array(self.budget.jacobian.T.copy(), dtype=wp.vec3, device=self.device)
+        self.qd_limit = wp.array(self.budget.qd_limit, dtype=wp.float32, device=self.device)
+        self.reset_count = wp.zeros(num_worlds, dtype=wp.int32, device=self.device)
+
+    def launch(self, reset_mask: wp.array, out: ResetDraws) -> None:
+        """Draw for the worlds with ``reset_mask`` (N,) int32 != 0, into ``out``; other rows are untouched."""
+        wp.launch(
+            sample_resets,
+            dim=self.num_worlds,
+            inputs=[self.params, self.seed, self.home_q, self.release_jacobian, self.qd_limit, reset_mask],
+            outputs=[
+                self.reset_count,
+                out.restitution,
+                out.friction,
+                out.ball_mass_scale,
+                out.gravity,
+                out.joint_q0,
+                out.catch_point,
+                out.flight_time,
+                out.launch_nominal,
+                out.ball_pos,
+                out.ball_vel,
+                out.target,
+                out.v_req,
+                out.v_req_capped,
+            ],
+            device=self.device,
+        )
