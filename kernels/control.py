@@ -133,14 +133,19 @@ def compute_joint_torques(
     for i in range(7):
         q[i] = joint_q[w * coords_per_world + i]
         qd[i] = joint_qd[w * dofs_per_world + i]
-    if set_target != 0:
-        for i in range(7):
+    # the target lives in a register: reading back what this kernel wrote would break its adjoint
+    qt = vec7()
+    for i in range(7):
+        if set_target != 0:
             lim = p.target_fraction * p.q_limit[i]
             a = wp.clamp(actions[w, i], -1.0, 1.0)
-            q_target_out[w, i] = wp.clamp(q[i] + p.control_dt * a * p.action_scale, -lim, lim)
+            qt[i] = wp.clamp(q[i] + p.control_dt * a * p.action_scale, -lim, lim)
+            q_target_out[w, i] = qt[i]
+        else:
+            qt[i] = q_target_out[w, i]
     qdd = vec7()
     for i in range(7):
-        qdd[i] = p.stiffness[i] * (q_target_out[w, i] - q[i]) - p.damping[i] * qd[i]
+        qdd[i] = p.stiffness[i] * (qt[i] - q[i]) - p.damping[i] * qd[i]
     mass, g = eval_mass_and_gravity(p, q, gravity[w % gravity.shape[0]])
     tau = mass * qdd + g
     for i in range(7):

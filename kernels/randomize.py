@@ -95,12 +95,10 @@ def min_speed_velocity(start: wp.vec3, goal: wp.vec3, gravity: wp.vec3) -> wp.ve
 
 
 @wp.func
-def top_speed_along(
-    direction: wp.vec3, jacobian: wp.array(dtype=wp.vec3), qd_limit: wp.array(dtype=float)
-) -> float:
+def top_speed_along(direction: wp.vec3, jacobian: wp.array(dtype=wp.vec3), qd_limit: wp.array(dtype=float)) -> float:
     """Top speed of the tray point along the unit vector ``direction``, m/s: each joint at its velocity limit
     with the sign that helps, sum_i |direction · J_i| qd_max_i (J_i: column i of the 3x7 Jacobian)."""
-    s = float(0.0)
+    s = 0.0
     for i in range(NUM_ARM_JOINTS):
         s += wp.abs(wp.dot(direction, jacobian[i])) * qd_limit[i]
     return s
@@ -183,7 +181,7 @@ def sample_resets(
     # Throw back to the ball's own (perturbed) launch point, capped at what the arm can do along that line.
     v_req = min_speed_velocity(params.release_point, ball_pos, gravity)
     speed = wp.length(v_req)
-    capped = int(0)
+    capped = 0
     if speed > 0.0:
         v_max = params.throw_speed_fraction * top_speed_along(v_req / speed, release_jacobian, qd_limit)
         if speed > v_max:

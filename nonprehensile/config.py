@@ -256,6 +256,10 @@ class ObservationConfig:
 # === randomization and throws (kernels/randomize.py, nonprehensile/throws.py) ===
 _Vec3 = tuple[float, float, float]
 
+_TRAY_BELOW_BALL = 0.05
+"""Catch and target points are ball centres; a ball resting on the tray has its centre one radius (0.04 m,
+SPEC section 1) above the tray frame. The configs keep points this far below them inside the workspace."""
+
 
 def _check_box3(name: str, lo: _Vec3, hi: _Vec3) -> None:
     if len(lo) != 3 or len(hi) != 3:
@@ -264,14 +268,8 @@ def _check_box3(name: str, lo: _Vec3, hi: _Vec3) -> None:
         _check_range(f"{name} {axis}", (a, b))
 
 
-def _box3_inside(inner_lo: _Vec3, inner_hi: _Vec3, outer_lo: _Vec3, outer_hi: _Vec3) -> bool:
-    return all(o <= i for i, o in zip(inner_lo, outer_lo, strict=True)) and all(
-        i <= o for i, o in zip(inner_hi, outer_hi, strict=True)
-    )
-
-
-def _farthest_corner_distance(lo: _Vec3, hi: _Vec3, point: _Vec3) -> float:
-    return math.sqrt(sum(max(abs(a - p), abs(b - p)) ** 2 for a, b, p in zip(lo, hi, point, strict=True)))
+def _box3_corners(lo: _Vec3, hi: _Vec3) -> list[_Vec3]:
+    return [tuple((lo, hi)[(k >> i) & 1][i] for i in range(3)) for k in range(8)]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -298,11 +296,12 @@ class RandomizationConfig:
             raise ConfigError(f"randomization.ball_mass_scale: min must be > 0, got {self.ball_mass_scale[0]}")
         if len(self.gravity) != 3 or not all(math.isfinite(g) for g in self.gravity):
             raise ConfigError(f"randomization.gravity: need 3 finite values, got {self.gravity}")
-        if math.hypot(*self.gravity) <= 0.0:
-            raise ConfigError("randomization.gravity: must not be zero (the throws are ballistic)")
         _check_nonnegative("randomization.gravity_noise", self.gravity_noise)
         if math.sqrt(3.0) * self.gravity_noise >= math.hypot(*self.gravity):
-            raise ConfigError(f"randomization.gravity_noise: {self.gravity_noise} could cancel gravity")
+            raise ConfigError(
+                f"randomization.gravity: |g| {math.hypot(*self.gravity):.3f} must exceed the perturbation "
+                f"(gravity_noise {self.gravity_noise} per axis); the throws are ballistic"
+            )
         _check_nonnegative("randomization.joint_q_noise", self.joint_q_noise)
         for name in ("launch_pos_noise", "launch_vel_noise"):
             value = getattr(self, name)
@@ -316,39 +315,43 @@ class RandomizationConfig:
 class ThrowConfig:
     """Where throws come from and go to (SPEC section 3), robot base frame (+x towards the thrower, +z up).
 
-    The catch workspace is the box ``workspace_lo..hi`` cut by the ball of radius ``workspace_reach``
-    around ``workspace_reach_center``: the arm's reach with a level tray (the wrist centre sits below the
-    tray frame, so the sphere is the shoulder's reach moved up by the flange length). Every point of it
-    takes the tray frame level with the joints inside 95% of their limits (tests/test_throws.py, IK on the
-    MJCF of both robots). Catch points and targets are ball-centre points, sampled in boxes inside it.
+    The catch workspace is where the tray frame can be held level with the joints inside 95% of their
+    limits and no self-contact: the box ``workspace_lo..hi``, cut by the reach sphere and by the plane
+    ``workspace_cut``. The tests check it with inverse kinematics on the MJCF of both robots. Catch points
+    and targets are ball centres, drawn from boxes that lie inside it (with the tray below them).
     """
 
-    workspace_lo: _Vec3 = (0.35, -0.25, 0.55)
+    workspace_lo: _Vec3 = (0.40, -0.25, 0.60)
     """Catch workspace box, lower corner, m (tray frame)."""
     workspace_hi: _Vec3 = (0.75, 0.25, 1.00)
     """Catch workspace box, upper corner, m (tray frame)."""
     workspace_reach_center: _Vec3 = (0.0, 0.0, 0.49)
-    """Centre of the reach sphere that cuts the workspace box, m: iiwa 7 shoulder (0.34) + wrist-to-tray
-    (0.146), rounded up."""
-    workspace_reach: float = 0.75
-    """Radius of the reach sphere, m: 94% of the iiwa 7's shoulder-to-wrist 0.8, so the elbow stays bent
-    by at least ~40° (away from the stretched-arm singularity)."""
-    catch_lo: _Vec3 = (0.45, -0.12, 0.75)
-    """Box the catch point (where the unperturbed flight puts the ball centre) is drawn from, lower corner, m.
-    Kept well inside the workspace so that the paper's launch perturbations, which move the flight by up
-    to ~0.25 m at the catch height, still leave it crossing the workspace."""
-    catch_hi: _Vec3 = (0.60, 0.12, 0.90)
+    """Centre of the reach sphere, m: with the tray level the wrist centre sits 0.146 m straight below the
+    tray frame, so this is the iiwa 7's shoulder (0.34 m) moved up by that."""
+    workspace_reach: float = 0.78
+    """Radius of the reach sphere, m: 97.5% of the iiwa 7's shoulder-to-wrist 0.8 m, so the elbow stays bent
+    by at least ~25° (away from the stretched-arm singularity)."""
+    workspace_cut: tuple[float, float, float, float] = (0.8, 0.0, 1.0, 1.22)
+    """(a, b, c, d): the workspace keeps a·x + b·y + c·z >= d. Low points close to the base need the arm
+    folded with the wrist pitched far back, where the MJCF's capsules touch (link 5 on link 7, the forearm
+    on the tray; iiwa 14: link 2 on link 4); this plane, fitted to an IK scan of both robots, cuts them off."""
+    catch_lo: _Vec3 = (0.54, -0.12, 0.84)
+    """Box the catch point (the unperturbed flight's ball centre after ``flight_time``) is drawn from, lower
+    corner, m. Small and central: the paper's launch perturbations move the actual flight up to ~0.22 m
+    away from it (closest approach), and every perturbed flight must still cross the workspace."""
+    catch_hi: _Vec3 = (0.64, 0.12, 0.90)
     """Catch point box, upper corner, m."""
     flight_time: tuple[float, float] = (0.6, 0.9)
     """Time from launch to the catch point, s, uniform. With the launch box below, catch speeds are
-    4.5–6 m/s, arriving at 35–60° below the horizontal."""
+    4.4–5.8 m/s, arriving 40–70° below the horizontal; the ball rises to at most 2.2 m."""
     launch_lo: _Vec3 = (2.5, -0.25, 1.0)
     """Nominal launch point box (the thrower's hand, before the perturbation), lower corner, m."""
     launch_hi: _Vec3 = (3.0, 0.25, 1.5)
     """Nominal launch point box, upper corner, m."""
-    target_lo: _Vec3 = (0.40, -0.20, 0.65)
-    """Box the move-to-target point (for the ball centre) is drawn from, lower corner, m."""
-    target_hi: _Vec3 = (0.58, 0.20, 0.90)
+    target_lo: _Vec3 = (0.42, -0.20, 0.94)
+    """Box the move-to-target point (for the ball centre) is drawn from, lower corner, m: nearer and higher
+    than the catch box, the other end of the band the level tray can reach."""
+    target_hi: _Vec3 = (0.50, 0.20, 1.00)
     """Target box, upper corner, m."""
     target_min_distance: float = 0.15
     """The target is at least this far from the catch point (a stand-in for the hover point, which is
@@ -359,21 +362,32 @@ class ThrowConfig:
     """v_max = this × the tray's top speed along v_req's direction at the release pose (joint velocity
     limits through the Jacobian)."""
 
+    def in_workspace(self, p: _Vec3) -> bool:
+        """Whether the tray frame can be at p (the workspace: box, reach sphere and cut)."""
+        a, b, c, d = self.workspace_cut
+        return (
+            all(lo <= v <= hi for lo, v, hi in zip(self.workspace_lo, p, self.workspace_hi, strict=True))
+            and math.dist(p, self.workspace_reach_center) <= self.workspace_reach
+            and a * p[0] + b * p[1] + c * p[2] >= d
+        )
+
     def validate(self) -> None:
         _check_box3("throw.workspace", self.workspace_lo, self.workspace_hi)
         _check_box3("throw.catch", self.catch_lo, self.catch_hi)
         _check_box3("throw.launch", self.launch_lo, self.launch_hi)
         _check_box3("throw.target", self.target_lo, self.target_hi)
         _check_positive("throw.workspace_reach", self.workspace_reach)
+        if len(self.workspace_cut) != 4 or not all(math.isfinite(v) for v in self.workspace_cut):
+            raise ConfigError(f"throw.workspace_cut: need 4 finite values (a, b, c, d), got {self.workspace_cut}")
         for name, lo, hi in (("catch", self.catch_lo, self.catch_hi), ("target", self.target_lo, self.target_hi)):
-            if not _box3_inside(lo, hi, self.workspace_lo, self.workspace_hi):
-                raise ConfigError(f"throw.{name}_lo/hi: box {lo}..{hi} leaves the workspace box")
-            reach = _farthest_corner_distance(lo, hi, self.workspace_reach_center)
-            if reach > self.workspace_reach:
-                raise ConfigError(
-                    f"throw.{name}_lo/hi: a corner lies {reach:.3f} m from the reach centre, beyond "
-                    f"workspace_reach {self.workspace_reach}"
-                )
+            # The workspace is convex, so the box is inside when its corners are.
+            for x, y, z in _box3_corners(lo, hi):
+                for p in ((x, y, z), (x, y, z - _TRAY_BELOW_BALL)):
+                    if not self.in_workspace(p):
+                        raise ConfigError(
+                            f"throw.{name}_lo/hi: the point {tuple(round(v, 4) for v in p)} (a corner of the box, "
+                            "or the tray under it) lies outside the workspace"
+                        )
         _check_range("throw.flight_time", self.flight_time, 0.0)
         _check_positive("throw.flight_time min", self.flight_time[0])
         if self.launch_lo[0] <= self.workspace_hi[0]:

@@ -20,11 +20,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import newton
 import numpy as np
 import torch
 import warp as wp
 
-import newton
 from nonprehensile import throws
 from nonprehensile.config import (
     ConfigError,
@@ -266,8 +266,8 @@ class Env:
             stage_k.update_stages,
             dim=n,
             inputs=[self.params, *self._task_inputs(), self.draws.target, self.draws.ball_pos,
-                    self.draws.v_req, self.draws.v_req_capped, sc.gravity, self.stage, self.hold_steps, self.hover_point,
-                    self.completed_mask],
+                    self.draws.v_req, self.draws.v_req_capped, sc.gravity, self.stage, self.hold_steps,
+                    self.hover_point, self.completed_mask],
             outputs=[self.stage_prev, self.completed, self.first_completion, self.reverted, self.throw_result,
                      self.throw_miss],
         )  # fmt: skip
@@ -283,8 +283,8 @@ class Env:
             dim=n,
             inputs=[self.params, self.weights, sc.joint_pos, sc.joint_vel, self.qd_prev, self.qdd_prev,
                     self.q_limit, self.qd_limit, sc.action, self.prev_action, *self._task_inputs(),
-                    self.draws.target, self.draws.v_req, self.stage_prev, self.completed, self.first_completion, self.reverted,
-                    self.terminated, self.cause],
+                    self.draws.target, self.draws.v_req, self.stage_prev, self.completed, self.first_completion,
+                    self.reverted, self.terminated, self.cause],
             outputs=[self.reward_terms, self.reward, self.qdd],
         )  # fmt: skip
         wp.launch(

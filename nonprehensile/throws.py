@@ -1,7 +1,7 @@
 """Throws and throw-backs (SPEC section 3), on the host, once at start.
 
-- The catch workspace: where a level tray can be put (``ThrowConfig``: a box cut by a reach sphere;
-  ``in_workspace``), checked by inverse kinematics on the robot's MJCF (``solve_tray_ik``).
+- The catch workspace: where a level tray can be put (``ThrowConfig``: a box cut by a reach sphere and a
+  plane; ``in_workspace``), checked by inverse kinematics on the robot's MJCF (``solve_tray_ik``).
 - The ballistic throw: launch velocity through a catch point in a given flight time
   (``ballistic_velocity``), then the paper's launch perturbations (in the reset kernel).
 - The throw-back: the lowest-speed ballistic velocity from the release point to the launch point
@@ -92,33 +92,29 @@ def cap_velocity(v, jacobian, qd_limit, fraction: float) -> tuple[np.ndarray, np
 
 
 def in_workspace(points, cfg: ThrowConfig) -> np.ndarray:
-    """Whether tray-frame positions (..., 3) lie in the catch workspace (box ∩ reach sphere)."""
+    """Whether tray-frame positions (..., 3) lie in the catch workspace (box ∩ reach sphere ∩ cut);
+    the vectorized ``ThrowConfig.in_workspace``."""
     p = np.asarray(points, dtype=np.float64)
     in_box = np.all((p >= cfg.workspace_lo) & (p <= cfg.workspace_hi), axis=-1)
     in_reach = np.linalg.norm(p - np.asarray(cfg.workspace_reach_center), axis=-1) <= cfg.workspace_reach
-    return in_box & in_reach
+    a, b, c, d = cfg.workspace_cut
+    above_cut = p @ np.array([a, b, c]) >= d
+    return in_box & in_reach & above_cut
 
 
-def workspace_extremes(cfg: ThrowConfig) -> np.ndarray:
-    """The outermost points of the catch workspace, (K, 3): the box corners, each one outside the reach
-    sphere pulled along the line to the box centre onto the sphere, and the centres of the box faces
-    (pulled in the same way)."""
-    lo, hi = np.asarray(cfg.workspace_lo), np.asarray(cfg.workspace_hi)
-    mid = 0.5 * (lo + hi)
-    corners = np.array([[(lo, hi)[(k >> a) & 1][a] for a in range(3)] for k in range(8)])
-    faces = np.repeat(mid[None], 6, axis=0)
-    for a in range(3):
-        faces[2 * a, a], faces[2 * a + 1, a] = lo[a], hi[a]
-    points = np.concatenate([corners, faces])
-    centre, radius = np.asarray(cfg.workspace_reach_center), cfg.workspace_reach
-    for i, p in enumerate(points):
-        if np.linalg.norm(p - centre) > radius:
-            # Solve |mid + s (p - mid) - centre| = radius for s in (0, 1).
-            d, m = p - mid, mid - centre
-            a, b, c = d @ d, 2.0 * d @ m, m @ m - radius**2
-            s = (-b + np.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
-            points[i] = mid + (s - 1e-6) * d
-    return points
+def workspace_boundary(cfg: ThrowConfig, inside, directions) -> np.ndarray:
+    """Points on the boundary of the catch workspace, (K, 3): from the point ``inside`` along each of the
+    unit ``directions`` (K, 3) to where the workspace ends (bisection; the workspace is convex)."""
+    inside = np.asarray(inside, dtype=np.float64)
+    if not in_workspace(inside, cfg):
+        raise ValueError(f"{tuple(inside)} is not inside the workspace")
+    u = np.asarray(directions, dtype=np.float64)
+    lo, hi = np.zeros(len(u)), np.full(len(u), 2.0)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        ok = in_workspace(inside + mid[:, None] * u, cfg)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return inside + lo[:, None] * u
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -152,6 +148,15 @@ def _kinematics(model: mujoco.MjModel, data: mujoco.MjData, q: np.ndarray) -> No
     mujoco.mj_comPos(model, data)
 
 
+def tray_pose(robot: RobotSpec, q) -> tuple[np.ndarray, np.ndarray]:
+    """(position (3,), rotation matrix (3, 3)) of the tray frame at joint positions q (7), base frame."""
+    model = _load_model(robot.mjcf_path)
+    data = mujoco.MjData(model)
+    _kinematics(model, data, np.asarray(q, dtype=np.float64))
+    body = model.body(TRAY_BODY).id
+    return data.xpos[body].copy(), data.xmat[body].reshape(3, 3).copy()
+
+
 def tray_jacobian(robot: RobotSpec, q) -> np.ndarray:
     """Translational Jacobian of the tray frame's origin with respect to the 7 joints at q, (3, 7), m/rad."""
     model = _load_model(robot.mjcf_path)
@@ -171,6 +176,61 @@ def _self_contact(model: mujoco.MjModel, data: mujoco.MjData) -> bool:
     return False
 
 
+def ik_starts(robot: RobotSpec, point) -> list[np.ndarray]:
+    """Start poses for ``solve_tray_ik``: joint 1 turned towards the point, the home elbow and two more, each
+    with the elbow swung out of the vertical plane (joint 3, compensated by joint 5) by 0 and ±0.8 rad, the
+    wrist pitched so that the tray is level for the planar pose (q6 = q4 - q2)."""
+    yaw = float(np.arctan2(point[1], point[0]))
+    q2_home, q4_home = robot.home[1], robot.home[3]
+    starts = []
+    for q2, q4 in ((q2_home, q4_home), (0.9, -1.6), (-0.3, -1.6)):
+        for swivel in (0.0, 0.8, -0.8):
+            starts.append(np.array([yaw, q2, swivel, q4, -swivel, q4 - q2, 0.0]))
+    return starts
+
+
+def _solve_tray_ik_from(
+    model: mujoco.MjModel,
+    robot: RobotSpec,
+    target: np.ndarray,
+    q_start: np.ndarray,
+    limit_fraction: float,
+    iterations: int,
+    position_tolerance: float,
+    tilt_tolerance: float,
+) -> TrayIK:
+    data = mujoco.MjData(model)
+    body = model.body(TRAY_BODY).id
+    q_max = limit_fraction * np.asarray(robot.q_limit)
+    q = np.clip(np.asarray(q_start, dtype=np.float64), -q_max, q_max)
+    q_rest = q.copy()
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    z = np.array([0.0, 0.0, 1.0])
+    for _ in range(iterations):
+        _kinematics(model, data, q)
+        rot = data.xmat[body].reshape(3, 3)
+        error_pos = target - data.xpos[body]
+        error_rot = np.cross(rot[:, 2], z)  # the rotation that levels the tray
+        if np.linalg.norm(error_pos) < 0.1 * position_tolerance and np.linalg.norm(error_rot) < 0.1 * tilt_tolerance:
+            break
+        mujoco.mj_jacBody(model, data, jacp, jacr, body)
+        # Tilt rows on the tray's own x and y axes only: its yaw about the normal is left free.
+        jac = np.vstack([jacp[:, :NUM_JOINTS], rot[:, :2].T @ jacr[:, :NUM_JOINTS]])
+        error = np.concatenate([error_pos, rot[:, :2].T @ error_rot])
+        jac_pinv = jac.T @ np.linalg.inv(jac @ jac.T + 1e-4 * np.eye(5))
+        dq = jac_pinv @ error + (np.eye(NUM_JOINTS) - jac_pinv @ jac) @ (0.1 * (q_rest - q))
+        step = np.linalg.norm(dq)
+        if step > 0.3:
+            dq *= 0.3 / step
+        q = np.clip(q + dq, -q_max, q_max)
+    _kinematics(model, data, q)
+    position_error = float(np.linalg.norm(target - data.xpos[body]))
+    tilt = float(np.arccos(np.clip(data.xmat[body][8], -1.0, 1.0)))
+    collides = _self_contact(model, data)
+    converged = position_error < position_tolerance and tilt < tilt_tolerance and not collides
+    return TrayIK(q=q, position_error=position_error, tilt=tilt, collides=collides, converged=converged)
+
+
 def solve_tray_ik(
     robot: RobotSpec,
     point,
@@ -180,49 +240,30 @@ def solve_tray_ik(
     iterations: int = 400,
     position_tolerance: float = 1e-4,
     tilt_tolerance: float = 1e-3,
-) -> TrayIK:
+    all_starts: bool = False,
+):
     """Joint positions that put the tray frame at ``point`` (m, base frame) with the tray level.
 
     Damped least squares on five rows (3 position, 2 tilt: the tray's yaw is free), the null space pulled
-    towards the start pose, joints clipped to ``limit_fraction`` of their limits at every step. The start
-    pose defaults to home with joint 1 turned towards the point.
+    towards the start pose, joints clipped to ``limit_fraction`` of their limits at every step; a solution
+    converges when within the tolerances (m, rad) and free of self-contact. From ``q_start`` if given,
+    else from each of ``ik_starts`` in turn: the first converged solution, or the one closest to the
+    point. With ``all_starts``, the list of the converged solutions from every start (maybe empty).
     """
     model = _load_model(robot.mjcf_path)
-    data = mujoco.MjData(model)
-    body = model.body(TRAY_BODY).id
     target = np.asarray(point, dtype=np.float64)
-    q_max = limit_fraction * np.asarray(robot.q_limit)
-    if q_start is None:
-        q_start = np.asarray(robot.home, dtype=np.float64).copy()
-        q_start[0] = np.arctan2(target[1], target[0])
-    q = np.clip(np.asarray(q_start, dtype=np.float64), -q_max, q_max)
-    q_rest = q.copy()
-    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-    z = np.array([0.0, 0.0, 1.0])
-    for _ in range(iterations):
-        _kinematics(model, data, q)
-        rot = data.xmat[body].reshape(3, 3)
-        normal = rot[:, 2]
-        error_pos = target - data.xpos[body]
-        # Rotation that levels the tray, expressed on the tray's own x and y axes (no yaw row).
-        error_rot = np.cross(normal, z)
-        mujoco.mj_jacBody(model, data, jacp, jacr, body)
-        jac = np.vstack([jacp[:, :NUM_JOINTS], rot[:, :2].T @ jacr[:, :NUM_JOINTS]])
-        error = np.concatenate([error_pos, rot[:, :2].T @ error_rot])
-        if np.linalg.norm(error_pos) < 0.1 * position_tolerance and np.linalg.norm(error_rot) < 0.1 * tilt_tolerance:
-            break
-        jac_pinv = jac.T @ np.linalg.inv(jac @ jac.T + 1e-4 * np.eye(5))
-        dq = jac_pinv @ error + (np.eye(NUM_JOINTS) - jac_pinv @ jac) @ (0.1 * (q_rest - q))
-        step = np.linalg.norm(dq)
-        if step > 0.3:
-            dq *= 0.3 / step
-        q = np.clip(q + dq, -q_max, q_max)
-    _kinematics(model, data, q)
-    position_error = float(np.linalg.norm(target - data.xpos[body]))
-    tilt = float(np.arccos(np.clip(data.xmat[body].reshape(3, 3)[2, 2], -1.0, 1.0)))
-    collides = _self_contact(model, data)
-    converged = position_error < position_tolerance and tilt < tilt_tolerance and not collides
-    return TrayIK(q=q, position_error=position_error, tilt=tilt, collides=collides, converged=converged)
+    starts = [np.asarray(q_start, dtype=np.float64)] if q_start is not None else ik_starts(robot, target)
+    solutions = []
+    for q0 in starts:
+        ik = _solve_tray_ik_from(
+            model, robot, target, q0, limit_fraction, iterations, position_tolerance, tilt_tolerance
+        )
+        if ik.converged and not all_starts:
+            return ik
+        solutions.append(ik)
+    if all_starts:
+        return [ik for ik in solutions if ik.converged]
+    return min(solutions, key=lambda ik: ik.position_error)
 
 
 @dataclass(frozen=True)
@@ -243,21 +284,24 @@ class ThrowBackBudget:
         return self.fraction * top_speed(direction, self.jacobian, self.qd_limit)
 
 
-def throw_back_budget(robot: RobotSpec, release_point, fraction: float = 0.8) -> ThrowBackBudget:
-    """The throw-back speed budget at ``release_point`` (tray level there, joints inside 95% of limits).
-    Raises ValueError when the release point cannot be reached level."""
-    ik = solve_tray_ik(robot, release_point)
-    if not ik.converged:
-        raise ValueError(
-            f"{robot.name}: release point {tuple(release_point)} not reachable with a level tray "
-            f"(error {ik.position_error:.4f} m, tilt {ik.tilt:.4f} rad, self-contact {ik.collides})"
-        )
-    return ThrowBackBudget(
-        q_release=ik.q,
-        jacobian=tray_jacobian(robot, ik.q),
-        qd_limit=np.asarray(robot.qd_limit, dtype=np.float64),
-        fraction=fraction,
-    )
+def throw_back_budget(
+    robot: RobotSpec, release_point, fraction: float = 0.8, *, toward=None, gravity=(0.0, 0.0, -9.81)
+) -> ThrowBackBudget:
+    """The throw-back speed budget at ``release_point``: the tray level there, joints inside 95% of their
+    limits. The arm is redundant, so the release pose is, among the IK solutions from ``ik_starts``, the one
+    with the highest top speed along the slowest throw to ``toward`` (default: the middle of the default
+    launch box). Raises ValueError when no start reaches the point level."""
+    solutions = solve_tray_ik(robot, release_point, all_starts=True)
+    if not solutions:
+        raise ValueError(f"{robot.name}: release point {tuple(release_point)} not reachable with a level tray")
+    if toward is None:
+        toward = 0.5 * (np.asarray(ThrowConfig().launch_lo) + np.asarray(ThrowConfig().launch_hi))
+    v = min_speed_velocity(release_point, toward, gravity)
+    u = v / np.linalg.norm(v)
+    qd_limit = np.asarray(robot.qd_limit, dtype=np.float64)
+    jacobians = [tray_jacobian(robot, ik.q) for ik in solutions]
+    best = int(np.argmax([top_speed(u, jac, qd_limit) for jac in jacobians]))
+    return ThrowBackBudget(q_release=solutions[best].q, jacobian=jacobians[best], qd_limit=qd_limit, fraction=fraction)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -365,7 +409,10 @@ class ResetSampler:
         self.seed = int(seed)
         self.device = wp.get_device(device)
         self.params = make_reset_params(contact, randomization, throw)
-        self.budget = throw_back_budget(robot, throw.release_point, throw.throw_speed_fraction)
+        launch_mid = 0.5 * (np.asarray(throw.launch_lo) + np.asarray(throw.launch_hi))
+        self.budget = throw_back_budget(
+            robot, throw.release_point, throw.throw_speed_fraction, toward=launch_mid, gravity=randomization.gravity
+        )
         self.home_q = wp.array(np.asarray(robot.home), dtype=wp.float32, device=self.device)
         self.release_jacobian = wp.array(self.budget.jacobian.T.copy(), dtype=wp.vec3, device=self.device)
         self.qd_limit = wp.array(self.budget.qd_limit, dtype=wp.float32, device=self.device)

@@ -7,10 +7,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 import warp as wp
-from nonprehensile.kernels import observations, rewards, stages, terminations
-from nonprehensile.kernels.task_math import make_task_params
 
 from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
+from nonprehensile.kernels import observations, rewards, stages, terminations
+from nonprehensile.kernels.task_math import make_task_params
 from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, Stage
 from nonprehensile.robots import IIWA7
 

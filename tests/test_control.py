@@ -4,9 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 import warp as wp
-from nonprehensile.kernels import control as ck
 
 from nonprehensile.config import ControlConfig
+from nonprehensile.kernels import control as ck
 from nonprehensile.scene import Scene
 
 

@@ -2,10 +2,10 @@
 
 import numpy as np
 import warp as wp
-from nonprehensile.kernels import observations
 from task_twin import Q_LIMIT, Task, World, observation_twin, random_world
 
 from nonprehensile.config import ObservationConfig
+from nonprehensile.kernels import observations
 from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_PARTS, Stage
 
 PER_STAGE = 64

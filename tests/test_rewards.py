@@ -5,11 +5,11 @@ from dataclasses import fields
 import numpy as np
 import pytest
 import warp as wp
-from nonprehensile.kernels import rewards
-from nonprehensile.kernels.terminations import Termination
 from task_twin import Q_LIMIT, Task, World, random_world, reward_twin
 
 from nonprehensile.config import ConfigError, RewardConfig
+from nonprehensile.kernels import rewards
+from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, Stage
 
 NAMES = rewards.TERM_NAMES

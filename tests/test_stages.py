@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-from nonprehensile.kernels import stages
-from nonprehensile.kernels.stages import ThrowResult
 from task_twin import TRAY_POS, Task, World, flight_closest_approach_twin, quat_from_axis_angle, quat_rotate
 
 from nonprehensile.config import TaskConfig
+from nonprehensile.kernels import stages
+from nonprehensile.kernels.stages import ThrowResult
 from nonprehensile.layout import Stage
 
 C, S, H, MT, HT, TB = list(Stage)

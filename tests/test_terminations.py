@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from task_twin import Q_LIMIT, QD_LIMIT, TRAY_POS, Task, World
+
 from nonprehensile.kernels import terminations
 from nonprehensile.kernels.stages import ThrowResult
 from nonprehensile.kernels.terminations import END_COUNT_LABELS, NUM_END_COUNTS, Termination
-from task_twin import Q_LIMIT, QD_LIMIT, TRAY_POS, Task, World
-
 from nonprehensile.layout import Stage
 
 C, S, H, MT, HT, TB = list(Stage)
