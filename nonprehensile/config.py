@@ -356,8 +356,6 @@ class ThrowConfig:
     target_min_distance: float = 0.15
     """The target is at least this far from the catch point (a stand-in for the hover point, which is
     known only once S ends), m: MT always asks for a move (its threshold is 0.05 m)."""
-    release_point: _Vec3 = (0.2, -0.35, 0.9)
-    """Throw-back release reference, m (paper IV-C)."""
     throw_speed_fraction: float = 0.8
     """v_max = this × the tray's top speed along v_req's direction at the release pose (joint velocity
     limits through the Jacobian)."""
@@ -411,8 +409,6 @@ class ThrowConfig:
                 f"throw.target_min_distance: {self.target_min_distance} exceeds half the target box diagonal "
                 f"{half_diagonal:.3f}"
             )
-        if len(self.release_point) != 3 or not all(math.isfinite(v) for v in self.release_point):
-            raise ConfigError(f"throw.release_point: need 3 finite values, got {self.release_point}")
         if not 0.0 < self.throw_speed_fraction <= 1.0:
             raise ConfigError(f"throw.throw_speed_fraction: must lie in (0, 1], got {self.throw_speed_fraction}")
 

@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 import warp as wp
 
-from nonprehensile.config import ContactConfig, RandomizationConfig, ThrowConfig
+from nonprehensile.config import ContactConfig, RandomizationConfig, TaskConfig, ThrowConfig
 from nonprehensile.kernels.randomize import ResetParams, sample_resets
 from nonprehensile.robots import NUM_JOINTS, RobotSpec
 
@@ -308,7 +308,9 @@ def throw_back_budget(
 # The reset kernel's parameters, outputs and launch
 
 
-def make_reset_params(contact: ContactConfig, randomization: RandomizationConfig, throw: ThrowConfig) -> ResetParams:
+def make_reset_params(
+    contact: ContactConfig, randomization: RandomizationConfig, throw: ThrowConfig, task: TaskConfig
+) -> ResetParams:
     """The ``ResetParams`` struct of kernels/randomize.py from the validated configs."""
     for cfg in (contact, randomization, throw):
         cfg.validate()
@@ -326,7 +328,7 @@ def make_reset_params(contact: ContactConfig, randomization: RandomizationConfig
     p.launch_vel_noise = wp.vec3(*randomization.launch_vel_noise)
     p.target_lo, p.target_hi = wp.vec3(*throw.target_lo), wp.vec3(*throw.target_hi)
     p.target_min_distance = throw.target_min_distance
-    p.release_point = wp.vec3(*throw.release_point)
+    p.release_point = wp.vec3(*task.release_point)
     p.throw_speed_fraction = throw.throw_speed_fraction
     return p
 
@@ -400,18 +402,20 @@ class ResetSampler:
         contact: ContactConfig | None = None,
         randomization: RandomizationConfig | None = None,
         throw: ThrowConfig | None = None,
+        task: TaskConfig | None = None,
         device=None,
     ):
         contact = contact or ContactConfig()
+        task = task or TaskConfig()
         randomization = randomization or RandomizationConfig()
         throw = throw or ThrowConfig()
         self.num_worlds = num_worlds
         self.seed = int(seed)
         self.device = wp.get_device(device)
-        self.params = make_reset_params(contact, randomization, throw)
+        self.params = make_reset_params(contact, randomization, throw, task)
         launch_mid = 0.5 * (np.asarray(throw.launch_lo) + np.asarray(throw.launch_hi))
         self.budget = throw_back_budget(
-            robot, throw.release_point, throw.throw_speed_fraction, toward=launch_mid, gravity=randomization.gravity
+            robot, task.release_point, throw.throw_speed_fraction, toward=launch_mid, gravity=randomization.gravity
         )
         self.home_q = wp.array(np.asarray(robot.home), dtype=wp.float32, device=self.device)
         self.release_jacobian = wp.array(self.budget.jacobian.T.copy(), dtype=wp.vec3, device=self.device)

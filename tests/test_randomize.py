@@ -7,7 +7,7 @@ import pytest
 import warp as wp
 
 from nonprehensile import throws
-from nonprehensile.config import ConfigError, ContactConfig, RandomizationConfig, ThrowConfig
+from nonprehensile.config import ConfigError, ContactConfig, RandomizationConfig, TaskConfig, ThrowConfig
 from nonprehensile.kernels import randomize
 from nonprehensile.robots import IIWA7
 
@@ -99,7 +99,7 @@ def test_draws_lie_in_their_ranges(draws):
 
 
 def test_v_req_matches_the_numpy_twin(sampler, draws):
-    v_min = throws.min_speed_velocity(ThrowConfig().release_point, draws["ball_pos"], draws["gravity"])
+    v_min = throws.min_speed_velocity(TaskConfig().release_point, draws["ball_pos"], draws["gravity"])
     jac, qd = sampler.budget.jacobian, sampler.budget.qd_limit
     v_req, capped = throws.cap_velocity(v_min, jac, qd, ThrowConfig().throw_speed_fraction)
     np.testing.assert_allclose(draws["v_req"], v_req, rtol=1e-4, atol=1e-5)
@@ -120,7 +120,7 @@ def test_uncapped_v_req_lands_on_the_launch_point():
     sampler = throws.ResetSampler(IIWA7, 64, seed=3, throw=throw)
     d = draw(sampler)
     assert not np.any(d["v_req_capped"])
-    release = np.asarray(throw.release_point)
+    release = np.asarray(TaskConfig().release_point)
     flight = np.sqrt(2.0 * np.linalg.norm(d["ball_pos"] - release, axis=1) / np.linalg.norm(d["gravity"], axis=1))
     landing = throws.ballistic_position(release, d["v_req"], d["gravity"], flight)
     np.testing.assert_allclose(landing, d["ball_pos"], atol=2e-5)

@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 from nonprehensile import throws
-from nonprehensile.config import ThrowConfig
+from nonprehensile.config import TaskConfig, ThrowConfig
 from nonprehensile.robots import IIWA7, IIWA14
 
 G = np.array([0.0, 0.0, -9.81])
@@ -125,14 +125,14 @@ def test_workspace_is_reachable_with_a_level_tray(robot):
 
 @pytest.mark.parametrize("robot", [IIWA7, IIWA14], ids=lambda r: r.name)
 def test_throw_back_budget(robot):
-    cfg = ThrowConfig()
-    budget = throws.throw_back_budget(robot, cfg.release_point, cfg.throw_speed_fraction)
+    cfg, release = ThrowConfig(), TaskConfig().release_point
+    budget = throws.throw_back_budget(robot, release, cfg.throw_speed_fraction)
     assert np.all(np.abs(budget.q_release) <= 0.95 * np.asarray(robot.q_limit) + 1e-12)
     np.testing.assert_allclose(budget.jacobian, throws.tray_jacobian(robot, budget.q_release))
     position, rotation = throws.tray_pose(robot, budget.q_release)
-    np.testing.assert_allclose(position, cfg.release_point, atol=1e-4)
+    np.testing.assert_allclose(position, release, atol=1e-4)
     assert rotation[2, 2] > np.cos(1e-3)  # level
-    v = throws.min_speed_velocity(cfg.release_point, np.array([2.75, 0.0, 1.25]), G)
+    v = throws.min_speed_velocity(release, np.array([2.75, 0.0, 1.25]), G)
     u = v / np.linalg.norm(v)
     # The budget is the chosen fraction of the top speed, and the top speed is physical: joint 1 alone at its
     # limit moves the tray at |r| qd_1 with r = 0.40 m from the base axis.

@@ -1,0 +1,117 @@
+"""The environment contract (nonprehensile/env.py) on Warp's CPU device."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from nonprehensile.config import ConfigError, ContactConfig, RandomizationConfig, TaskConfig, TerminationConfig
+from nonprehensile.env import EnvConfig, make_env
+from nonprehensile.kernels.terminations import Termination
+from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, Stage
+from nonprehensile.scene import Scene
+
+N = 6
+
+
+@pytest.fixture(scope="module")
+def env():
+    cfg = EnvConfig(termination=replace(TerminationConfig(), time_out_steps=40))
+    return make_env(N, device="cpu", seed=3, config=cfg)
+
+
+def test_reset_and_step_follow_the_contract(env):
+    obs = env.reset()
+    assert obs.shape == (N, OBS_DIM) and obs.dtype == torch.float32
+    assert torch.isfinite(obs).all()
+    assert torch.all(obs[:, OBS["stage_onehot"]].argmax(dim=1) == Stage.CATCH)
+    assert torch.all(obs[:, OBS["prev_action"]] == 0)
+    actions = torch.full((N, ACTION_DIM), 0.3)
+    obs, reward, done, time_out, info = env.step(actions)
+    assert reward.shape == (N,) and done.dtype == torch.bool and time_out.dtype == torch.bool
+    assert info["reward_terms"].shape == (len(env.term_names),)
+    np.testing.assert_allclose(obs[:, OBS["prev_action"]].numpy(), 0.3, atol=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(torch.zeros(N, 3))
+
+
+def test_time_out_resets_the_world_and_is_counted_apart(env):
+    env.reset()
+    before = env.episode_counters()["end_count"].clone()
+    labels = env.end_count_labels
+    saw_time_out = False
+    for _ in range(45):
+        obs, _, done, time_out, _ = env.step(torch.zeros(N, ACTION_DIM))
+        if time_out.any():
+            saw_time_out = True
+            # the world was reset inside the step: its new episode has just begun
+            assert torch.all(env.episode_step_t[time_out] == 0)
+            assert torch.all(obs[time_out][:, OBS["stage_onehot"]].argmax(dim=1) == Stage.CATCH)
+    assert saw_time_out or env.episode_counters()["end_count"][labels.index("ball_missed")] > before[7]
+    delta = env.episode_counters()["end_count"] - before
+    assert delta[labels.index("episodes")] == delta[1:].sum()  # every ended episode has exactly one cause
+
+
+def test_non_finite_world_is_reset_counted_and_the_run_goes_on(env):
+    env.reset()
+    labels = env.end_count_labels
+    before = int(env.episode_counters()["end_count"][labels.index("non_finite")])
+    qd = env.scene.state_0.joint_qd.numpy()
+    qd[2 * env.scene.dofs_per_world + 7] = np.nan  # world 2's ball velocity
+    env.scene.state_0.joint_qd.assign(qd)
+    obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM))
+    assert bool(done[2])
+    assert int(env.episode_counters()["end_count"][labels.index("non_finite")]) == before + 1
+    assert int(env.cause_t[2]) == Termination.NON_FINITE
+    assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
+    obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM))
+    assert torch.isfinite(obs).all() and not bool(done[2])
+
+
+def test_same_seed_same_throws_and_worlds_differ():
+    a = make_env(3, device="cpu", seed=11)
+    b = make_env(3, device="cpu", seed=11)
+    c = make_env(3, device="cpu", seed=12)
+    oa, ob, oc = a.reset().clone(), b.reset().clone(), c.reset().clone()
+    torch.testing.assert_close(oa, ob)
+    assert not torch.allclose(oa, oc)
+    assert not torch.allclose(oa[0], oa[1])
+
+
+@pytest.mark.parametrize(
+    "config, field",
+    [
+        (EnvConfig(contact=replace(ContactConfig(), restitution=(0.4, 0.2))), "contact.restitution"),
+        (EnvConfig(contact=replace(ContactConfig(), restitution=(0.2, 1.5))), "contact.restitution"),
+        (EnvConfig(randomization=replace(RandomizationConfig(), ball_mass_scale=(-1.0, 1.0))), "ball_mass_scale"),
+        (EnvConfig(task=replace(TaskConfig(), stable_speed=0.0)), "stable_speed"),
+        (EnvConfig(action_noise_std=-0.1), "action_noise_std"),
+    ],
+)
+def test_impossible_configs_are_refused_naming_the_field(config, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        make_env(2, device="cpu", config=config)
+
+
+def test_bad_world_count_robot_and_device_are_one_clear_error():
+    with pytest.raises(ValueError, match="at least 1"):
+        Scene(0, device="cpu")
+    with pytest.raises(ValueError, match="unknown robot"):
+        from nonprehensile.config import SimConfig
+
+        Scene(1, device="cpu", sim=SimConfig(robot="ur5"))
+    with pytest.raises(ValueError, match="does not exist"):
+        Scene(1, device="cuda:7")
+
+
+def test_bench_bad_input_is_one_line():
+    from nonprehensile.cli import app
+
+    for args in (["bench", "--envs", "0"], ["bench", "--envs", "abc"], ["bench", "--device", "tpu"]):
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code != 0
+        assert "Traceback" not in result.output
+        lines = [ln for ln in result.output.strip().splitlines() if ln.startswith("error:")]
+        assert len(lines) == 1, result.output
