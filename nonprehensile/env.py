@@ -106,7 +106,7 @@ class Env:
         self.scene = Scene(num_envs, device=device, sim=cfg.sim, control=cfg.control, contact=cfg.contact)
         self.num_envs = n = self.scene.num_worlds
         self.wp_device = self.scene.device
-        self.device = torch.device(str(self.wp_device).replace("cuda", "cuda") if self.wp_device.is_cuda else "cpu")
+        self.device = torch.device(str(self.wp_device))
         self.seed = int(seed)
         self.control_dt = cfg.sim.control_dt
         self.episode_length_s = cfg.termination.time_out_steps * self.control_dt
@@ -114,6 +114,10 @@ class Env:
         self.info_vector_names = {"reward_terms": tuple(f"reward/{name}" for name in reward_k.TERM_NAMES)}
         self.end_count_labels = term_k.END_COUNT_LABELS
         self.graph = None
+        if self.wp_device.is_cuda:
+            # PyTorch works on Warp's stream: the policy, the env's buffers and the captured step stay in order
+            # without a sync, and the capture is not on the legacy default stream (which cannot be captured).
+            torch.cuda.set_stream(wp.stream_to_torch(self.wp_device.stream))
         with wp.ScopedDevice(self.wp_device):
             self._allocate(n)
 
@@ -300,6 +304,8 @@ class Env:
 
     def reset(self) -> torch.Tensor:
         """Reset every world (new draws) and return the first observations (N, 52)."""
+        # capture first: the warm-up step that loads every module before the capture is then undone here
+        self.capture()
         with wp.ScopedDevice(self.wp_device):
             ones = wp.ones(self.num_envs, dtype=wp.int32)
             self._reset_worlds(ones)
@@ -310,7 +316,7 @@ class Env:
         """Record ``step`` as one CUDA graph (no-op on CPU)."""
         if not self.wp_device.is_cuda or self.graph is not None:
             return
-        with wp.ScopedDevice(self.wp_device), wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+        with wp.ScopedDevice(self.wp_device):
             self._simulate()  # loads every module before the capture
             with wp.ScopedCapture() as cap:
                 self._simulate()
@@ -321,11 +327,8 @@ class Env:
             raise ValueError(f"actions must have shape ({self.num_envs}, {ACTION_DIM}), got {tuple(actions.shape)}")
         self._actions_in_t.copy_(actions)
         with wp.ScopedDevice(self.wp_device):
-            if self.wp_device.is_cuda:
-                if self.graph is None:
-                    self.capture()
-                with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
-                    wp.capture_launch(self.graph)
+            if self.graph is not None:
+                wp.capture_launch(self.graph)
             else:
                 self._simulate()
         info = {"reward_terms": self._reward_terms_t.mean(dim=0)}
