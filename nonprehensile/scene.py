@@ -29,9 +29,10 @@ MIN_IMPACT_SPEED = 0.15
 
 
 def resolve_device(device: str | None) -> wp.context.Device:
-    """The Warp device called ``device`` (default: cuda:0 if present, else cpu); ValueError if unknown."""
+    """The Warp device called ``device`` (default: Warp's default device, cuda:0 where present, else cpu);
+    ValueError if unknown."""
     if device is None or device == "auto":
-        return wp.get_device("cuda:0" if wp.is_cuda_available() else "cpu")
+        return wp.get_device()
     try:
         return wp.get_device(device)
     except (RuntimeError, ValueError, KeyError):

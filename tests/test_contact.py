@@ -18,10 +18,10 @@ N_REST = 2
 def run():
     n_cor, n_fast = len(COR_CASES), len(FAST_PHASES)
     n = n_cor + n_fast + N_REST
-    sc = Scene(n, device="cpu")
+    sc = Scene(n)
     home = np.tile(sc.robot.home, (n, 1))
     sc.set_joint_state(home, np.zeros((n, 3)), np.zeros((n, 3)))
-    tray = sc.views.tray_pos.numpy().copy()
+    tray = sc.views.tray_pos.cpu().numpy().copy()
     pos, vel, e = tray.copy(), np.zeros((n, 3)), np.full(n, 0.3)
     for i, (ei, v) in enumerate(COR_CASES):
         pos[i, 2] += BALL_RADIUS + 0.03
@@ -37,8 +37,8 @@ def run():
     gaps, vns, xy = [], [], []
     for _ in range(150):  # 0.6 s
         sc.step()
-        b, t = sc.views.ball_pos.numpy(), sc.views.tray_pos.numpy()
-        vb, vt = sc.views.ball_vel.numpy(), sc.views.tray_vel.numpy()
+        b, t = sc.views.ball_pos.cpu().numpy(), sc.views.tray_pos.cpu().numpy()
+        vb, vt = sc.views.ball_vel.cpu().numpy(), sc.views.tray_vel.cpu().numpy()
         gaps.append(b[:, 2] - t[:, 2] - BALL_RADIUS)
         vns.append(vb[:, 2] - vt[:, 2])
         xy.append(b[:, :2] - t[:, :2])

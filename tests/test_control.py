@@ -12,7 +12,7 @@ from nonprehensile.scene import Scene
 
 @pytest.fixture(scope="module")
 def scene():
-    return Scene(4, device="cpu")
+    return Scene(4)
 
 
 def _mujoco_m_g(path: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -29,7 +29,7 @@ def _mujoco_m_g(path: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def test_mass_matrix_and_gravity_match_mujoco(robot):
     from nonprehensile.config import SimConfig
 
-    sc = Scene(2, device="cpu", sim=SimConfig(robot=robot))
+    sc = Scene(2, sim=SimConfig(robot=robot))
     rng = np.random.default_rng(1)
     q = rng.uniform(-0.9, 0.9, (64, 7)).astype(np.float32) * sc.robot.limits()[0]
     mass = wp.zeros(64, dtype=ck.mat77)

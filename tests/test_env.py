@@ -19,7 +19,7 @@ N = 6
 @pytest.fixture(scope="module")
 def env():
     cfg = EnvConfig(termination=replace(TerminationConfig(), time_out_steps=40))
-    return make_env(N, device="cpu", seed=3, config=cfg)
+    return make_env(N, seed=3, config=cfg)
 
 
 def test_reset_and_step_follow_the_contract(env):
@@ -28,13 +28,13 @@ def test_reset_and_step_follow_the_contract(env):
     assert torch.isfinite(obs).all()
     assert torch.all(obs[:, OBS["stage_onehot"]].argmax(dim=1) == Stage.CATCH)
     assert torch.all(obs[:, OBS["prev_action"]] == 0)
-    actions = torch.full((N, ACTION_DIM), 0.3)
+    actions = torch.full((N, ACTION_DIM), 0.3, device=env.device)
     obs, reward, done, time_out, info = env.step(actions)
     assert reward.shape == (N,) and done.dtype == torch.bool and time_out.dtype == torch.bool
     assert info["reward_terms"].shape == (len(env.term_names),)
-    np.testing.assert_allclose(obs[:, OBS["prev_action"]].numpy(), 0.3, atol=1e-6)
+    np.testing.assert_allclose(obs[:, OBS["prev_action"]].cpu().numpy(), 0.3, atol=1e-6)
     with pytest.raises(ValueError, match="shape"):
-        env.step(torch.zeros(N, 3))
+        env.step(torch.zeros(N, 3, device=env.device))
 
 
 def test_time_out_resets_the_world_and_is_counted_apart(env):
@@ -43,7 +43,7 @@ def test_time_out_resets_the_world_and_is_counted_apart(env):
     labels = env.end_count_labels
     saw_time_out = False
     for _ in range(45):
-        obs, _, done, time_out, _ = env.step(torch.zeros(N, ACTION_DIM))
+        obs, _, done, time_out, _ = env.step(torch.zeros(N, ACTION_DIM, device=env.device))
         if time_out.any():
             saw_time_out = True
             # the world was reset inside the step: its new episode has just begun
@@ -61,19 +61,19 @@ def test_non_finite_world_is_reset_counted_and_the_run_goes_on(env):
     qd = env.scene.state_0.joint_qd.numpy()
     qd[2 * env.scene.dofs_per_world + 7] = np.nan  # world 2's ball velocity
     env.scene.state_0.joint_qd.assign(qd)
-    obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM))
+    obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM, device=env.device))
     assert bool(done[2])
     assert int(env.episode_counters()["end_count"][labels.index("non_finite")]) == before + 1
     assert int(env.cause_t[2]) == Termination.NON_FINITE
     assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
-    obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM))
+    obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM, device=env.device))
     assert torch.isfinite(obs).all() and not bool(done[2])
 
 
 def test_same_seed_same_throws_and_worlds_differ():
-    a = make_env(3, device="cpu", seed=11)
-    b = make_env(3, device="cpu", seed=11)
-    c = make_env(3, device="cpu", seed=12)
+    a = make_env(3, seed=11)
+    b = make_env(3, seed=11)
+    c = make_env(3, seed=12)
     oa, ob, oc = a.reset().clone(), b.reset().clone(), c.reset().clone()
     torch.testing.assert_close(oa, ob)
     assert not torch.allclose(oa, oc)
