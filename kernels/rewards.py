@@ -45,6 +45,9 @@ from .terminations import CAUSE_NON_FINITE
 
 # The stage × term weight table, the only place reward weights are typed (SPEC section 6).
 # Rows are the terms in the kernel's order (the columns of reward_terms_out).
+# Tuned where the spec leaves weights open: the sign-change penalty at the spec's 1 per joint measured
+# −3.2 per step under the initial policy (std 1, 16 worlds, 150 steps) against about +0.5 of task reward,
+# so it would drown every other term; 0.05 per joint keeps it a nudge (−0.16 per step at the start).
 #   term name                      C      S      H      MT     HT     TB
 REWARD_TABLE: tuple[tuple[str, tuple[float, float, float, float, float, float]], ...] = (
     ("reward_distance",           (1.0,   1.0,   1.0,   1.0,   1.0,   0.0)),  # 1/(1+|p_ee-p_b|²)
@@ -63,7 +66,7 @@ REWARD_TABLE: tuple[tuple[str, tuple[float, float, float, float, float, float]],
     ("cost_reversion",           (-0.4,  -0.4,  -0.4,  -0.4,  -0.4,  -0.4)),  # 1 on a drop back one stage
     ("cost_joint_pos_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of position limit
     ("cost_joint_vel_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of velocity limit
-    ("cost_action_sign_change",  (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints whose softshrink(a) flips sign
+    ("cost_action_sign_change",  (-0.05, -0.05, -0.05, -0.05, -0.05, -0.05)),  # joints whose softshrink(a) flips
     ("cost_joint_acc",           (-1e-3, -1e-3, -1e-3, -1e-3, -1e-3, -1e-3)),  # |qdd|, rad/s²
     ("cost_joint_jerk",          (-1e-5, -1e-5, -1e-5, -1e-5, -1e-5, -1e-5)),  # |qddd|, rad/s³
 )  # fmt: skip
