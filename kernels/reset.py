@@ -121,3 +121,54 @@ def count_episode_ends(
     if throw_miss[w] >= 0.0:
         wp.atomic_add(throw_miss_sum_out, 0, throw_miss[w])
         wp.atomic_add(throw_count_out, 0, 1)
+
+
+@wp.kernel
+def place_mid_task_starts(
+    # In:
+    reset: wp.array(dtype=wp.int32),
+    share: float,
+    seed: int,
+    reset_count: wp.array(dtype=wp.int32),
+    start_choices: wp.array(dtype=wp.int32),
+    body_q: wp.array(dtype=wp.transform),
+    bodies_per_world: int,
+    tray_body: int,
+    ball_radius: float,
+    coords_per_world: int,
+    dofs_per_world: int,
+    ball_coord: int,
+    ball_dof: int,
+    # Out:
+    start_stage_out: wp.array(dtype=wp.int32),
+    joint_q_out: wp.array(dtype=wp.float32),
+    joint_qd_out: wp.array(dtype=wp.float32),
+    target_out: wp.array(dtype=wp.vec3),
+):
+    """Curriculum: a ``share`` of the resetting worlds start mid-task, the ball resting on the centre of the
+    level tray of the initial pose, in a stage drawn from ``start_choices``; the others start with the
+    throw (stage C). A world that starts at the target hover (HT) gets its target where the ball is.
+    Runs after forward kinematics of the reset pose (``body_q``)."""
+    w = wp.tid()
+    if reset[w] == 0:
+        return
+    start_stage_out[w] = 0
+    if share <= 0.0:
+        return
+    rng = wp.rand_init(seed + 104729, w + reset.shape[0] * reset_count[w])
+    if wp.randf(rng) >= share:
+        return
+    k = wp.min(int(wp.randf(rng) * float(start_choices.shape[0])), start_choices.shape[0] - 1)
+    stage = start_choices[k]
+    start_stage_out[w] = stage
+    x = body_q[w * bodies_per_world + tray_body]
+    n = wp.quat_rotate(wp.transform_get_rotation(x), wp.vec3(0.0, 0.0, 1.0))
+    p = wp.transform_get_translation(x) + (ball_radius + 0.001) * n
+    qo = w * coords_per_world + ball_coord
+    do = w * dofs_per_world + ball_dof
+    for i in range(3):
+        joint_q_out[qo + i] = p[i]
+        joint_qd_out[do + i] = 0.0
+        joint_qd_out[do + 3 + i] = 0.0
+    if stage == 4:  # HT: hover at the target, so the target is here
+        target_out[w] = p

@@ -209,6 +209,7 @@ def reset_stages(
     # In:
     reset: wp.array(dtype=wp.int32),
     ball_pos: wp.array(dtype=wp.vec3),
+    start_stage: wp.array(dtype=wp.int32),
     # Out:
     stage_out: wp.array(dtype=wp.int32),
     hold_steps_out: wp.array(dtype=wp.int32),
@@ -216,13 +217,15 @@ def reset_stages(
     completed_mask_out: wp.array(dtype=wp.int32),
     throw_miss_out: wp.array(dtype=wp.float32),
 ):
-    """Start the stage machine of every world with ``reset[w] != 0`` in C (hover point = the ball's
-    current position, a placeholder until S ends). The event outputs of ``update_stages`` are not
-    touched; they are rewritten by the next update."""
+    """Start the stage machine of every world with ``reset[w] != 0`` in ``start_stage[w]`` (C for a throw;
+    a later stage for a curriculum start with the ball already on the tray). The hover point is the
+    ball's current position (a placeholder until S ends). No stage counts as completed: an episode
+    reaches what it completes itself. The event outputs of ``update_stages`` are not touched; they are
+    rewritten by the next update."""
     worldid = wp.tid()
     if reset[worldid] == 0:
         return
-    stage_out[worldid] = STAGE_CATCH
+    stage_out[worldid] = start_stage[worldid]
     hold_steps_out[worldid] = 0
     hover_point_out[worldid] = ball_pos[worldid]
     completed_mask_out[worldid] = 0

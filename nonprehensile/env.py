@@ -44,7 +44,7 @@ from nonprehensile.kernels import rewards as reward_k
 from nonprehensile.kernels import stages as stage_k
 from nonprehensile.kernels import task_math
 from nonprehensile.kernels import terminations as term_k
-from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS
+from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS, Stage
 from nonprehensile.scene import Scene
 
 
@@ -61,6 +61,12 @@ class EnvConfig:
     throw: ThrowConfig = field(default_factory=ThrowConfig)
     action_noise_std: float = 0.0
     """Std of Gaussian noise added to the policy's actions before the clip to [-1, 1]; 0 disables."""
+    mid_task_share: float = 0.0
+    """Curriculum: share of episodes that start with the ball resting on the tray in a later stage
+    (``mid_task_stages``) instead of with a throw. Training may use it; ``eval`` always throws (0)."""
+    mid_task_stages: tuple[int, ...] = (int(Stage.STABILIZE), int(Stage.MOVE_TO_TARGET),
+                                         int(Stage.HOVER_AT_TARGET), int(Stage.THROW_BACK))  # fmt: skip
+    """Stages a curriculum start is drawn from, uniformly."""
 
     def validate(self) -> None:
         for part in (self.sim, self.control, self.contact, self.task, self.termination, self.reward,
@@ -68,6 +74,10 @@ class EnvConfig:
             part.validate()
         if not (np.isfinite(self.action_noise_std) and self.action_noise_std >= 0.0):
             raise ConfigError(f"action_noise_std: must be >= 0, got {self.action_noise_std}")
+        if not 0.0 <= self.mid_task_share <= 1.0:
+            raise ConfigError(f"mid_task_share: must lie in [0, 1], got {self.mid_task_share}")
+        if not self.mid_task_stages or any(not 0 < s < NUM_STAGES for s in self.mid_task_stages):
+            raise ConfigError(f"mid_task_stages: need stage ids in 1..{NUM_STAGES - 1}, got {self.mid_task_stages}")
 
 
 @wp.kernel
@@ -144,6 +154,8 @@ class Env:
                                            device=self.wp_device)  # fmt: skip
         self.draws = throws.ResetDraws.allocate(n, self.wp_device)
         self.world_mask = wp.zeros(n + 1, dtype=wp.bool)
+        self.start_stage = zeros_i()
+        self.start_choices = wp.array(np.asarray(cfg.mid_task_stages, np.int32), dtype=wp.int32)
 
         # task state
         self.actions_in = wp.zeros((n, ACTION_DIM), dtype=wp.float32)
@@ -215,28 +227,33 @@ class Env:
         sc, n = self.scene, self.num_envs
         self.sampler.launch(flags, self.draws)
         d = self.draws
-        mjw = self.mjw
-        for s in (sc.state_0, sc.state_1):
-            wp.launch(
-                reset_k.apply_world_resets,
-                dim=n,
-                inputs=[flags, d.joint_q0, d.ball_pos, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
-                        d.gravity, self.ball_mass0,
-                        self.ball_inertia0, self.ball_invweight0, sc.coords_per_world, sc.dofs_per_world,
-                        sc.ball_coord, sc.ball_dof, self.mjc_ball_body, self.mjc_ball_geom, self.mjc_tray_geom],
-                outputs=[s.joint_q, s.joint_qd, sc.joint_target, sc.action, self.prev_action, self.episode_step,
-                         sc.restitution, sc.friction, sc.ball_mass, sc.gravity, self.world_mask, mjw.opt.gravity,
-                         mjw.geom_friction, mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia,
-                         mjw.body_invweight0],
-            )  # fmt: skip
-        s = sc.state_0
+        mjw, s = self.mjw, sc.state_0
+        wp.launch(
+            reset_k.apply_world_resets,
+            dim=n,
+            inputs=[flags, d.joint_q0, d.ball_pos, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
+                    d.gravity, self.ball_mass0, self.ball_inertia0, self.ball_invweight0, sc.coords_per_world,
+                    sc.dofs_per_world, sc.ball_coord, sc.ball_dof, self.mjc_ball_body, self.mjc_ball_geom,
+                    self.mjc_tray_geom],
+            outputs=[s.joint_q, s.joint_qd, sc.joint_target, sc.action, self.prev_action, self.episode_step,
+                     sc.restitution, sc.friction, sc.ball_mass, sc.gravity, self.world_mask, mjw.opt.gravity,
+                     mjw.geom_friction, mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
+        )  # fmt: skip
         newton.eval_fk(sc.model, s.joint_q, s.joint_qd, s)
+        wp.launch(
+            reset_k.place_mid_task_starts,
+            dim=n,
+            inputs=[flags, self.cfg.mid_task_share, self.seed, self.sampler.reset_count, self.start_choices, s.body_q,
+                    sc.bodies_per_world, sc.tray_body, self.cfg.task.ball_radius, sc.coords_per_world,
+                    sc.dofs_per_world, sc.ball_coord, sc.ball_dof],
+            outputs=[self.start_stage, s.joint_q, s.joint_qd, d.target],
+        )  # fmt: skip
         sc.solver.reset(s, self.world_mask, flags=newton.StateFlags.NONE)
         sc.read_state()
         wp.launch(
             stage_k.reset_stages,
             dim=n,
-            inputs=[flags, sc.ball_pos],
+            inputs=[flags, sc.ball_pos, self.start_stage],
             outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.throw_miss],
         )
 

@@ -639,30 +639,12 @@ def resolve_device(device: str | None) -> str:
     return f"cuda:{index}"
 
 
-def _env_config(env_module, robot: str):
-    """The env's config with ``robot`` set. The env's EnvConfig is written alongside this runner; this reads
-    either a ``robot`` field or a nested ``sim: SimConfig``, whichever it has."""
-    env_config_cls = getattr(env_module, "EnvConfig", None)
-    if env_config_cls is None:
-        return None
-    cfg = env_config_cls()
-    names = {f.name for f in fields(cfg)} if dataclasses.is_dataclass(cfg) else set()
-    if "robot" in names:
-        return dataclasses.replace(cfg, robot=robot)
-    if "sim" in names and dataclasses.is_dataclass(cfg.sim) and hasattr(cfg.sim, "robot"):
-        return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=robot))
-    if robot != SimConfig().robot:
-        raise TrainSetupError(f"--robot {robot}: this env's config has no robot field")
-    return cfg
+def create_env(num_envs: int, device: str, seed: int, robot: str, mid_task_share: float = 0.0):
+    """The task env for ``robot`` with the training curriculum; tests replace this function."""
+    from nonprehensile.env import EnvConfig, make_env
 
-
-def create_env(num_envs: int, device: str, seed: int, robot: str):
-    """The task env (``nonprehensile.env.make_env``) for ``robot``; tests replace this function."""
-    try:
-        from nonprehensile import env as env_module
-    except ImportError as e:
-        raise TrainSetupError(f"the training environment cannot be loaded (nonprehensile.env: {e})") from None
-    return env_module.make_env(num_envs, device, seed, _env_config(env_module, robot))
+    cfg = EnvConfig(sim=SimConfig(robot=robot), mid_task_share=mid_task_share)
+    return make_env(num_envs, device, seed, cfg)
 
 
 def _check_run_name(name: str) -> None:
@@ -760,7 +742,7 @@ def train(
             )
 
     seed_everything(seed)
-    env = create_env(envs, device, seed + done_iterations, robot)
+    env = create_env(envs, device, seed + done_iterations, robot, mid_task_share=runner_cfg.mid_task_share)
     try:
         run_info = {"name": run_dir.name, "seed": seed, "num_envs": envs, "device": device, "robot": robot}
         runner = Runner(env, ppo_cfg, runner_cfg, run_dir, run_info=run_info, console=console)

@@ -311,7 +311,11 @@ class Task:
         wp.launch(
             stages.reset_stages,
             dim=self.n,
-            inputs=[wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32), d["ball_pos"]],
+            inputs=[
+                wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32),
+                d["ball_pos"],
+                wp.zeros(self.n, dtype=wp.int32),
+            ],
             outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.throw_miss],
         )
 

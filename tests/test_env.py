@@ -115,3 +115,20 @@ def test_bench_bad_input_is_one_line():
         assert "Traceback" not in result.output
         lines = [ln for ln in result.output.strip().splitlines() if ln.startswith("error:")]
         assert len(lines) == 1, result.output
+
+
+def test_mid_task_starts_put_the_ball_on_the_tray_in_the_drawn_stage():
+    cfg = EnvConfig(mid_task_share=1.0, mid_task_stages=(int(Stage.THROW_BACK),))
+    env = make_env(3, seed=5, config=cfg)
+    obs = env.reset()
+    assert torch.all(env.stage_t == Stage.THROW_BACK)
+    assert torch.all(obs[:, OBS["stage_onehot"]].argmax(dim=1) == Stage.THROW_BACK)
+    v = env.scene.views
+    normal_gap = (v.ball_pos - v.tray_pos)[:, 2] - 0.04  # the initial tray is level
+    assert torch.all(normal_gap.abs() < 0.003)
+    assert torch.all(v.ball_vel.norm(dim=1) < 1e-6)
+    # a plain env throws every time
+    plain = make_env(3, seed=5)
+    plain.reset()
+    assert torch.all(plain.stage_t == Stage.CATCH)
+    assert torch.all(plain.scene.views.ball_pos[:, 0] > 2.0)

@@ -21,9 +21,9 @@ def toy_env(monkeypatch):
     """Replace the task env with the toy env; record what the command asked for."""
     made.clear()
 
-    def create_env(num_envs, device, seed, robot, **kw):
+    def create_env(num_envs, device, seed, robot, mid_task_share=0.0, **kw):
         env = ToyReachEnv(num_envs, device=device, seed=seed, **kw)
-        env.robot, env.seed = robot, seed
+        env.robot, env.seed, env.mid_task_share = robot, seed, mid_task_share
         made.append(env)
         return env
 
@@ -86,7 +86,7 @@ def test_train_resume_continues_the_run(tmp_path, toy_env):
 
 
 def test_train_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, toy_env, monkeypatch):
-    monkeypatch.setattr(runner, "create_env", lambda *a: toy_env(*a, interrupt_at=30))  # iteration 2 of 24 steps
+    monkeypatch.setattr(runner, "create_env", lambda *a, **_: toy_env(*a, interrupt_at=30))  # iteration 2 of 24 steps
     result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "c")
     assert result.exit_code == 130, result.output
     assert "Traceback" not in result.output and "interrupted at iteration 1" in result.output
