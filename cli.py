@@ -82,6 +82,79 @@ def train(
         raise typer.Exit(code=130)
 
 
+_CHECKPOINT_HELP = "Checkpoint file (default: the policy shipped in nonprehensile/assets/policy.pt)."
+
+
+@app.command()
+def play(
+    checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
+    envs: int = typer.Option(None, help="Simulated worlds (default: enough for --worlds)."),
+    worlds: str = typer.Option("0", help="Comma-separated indices of the worlds to show."),
+    log_rerun: bool = typer.Option(
+        False, "--log-rerun", help="Stream to a spawned Rerun viewer (no display: write play.rrd instead)."
+    ),
+    rrd: str = typer.Option(None, help="Write the Rerun recording to this .rrd file."),
+    usd: str = typer.Option(None, help="Write the shown worlds as a USD stage (.usd, .usda or .usdc)."),
+    episodes: int = typer.Option(1, help="Stop when every shown world has finished this many episodes."),
+    max_steps: int = typer.Option(None, help="Stop after this many control steps (default: episodes x time-out)."),
+    device: str = typer.Option(None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)."),
+    seed: int = typer.Option(0, help="Seed of the throws (offset from the training seeds)."),
+) -> None:
+    """Run a policy (its deterministic mean action) and show selected worlds: robot, tray, ball and its trail,
+    launch point, target, release point, the stage and every reward term, in Rerun and/or as a USD stage."""
+    from nonprehensile import evaluate, runner, viz
+
+    try:
+        indices = [int(s) for s in worlds.split(",") if s.strip()]
+    except ValueError:
+        fail(f"--worlds must be a comma-separated list of world indices, got {worlds!r}")
+    try:
+        viz.play(checkpoint=checkpoint, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
+                 episodes=episodes, device=device, seed=seed, max_steps=max_steps)  # fmt: skip
+    except (evaluate.EvalError, runner.CheckpointError, runner.TrainSetupError) as e:
+        fail(str(e))
+
+
+@app.command(name="eval")
+def eval_(
+    checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
+    episodes: int = typer.Option(1000, help="Episodes (throws) to count."),
+    seed: int = typer.Option(0, help="Seed of the throws (offset by 1,000,000 from the training seeds)."),
+    json_out: str = typer.Option(None, "--json", help="Also write the results to this JSON file."),
+    envs: int = typer.Option(
+        None, help="Simulated worlds (default: 1024 on a GPU, 16 on the CPU; at most --episodes)."
+    ),
+    device: str = typer.Option(None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)."),
+) -> None:
+    """Deterministic episodes of a policy: the share of throws reaching each stage and the full sequence with 95%
+    Wilson intervals, episode ends by cause, and how close the thrown-back ball comes to its launch point."""
+    from nonprehensile import evaluate, runner
+
+    try:
+        evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
+                          json_out=json_out)  # fmt: skip
+    except (evaluate.EvalError, runner.CheckpointError, runner.TrainSetupError) as e:
+        fail(str(e))
+
+
+@app.command()
+def export(
+    checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
+    fmt: str = typer.Option(..., "--format", help="onnx or torchscript."),
+    out: str = typer.Option(None, help="Output file (default: next to the checkpoint, .onnx / .torchscript.pt)."),
+) -> None:
+    """Export the deterministic policy (Softsign mean action) with its observation layout, action scaling, control
+    rate, robot and joint limits as metadata."""
+    from nonprehensile import evaluate, runner
+    from nonprehensile import export as export_mod
+
+    try:
+        path = export_mod.export(checkpoint=checkpoint, fmt=fmt, out=out)
+    except (evaluate.EvalError, runner.CheckpointError) as e:
+        fail(str(e))
+    typer.echo(f"wrote {path}")
+
+
 def main() -> None:  # pragma: no cover - console entry for `python cli.py`
     app()
 

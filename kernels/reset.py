@@ -107,12 +107,15 @@ def count_episode_ends(
     reached_out: wp.array(dtype=wp.int32),
     throw_miss_sum_out: wp.array(dtype=wp.float32),
     throw_count_out: wp.array(dtype=wp.int32),
+    # Out (per world, the episode that ended last; the reset clears the live values):
+    last_throw_miss_out: wp.array(dtype=wp.float32),
 ):
     """For each episode that ends this step: which stages it reached (C always; stage k once stage k−1
     was completed) and, where the ball was thrown back, how close its flight came to the launch point."""
     w = wp.tid()
     if done[w] == 0:
         return
+    last_throw_miss_out[w] = throw_miss[w]
     mask = completed_mask[w]
     wp.atomic_add(reached_out, 0, 1)
     for k in range(1, num_stages):

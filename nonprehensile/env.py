@@ -189,6 +189,7 @@ class Env:
         self.reached_count = zeros_i(NUM_STAGES)
         self.throw_miss_sum = wp.zeros(1, dtype=wp.float32)
         self.throw_count = zeros_i(1)
+        self.last_throw_miss = wp.full(n, -1.0, dtype=wp.float32)
 
         # MuJoCo Warp indices of the ball and tray (same in every world) and the ball's nominal constants
         solver = sc.solver
@@ -215,6 +216,9 @@ class Env:
         self.cause_t = t(self.cause)
         self.success_t = t(self.success)
         self.throw_miss_t = t(self.throw_miss)
+        self.last_throw_miss_t = t(self.last_throw_miss)
+        """(N,) closest approach of the thrown-back flight to the launch point in each world's last finished
+        episode, m (−1: no throw); ``throw_miss_t`` is the live value, cleared when the world resets."""
         self.target_t = t(self.draws.target)
         self.launch_point_t = t(self.draws.ball_pos)
         self.v_req_t = t(self.draws.v_req)
@@ -312,7 +316,7 @@ class Env:
             reset_k.count_episode_ends,
             dim=n,
             inputs=[self.done, self.completed_mask, self.throw_miss, NUM_STAGES],
-            outputs=[self.reached_count, self.throw_miss_sum, self.throw_count],
+            outputs=[self.reached_count, self.throw_miss_sum, self.throw_count, self.last_throw_miss],
         )
         self._reset_worlds(self.done)
         self._observe(self.done)

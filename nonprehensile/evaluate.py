@@ -1,0 +1,368 @@
+"""``nonprehensile eval``: deterministic policy episodes on evaluation seeds, per-stage success rates with 95%
+Wilson intervals, episode ends by cause and the throw-back accuracy.
+
+Every episode starts with a throw (the env's reset throws). ``episodes`` are counted exactly and without a bias
+towards short episodes: world w contributes its first ``episodes // N`` (+1 for the first ``episodes % N``
+worlds) episodes and whatever it plays after its quota is ignored; taking the first episodes to end over all
+worlds would favour early failures. The env seed is ``seed + EVAL_SEED_OFFSET``, far from the training seeds
+(the run's seed plus the iterations done).
+
+The JSON file (``--json``) holds::
+
+    checkpoint        str    the checkpoint evaluated
+    robot             str    the robot it was trained for (the checkpoint's run record)
+    layout_version    str    observation layout of the checkpoint
+    episodes          int    episodes counted (= --episodes)
+    worlds            int    simulated worlds
+    seed, env_seed    int    --seed, and the env seed it gives (seed + 1_000_000)
+    device            str
+    control_steps     int    control steps simulated (per world)
+    wall_time_s       float
+    stages            {label: {reached: int, rate: float, ci95: [lo, hi]}} for C, S, H, MT, HT, TB: the share of
+                      throws whose episode reached the stage (C: all of them)
+    success           {count: int, rate: float, ci95: [lo, hi]}: the whole sequence, throw back included
+    ends              {label: {count: int, rate: float}}: how the episodes ended, one of each Termination cause
+                      (non_finite … throw_failed), success or time_out; the counts add up to ``episodes``
+    throw_back        {throws: int, median_m, p90_m, mean_m: float | null}: closest approach of the
+                      thrown-back ball's free flight to its launch point, over the episodes where the ball left
+                      the tray in TB; null without throws
+    episode_length_s  {mean: float, median: float}
+Rates are shares in [0, 1].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+import warp as wp
+from rich.console import Console
+from rich.table import Table
+
+from nonprehensile import runner
+from nonprehensile.kernels.terminations import Termination
+from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
+
+EVAL_SEED_OFFSET = 10**6
+"""Added to ``--seed`` for the env: training seeds are small (the run's seed plus its iterations)."""
+SHIPPED_POLICY = "policy.pt"
+"""File name of the policy shipped in ``nonprehensile/assets``."""
+CPU_DEFAULT_ENVS = 16
+GPU_DEFAULT_ENVS = 1024
+
+
+class EvalError(ValueError):
+    """Bad input (a flag, a path); the CLI prints one line."""
+
+
+# --- inputs shared by play, eval and export ------------------------------------------------------------------------
+
+
+def shipped_policy() -> Path | None:
+    """The policy shipped with the package (``nonprehensile/assets/policy.pt``), or None where there is none."""
+    path = resources.files("nonprehensile.assets").joinpath(SHIPPED_POLICY)
+    return Path(str(path)) if path.is_file() else None
+
+
+def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
+    """``--checkpoint``, or the shipped policy when not given; EvalError with one line if there is none."""
+    if checkpoint is not None:
+        return Path(checkpoint)
+    path = shipped_policy()
+    if path is None:
+        raise EvalError(
+            "no policy ships with this install yet (nonprehensile/assets/policy.pt); "
+            "pass --checkpoint runs/<run>/checkpoints/model_XXXXXX.pt"
+        )
+    return path
+
+
+def checkpoint_robot(ckpt: dict) -> str:
+    """The robot a checkpoint was trained for (its run record; iiwa7 where it says nothing)."""
+    run = ckpt.get("run") or {}
+    return str(run.get("robot") or "iiwa7")
+
+
+def check_writable(path: str | Path, flag: str) -> Path:
+    """``path`` can be written (an existing file we may overwrite, or a new file in an existing, writable
+    folder); EvalError naming ``flag`` otherwise. Checked before any simulation starts."""
+    path = Path(path)
+    if path.is_dir():
+        raise EvalError(f"{flag} {path}: is a folder, not a file")
+    if path.exists():
+        if not os.access(path, os.W_OK):
+            raise EvalError(f"{flag} {path}: the file is not writable")
+        return path
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise EvalError(f"{flag} {path}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise EvalError(f"{flag} {path}: the folder {parent} is not writable")
+    return path
+
+
+def env_config(robot: str):
+    """The env config play and eval run with: the training defaults for ``robot`` (tests shorten episodes)."""
+    from nonprehensile.env import EnvConfig
+
+    cfg = EnvConfig()
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=robot))
+
+
+def default_envs(device: str) -> int:
+    return GPU_DEFAULT_ENVS if device.startswith("cuda") else CPU_DEFAULT_ENVS
+
+
+# --- statistics ----------------------------------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval of a binomial share (95% for the default z); (0, 1) without trials."""
+    if trials <= 0:
+        return 0.0, 1.0
+    p = successes / trials
+    z2 = z * z
+    denom = 1.0 + z2 / trials
+    centre = (p + z2 / (2.0 * trials)) / denom
+    half = z * math.sqrt(p * (1.0 - p) / trials + z2 / (4.0 * trials * trials)) / denom
+    lo = 0.0 if successes <= 0 else max(0.0, centre - half)
+    hi = 1.0 if successes >= trials else min(1.0, centre + half)
+    return lo, hi
+
+
+class EpisodeTracker:
+    """Per-world values of the episodes that end at each step, on the env's device without a host sync.
+
+    The env resets finished worlds inside ``step``; this reads what survives the reset:
+    ``cause`` and ``success`` (written by the termination kernel, not touched by the reset), the step's
+    ``stage_prev`` and ``completed`` (the highest stage reached = max over the episode's steps of the stage
+    after the update), and the throw-back closest approach of the episode that ended
+    (``env.last_throw_miss_t``)."""
+
+    def __init__(self, env):
+        self.env = env
+        n, dev = env.num_envs, env.device
+        t = wp.to_torch
+        self._stage_prev = t(env.stage_prev)
+        self._completed = t(env.completed)
+        self._throw_result = t(env.throw_result)
+        self.max_reached = torch.zeros(n, dtype=torch.int64, device=dev)
+        self.length = torch.zeros(n, dtype=torch.int64, device=dev)
+
+    def update(self, done: torch.Tensor, time_out: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Call right after each ``env.step``; (N,) tensors of the episode that ended, valid where ``done``:
+        ``reached`` (highest stage id), ``cause`` (Termination id), ``success``, ``time_out`` (bool),
+        ``throw_miss`` (m, -1 without a throw) and ``length`` (control steps)."""
+        env = self.env
+        completed = self._completed.long()
+        reached_now = torch.maximum(
+            self._stage_prev.long(), torch.where(completed >= 0, (completed + 1).clamp(max=NUM_STAGES - 1), 0)
+        )
+        self.max_reached = torch.maximum(self.max_reached, reached_now)
+        self.length += 1
+
+        threw = done & (self._throw_result != 0)
+        out = {
+            "reached": self.max_reached.clone(),
+            "cause": env.cause_t.long(),
+            "success": env.success_t != 0,
+            "time_out": time_out.clone(),
+            "throw_miss": torch.where(threw, env.last_throw_miss_t, -1.0).float(),
+            "length": self.length.clone(),
+        }
+        self.max_reached = torch.where(done, 0, self.max_reached)
+        self.length = torch.where(done, 0, self.length)
+        return out
+
+
+# --- the evaluation ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class EpisodeRecords:
+    """One entry per counted episode (NumPy, host)."""
+
+    reached: np.ndarray
+    cause: np.ndarray
+    success: np.ndarray
+    time_out: np.ndarray
+    throw_miss: np.ndarray
+    length: np.ndarray
+
+
+def run_episodes(env, actor, episodes: int, max_steps: int | None = None) -> tuple[EpisodeRecords, int]:
+    """Deterministic episodes (the actor's mean action) until every world has played its quota; returns the
+    records and the control steps simulated."""
+    n, dev = env.num_envs, env.device
+    quota = torch.full((n,), episodes // n, dtype=torch.int64, device=dev)
+    quota[: episodes % n] += 1
+    q_max = int(quota.max())
+    if max_steps is None:
+        max_steps = q_max * int(env.cfg.termination.time_out_steps) + 1
+    rows = torch.arange(n, device=dev)
+    count = torch.zeros(n, dtype=torch.int64, device=dev)
+    keys = ("reached", "cause", "success", "time_out", "throw_miss", "length")
+    store = {
+        "reached": torch.zeros((n, q_max), dtype=torch.int64, device=dev),
+        "cause": torch.zeros((n, q_max), dtype=torch.int64, device=dev),
+        "success": torch.zeros((n, q_max), dtype=torch.bool, device=dev),
+        "time_out": torch.zeros((n, q_max), dtype=torch.bool, device=dev),
+        "throw_miss": torch.full((n, q_max), -1.0, device=dev),
+        "length": torch.zeros((n, q_max), dtype=torch.int64, device=dev),
+    }
+    tracker = EpisodeTracker(env)
+    obs = env.reset()
+    steps = 0
+    with torch.inference_mode():
+        while steps < max_steps:
+            obs, _, done, time_out, _ = env.step(actor(obs))
+            steps += 1
+            ended = tracker.update(done, time_out)
+            keep = done & (count < quota)
+            col = count.clamp(max=q_max - 1)
+            for k in keys:
+                store[k][rows, col] = torch.where(keep, ended[k].to(store[k].dtype), store[k][rows, col])
+            count += keep.long()
+            if steps % 32 == 0 and bool((count >= quota).all()):  # one host sync every 32 steps
+                break
+    counted = count.cpu().numpy()
+    if (counted < quota.cpu().numpy()).any():
+        raise EvalError(f"the episodes did not end within {max_steps} control steps ({int(counted.sum())} counted)")
+    mask = np.arange(q_max)[None, :] < counted[:, None]
+    host = {k: store[k].cpu().numpy()[mask] for k in keys}
+    return EpisodeRecords(**host), steps
+
+
+def summarize(records: EpisodeRecords, control_dt: float) -> dict:
+    """The statistics of the JSON file (module docstring) from the per-episode records."""
+    n = int(records.reached.shape[0])
+    stages = {}
+    for stage in Stage:
+        k = int((records.reached >= stage).sum())
+        stages[STAGE_LABELS[stage]] = {"reached": k, "rate": k / n, "ci95": list(wilson_interval(k, n))}
+    wins = int(records.success.sum())
+    ends = {}
+    for cause in list(Termination)[1:]:
+        c = int((records.cause == cause).sum())
+        ends[cause.name.lower()] = {"count": c, "rate": c / n}
+    t_out = int(records.time_out.sum())
+    ends["success"] = {"count": wins, "rate": wins / n}
+    ends["time_out"] = {"count": t_out, "rate": t_out / n}
+    misses = records.throw_miss[records.throw_miss >= 0.0].astype(np.float64)
+    if misses.size:
+        throw = {
+            "throws": int(misses.size),
+            "median_m": float(np.median(misses)),
+            "p90_m": float(np.percentile(misses, 90)),
+            "mean_m": float(misses.mean()),
+        }
+    else:
+        throw = {"throws": 0, "median_m": None, "p90_m": None, "mean_m": None}
+    lengths = records.length.astype(np.float64) * control_dt
+    return {
+        "stages": stages,
+        "success": {"count": wins, "rate": wins / n, "ci95": list(wilson_interval(wins, n))},
+        "ends": ends,
+        "throw_back": throw,
+        "episode_length_s": {"mean": float(lengths.mean()), "median": float(np.median(lengths))},
+    }
+
+
+def evaluate(
+    *,
+    checkpoint: str | Path | None = None,
+    episodes: int = 1000,
+    seed: int = 0,
+    envs: int | None = None,
+    device: str | None = None,
+    json_out: str | Path | None = None,
+    config=None,
+    console: Console | None = None,
+) -> dict:
+    """``nonprehensile eval``: check the inputs (EvalError / CheckpointError / TrainSetupError, nothing run yet),
+    run ``episodes`` deterministic episodes, print a table, write ``json_out``; returns the JSON's dict."""
+    console = console or Console()
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no module-load lines among the results
+    if episodes < 1:
+        raise EvalError(f"--episodes must be at least 1, got {episodes}")
+    if envs is not None and envs < 1:
+        raise EvalError(f"--envs must be at least 1, got {envs}")
+    if json_out is not None:
+        check_writable(json_out, "--json")
+    path = resolve_checkpoint(checkpoint)
+    ckpt = runner.read_checkpoint(path)
+    robot = checkpoint_robot(ckpt)
+    device = runner.resolve_device(device)
+    actor = runner.load_policy(path, device)
+    num_envs = min(envs or default_envs(device), episodes)
+    cfg = config if config is not None else env_config(robot)
+
+    from nonprehensile.env import make_env
+
+    env_seed = seed + EVAL_SEED_OFFSET
+    env = make_env(num_envs, device, env_seed, cfg)
+    t0 = time.perf_counter()
+    records, steps = run_episodes(env, actor, episodes)
+    wall = time.perf_counter() - t0
+    result = {
+        "checkpoint": str(path),
+        "robot": robot,
+        "layout_version": ckpt["layout_version"],
+        "episodes": episodes,
+        "worlds": num_envs,
+        "seed": seed,
+        "env_seed": env_seed,
+        "device": device,
+        "control_steps": steps,
+        "wall_time_s": wall,
+        **summarize(records, env.control_dt),
+    }
+    print_report(result, console)
+    if json_out is not None:
+        Path(json_out).write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def print_report(r: dict, console: Console) -> None:
+    title = f"{r['episodes']} episodes of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds)"
+    table = Table(title=title, title_justify="left")
+    table.add_column("stage reached")
+    table.add_column("episodes", justify="right")
+    table.add_column("rate", justify="right")
+    table.add_column("95% CI", justify="right")
+    for label, s in r["stages"].items():
+        lo, hi = s["ci95"]
+        table.add_row(label, str(s["reached"]), f"{s['rate']:.3f}", f"[{lo:.3f}, {hi:.3f}]")
+    s = r["success"]
+    table.add_row("success", str(s["count"]), f"{s['rate']:.3f}", f"[{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}]")
+    console.print(table)
+    ends = Table(title="episode ends", title_justify="left")
+    ends.add_column("end")
+    ends.add_column("episodes", justify="right")
+    ends.add_column("rate", justify="right")
+    for label, e in r["ends"].items():
+        if e["count"]:
+            ends.add_row(label, str(e["count"]), f"{e['rate']:.3f}")
+    console.print(ends)
+    tb = r["throw_back"]
+    if tb["throws"]:
+        console.print(
+            f"throw back: {tb['throws']} throws, closest approach to the launch point median {tb['median_m']:.3f} m, "
+            f"90th percentile {tb['p90_m']:.3f} m",
+            highlight=False,
+        )
+    else:
+        console.print("throw back: no episode reached the throw", highlight=False)
+    console.print(
+        f"mean episode {r['episode_length_s']['mean']:.2f} s; {r['control_steps']} control steps in "
+        f"{r['wall_time_s']:.1f} s (seed {r['seed']}, env seed {r['env_seed']})",
+        highlight=False,
+    )

@@ -1,0 +1,150 @@
+"""`nonprehensile eval`: Wilson intervals, the per-episode tracker (by hand and against the env's own counters), the
+JSON fields, and bad input as one line with a non-zero exit."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
+from test_viz import short_config
+
+from nonprehensile import evaluate
+from nonprehensile.env import make_env
+from nonprehensile.kernels.terminations import Termination
+from nonprehensile.layout import NUM_STAGES, STAGE_LABELS
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return make_checkpoint(tmp_path_factory.mktemp("ckpt") / "model_000000.pt")
+
+
+def test_wilson_interval_hand_values():
+    lo, hi = evaluate.wilson_interval(5, 10)
+    assert (lo, hi) == pytest.approx((0.236593, 0.763407), abs=1e-6)
+    lo, hi = evaluate.wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(3.841459 / 13.841459, abs=1e-6)  # z² / (n + z²)
+    lo, hi = evaluate.wilson_interval(10, 10)
+    assert hi == 1.0 and lo == pytest.approx(10 / 13.841459, abs=1e-6)
+    assert evaluate.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+class FakeEnv:
+    """The buffers EpisodeTracker reads, set by hand for each step."""
+
+    def __init__(self, n: int):
+        self.num_envs, self.device = n, torch.device("cpu")
+        i32 = wp.int32
+        self.stage_prev = wp.zeros(n, dtype=i32, device="cpu")
+        self.completed = wp.full(n, -1, dtype=i32, device="cpu")
+        self.throw_result = wp.zeros(n, dtype=i32, device="cpu")
+        self.cause_t = torch.zeros(n, dtype=torch.int32)
+        self.success_t = torch.zeros(n, dtype=torch.int32)
+        self.last_throw_miss_t = torch.full((n,), -1.0)
+
+    def set(self, stage_prev, completed, throw_result=(0, 0, 0), cause=(0, 0, 0), success=(0, 0, 0), throws=()):
+        wp.to_torch(self.stage_prev)[:] = torch.tensor(stage_prev)
+        wp.to_torch(self.completed)[:] = torch.tensor(completed)
+        wp.to_torch(self.throw_result)[:] = torch.tensor(throw_result)
+        self.cause_t[:] = torch.tensor(cause)
+        self.success_t[:] = torch.tensor(success)
+        for w, miss in throws:
+            self.last_throw_miss_t[w] = miss
+
+
+def test_tracker_keeps_what_the_in_step_reset_clears():
+    env = FakeEnv(3)
+    tracker = evaluate.EpisodeTracker(env)
+    no = torch.zeros(3, dtype=torch.bool)
+    # step 1: world 0 catches (C completed -> S), world 1 is in H, world 2 in TB
+    env.set((0, 2, 5), (0, -1, -1))
+    tracker.update(no, no)
+    # step 2: world 2 throws alone and succeeds (0.3 m from the launch point)
+    env.set((1, 2, 5), (-1, -1, 5), throw_result=(0, 0, 1), success=(0, 0, 1), throws=((2, 0.3),))
+    e = tracker.update(torch.tensor([False, False, True]), no)
+    assert int(e["reached"][2]) == 5 and bool(e["success"][2]) and int(e["length"][2]) == 2
+    assert float(e["throw_miss"][2]) == pytest.approx(0.3)
+    # step 3: world 1 completes H (-> MT) and, with world 0, ends on a failed throw in the same step; world 2
+    # restarted in C
+    env.set((1, 2, 0), (-1, 2, -1), throw_result=(2, 2, 0), cause=(8, 8, 0), throws=((0, 0.2), (1, 0.4)))
+    e = tracker.update(torch.tensor([True, True, False]), no)
+    assert e["reached"][:2].tolist() == [1, 3]
+    assert e["cause"][:2].tolist() == [Termination.THROW_FAILED] * 2 and not e["success"][:2].any()
+    assert e["throw_miss"][:2].tolist() == pytest.approx([0.2, 0.4])  # each episode its own value
+    assert e["length"].tolist()[:2] == [3, 3]
+    # step 4: world 2's new episode started from scratch
+    env.set((0, 0, 0), (-1, -1, -1))
+    e = tracker.update(torch.tensor([False, False, True]), torch.tensor([False, False, True]))
+    assert int(e["reached"][2]) == 0 and int(e["length"][2]) == 2 and bool(e["time_out"][2])
+    assert float(e["throw_miss"][2]) == -1.0
+
+
+def test_tracker_agrees_with_the_env_counters():
+    """Zero actions hold the home pose: some throws land on the tray (S) before the ball rolls off."""
+    n = 8
+    env = make_env(n, "cpu", evaluate.EVAL_SEED_OFFSET)
+    tracker = evaluate.EpisodeTracker(env)
+    env.reset()
+    reached = np.zeros(NUM_STAGES, dtype=int)
+    ends = np.zeros(len(env.end_count_labels), dtype=int)
+    actions = torch.zeros(n, 7)
+    for _ in range(280):
+        _, _, done, time_out, _ = env.step(actions)
+        e = tracker.update(done, time_out)
+        for w in torch.nonzero(done).flatten().tolist():
+            reached[: int(e["reached"][w]) + 1] += 1
+            ends[0] += 1
+            ends[int(e["cause"][w])] += 1 if int(e["cause"][w]) else 0
+    counters = env.episode_counters()
+    assert ends[0] >= n and reached[1] > 0  # a non-trivial check
+    assert reached.tolist() == counters["reached"].tolist()
+    labels = env.end_count_labels
+    end_count = counters["end_count"].tolist()
+    for cause in list(Termination)[1:]:
+        assert ends[cause] == end_count[labels.index(cause.name.lower())], cause
+    assert ends[0] == end_count[labels.index("episodes")]
+
+
+def test_eval_json_has_the_documented_fields(checkpoint, tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluate, "env_config", lambda robot: short_config(30))
+    out = tmp_path / "eval.json"
+    args = ("--checkpoint", str(checkpoint), "--episodes", "5", "--envs", "2", "--device", "cpu", "--json", str(out))
+    result = invoke("eval", *args)
+    assert result.exit_code == 0, result.output
+    assert "stage reached" in result.output and "95% CI" in result.output
+    r = json.loads(out.read_text())
+    keys = "checkpoint robot layout_version episodes worlds seed env_seed device control_steps wall_time_s"
+    keys += " stages success ends throw_back episode_length_s"
+    assert set(keys.split()) <= set(r)
+    assert r["episodes"] == 5 and r["worlds"] == 2 and r["env_seed"] == r["seed"] + 10**6
+    assert r["control_steps"] >= 3 * 30  # world 0 plays 3 episodes, world 1 two
+    assert list(r["stages"]) == list(STAGE_LABELS)
+    rates = [s["rate"] for s in r["stages"].values()]
+    assert rates[0] == 1.0 and rates == sorted(rates, reverse=True)
+    for s in [*r["stages"].values(), r["success"]]:
+        lo, hi = s["ci95"]
+        assert 0.0 <= lo <= s["rate"] <= hi <= 1.0
+    assert sum(e["count"] for e in r["ends"].values()) == 5
+    assert all(0.0 <= e["rate"] <= 1.0 for e in r["ends"].values())
+    assert set(r["ends"]) == {c.name.lower() for c in list(Termination)[1:]} | {"success", "time_out"}
+    assert r["ends"]["time_out"]["count"] == 5  # nothing ends a random policy's episode within 30 steps
+    assert r["episode_length_s"]["mean"] == pytest.approx(30 * 0.004)
+    assert r["throw_back"] == {"throws": 0, "median_m": None, "p90_m": None, "mean_m": None}
+
+
+def test_eval_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
+    ck = str(checkpoint)
+    assert_one_line_error(invoke("eval", "--checkpoint", ck, "--episodes", "0"), "--episodes")
+    missing = tmp_path / "model_000100.pt"
+    assert_one_line_error(invoke("eval", "--checkpoint", str(missing)), "no checkpoint")
+    bad = make_bad_layout_checkpoint(tmp_path / "bad" / "model_000001.pt")
+    assert_one_line_error(invoke("eval", "--checkpoint", str(bad)), "layout v0-48")
+    assert_one_line_error(invoke("eval", "--checkpoint", ck, "--json", str(tmp_path / "nope" / "e.json")), "--json")
+    assert_one_line_error(invoke("eval", "--checkpoint", ck, "--json", str(tmp_path)), "is a folder")
+    assert_one_line_error(invoke("eval", "--checkpoint", ck, "--device", "tpu"), "tpu")
+    monkeypatch.setattr(evaluate, "shipped_policy", lambda: None)
+    assert_one_line_error(invoke("eval"), "pass --checkpoint")
