@@ -15,6 +15,14 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _quiet_warp() -> None:
+    """Warp logs every module it loads; on the command line only its warnings are worth a line."""
+    import warp as wp
+
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+
+
 def fail(message: str) -> None:
     """One line on stderr, exit code 2, no traceback."""
     typer.echo(f"error: {message}", err=True)

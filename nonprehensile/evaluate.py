@@ -290,7 +290,6 @@ def evaluate(
     """``nonprehensile eval``: check the inputs (EvalError / CheckpointError / TrainSetupError, nothing run yet),
     run ``episodes`` deterministic episodes, print a table, write ``json_out``; returns the JSON's dict."""
     console = console or Console()
-    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no module-load lines among the results
     if episodes < 1:
         raise EvalError(f"--episodes must be at least 1, got {episodes}")
     if envs is not None and envs < 1:

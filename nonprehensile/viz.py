@@ -490,7 +490,6 @@ def play(
     ``max_steps`` control steps), logging them to Rerun and/or USD. Throws come from ``seed`` + EVAL_SEED_OFFSET
     (never seen in training)."""
     console = console or Console()
-    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no module-load lines among the results
     worlds = list(dict.fromkeys(int(w) for w in worlds))
     if not worlds:
         raise PlayError("--worlds needs at least one world index")

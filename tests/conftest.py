@@ -9,7 +9,7 @@ def pytest_addoption(parser):
 
 
 def pytest_configure(config):
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = "cuda:0" if config.getoption("--cuda") else "cpu"
     wp.set_device(device)
