@@ -37,11 +37,19 @@ def bench(
     steps: int = typer.Option(200, help="Timed control steps per configuration."),
     json_out: str = typer.Option(None, "--json", help="Also write the results to this JSON file."),
     train_envs: int = typer.Option(4096, help="Worlds for the training-iteration row (0 skips it)."),
+    deploy: bool = typer.Option(
+        False, "--deploy", help="Only time one deployment-runner cycle (estimation + ONNX) on one CPU core."
+    ),
 ) -> None:
     """Control steps per second of the simulated world: bare physics against physics + control law (and
     the full task step and a training iteration, where those exist), in one run, on one card."""
     from nonprehensile import bench as bench_mod
 
+    if deploy:
+        t = bench_mod.time_deploy_cycle()
+        typer.echo(f"deployment runner cycle on one CPU core: median {t['median_us']:.0f} µs, "
+                   f"99th percentile {t['p99_us']:.0f} µs (FRI cycle at 250 Hz: 4000 µs)")  # fmt: skip
+        return
     try:
         counts = [int(s) for s in envs.split(",") if s.strip()]
     except ValueError:
@@ -54,12 +62,17 @@ def bench(
 
 @app.command()
 def train(
-    envs: int = typer.Option(None, help="Simulated worlds (default: 4096 on a GPU, 16 on the CPU)."),
-    device: str = typer.Option(None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)."),
+    ctx: typer.Context,
+    envs: int = typer.Option(None, help="Simulated worlds per GPU / process (default: 4096 on a GPU, 16 on the CPU)."),
+    device: str = typer.Option(
+        None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu; under torchrun cuda:LOCAL_RANK)."
+    ),
     iterations: int = typer.Option(
         None, help="Iterations the run reaches in total (default: 5000, or a resumed run's own target)."
     ),
-    seed: int = typer.Option(None, help="Seed of the throws and the network (default: 1, or a resumed run's)."),
+    seed: int = typer.Option(
+        None, help="Seed of the throws and the network (default: 1, or a resumed run's); rank r adds 1000 r."
+    ),
     run_name: str = typer.Option(None, help="Run folder name under --log-dir (default: the date and time)."),
     resume: str = typer.Option(
         None, help="Continue from a run name, a run folder or a checkpoint file (model, optimizer, schedules, RNG)."
@@ -67,23 +80,31 @@ def train(
     robot: str = typer.Option("iiwa7", help="iiwa7 or iiwa14."),
     log_dir: str = typer.Option("runs", help="Folder that holds one folder per run."),
     save_interval: int = typer.Option(None, help="Iterations between checkpoints (default: 100)."),
+    gpus: int = typer.Option(
+        None,
+        help="Train on this many GPUs of this machine: starts torchrun with one process per GPU (--envs is per "
+        "GPU). Several machines: run torchrun yourself (README).",
+    ),
 ) -> None:
     """Train the policy with PPO: a run folder with config.json, checkpoints/ and TensorBoard events, a live view
-    of the per-stage progress, Ctrl-C to stop with a checkpoint, --resume to go on."""
-    from nonprehensile import runner
+    of the per-stage progress, Ctrl-C to stop with a checkpoint, --resume to go on. Under torchrun
+    (`torchrun --nproc-per-node K -m nonprehensile.cli train ...`) each process trains on its own GPU and worlds
+    with gradients averaged; rank 0 logs and writes."""
+    from nonprehensile import distributed, runner
 
+    options = dict(envs=envs, device=device, iterations=iterations, seed=seed, run_name=run_name, resume=resume,
+                   robot=robot, log_root=log_dir, save_interval=save_interval)  # fmt: skip
+    if gpus is not None:
+        try:
+            distributed.check_launch(gpus, device)
+            runner.check_train(**options)
+        except ValueError as e:
+            fail(str(e))
+        raise typer.Exit(code=distributed.launch(gpus, ["train", *distributed.forwarded_options(ctx)]))
     try:
-        result = runner.train(
-            envs=envs,
-            device=device,
-            iterations=iterations,
-            seed=seed,
-            run_name=run_name,
-            resume=resume,
-            robot=robot,
-            log_root=log_dir,
-            save_interval=save_interval,
-        )
+        result = runner.train(**options)
+    except distributed.QuietExit as e:  # a rank other than 0: rank 0 prints the error
+        raise typer.Exit(code=e.code) from None
     except (runner.TrainSetupError, runner.CheckpointError) as e:
         fail(str(e))
     if result.interrupted:
@@ -133,15 +154,35 @@ def eval_(
         None, help="Simulated worlds (default: 1024 on a GPU, 16 on the CPU; at most --episodes)."
     ),
     device: str = typer.Option(None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)."),
+    deploy_sim: bool = typer.Option(
+        False,
+        "--deploy-sim",
+        help="Run the deployment runner (ONNX policy, estimated state) in closed loop "
+        "against the simulator, beside the same throws with ideal observations.",
+    ),  # fmt: skip
+    tracker_rate: float = typer.Option(100.0, help="--deploy-sim: ball tracker rate, Hz."),
+    tracker_noise: float = typer.Option(0.005, help="--deploy-sim: tracker position noise (std), m."),
+    tracker_latency: float = typer.Option(0.010, help="--deploy-sim: tracker latency, s."),
+    encoder_noise: float = typer.Option(0.0, help="--deploy-sim: joint encoder noise (std), rad."),
+    velocity_filter: float = typer.Option(50.0, help="--deploy-sim: joint velocity low-pass cutoff, Hz."),
 ) -> None:
     """Deterministic episodes of a policy: the share of throws reaching each stage and the full sequence with 95%
-    Wilson intervals, episode ends by cause, and how close the thrown-back ball comes to its launch point."""
-    from nonprehensile import evaluate, runner
+    Wilson intervals, episode ends by cause, and how close the thrown-back ball comes to its launch point.
+    With --deploy-sim: the same for the deployment runner fed only what a robot and a tracker give."""
+    from nonprehensile import deploy, evaluate, runner
+    from nonprehensile.config import ConfigError
 
     try:
-        evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
-                          json_out=json_out)  # fmt: skip
-    except (evaluate.EvalError, runner.CheckpointError, runner.TrainSetupError) as e:
+        if deploy_sim:
+            sensing = deploy.SensingConfig(tracker_rate_hz=tracker_rate, tracker_noise_m=tracker_noise,
+                                           tracker_latency_s=tracker_latency, encoder_noise_rad=encoder_noise,
+                                           velocity_filter_hz=velocity_filter)  # fmt: skip
+            deploy.evaluate_deploy_sim(checkpoint, episodes=episodes, seed=seed, sensing=sensing, num_envs=envs,
+                                       device=device, json_out=json_out)  # fmt: skip
+        else:
+            evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
+                              json_out=json_out)  # fmt: skip
+    except (evaluate.EvalError, runner.CheckpointError, runner.TrainSetupError, ConfigError, deploy.DeployError) as e:
         fail(str(e))
 
 

@@ -111,6 +111,19 @@ def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dic
     }
 
 
+def time_deploy_cycle(cycles: int = 5000) -> dict:
+    """One deployment-runner cycle (state estimation + ONNX inference) on one CPU core, of an untrained
+    policy of the shipped shape (the weights do not change the time)."""
+    import tempfile
+    from pathlib import Path
+
+    from nonprehensile import deploy
+
+    with tempfile.TemporaryDirectory() as tmp:
+        onnx_path = deploy.export_untrained_policy(Path(tmp) / "policy.onnx")
+        return deploy.time_runner_cycle(onnx_path, cycles=cycles)
+
+
 def run(
     counts: list[int],
     device: str | None,

@@ -4,6 +4,10 @@ entropy coefficient of paper IV-G (SPEC section 8).
 
 The rollout (``act`` / ``record``) never reads a device value back to the host; ``update`` syncs once per
 minibatch (the KL decides the learning rate, a non-finite loss skips the step).
+
+With several ranks (``nonprehensile.distributed``) each holds the same network and its own rollout; the advantage
+normalization uses the statistics of all rollouts, and each minibatch's gradients, KL and non-finite flag are
+averaged over the ranks in one all-reduce before clipping, so every rank takes the same step.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import torch
 from torch import nn
 
 from nonprehensile.config import PPOConfig
+from nonprehensile.distributed import Distributed
 from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS, OBS_DIM
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -185,10 +190,11 @@ class RolloutStorage:
 class PPO:
     """The algorithm: ``act`` and ``record`` each control step, then ``compute_returns`` and ``update``."""
 
-    def __init__(self, cfg: PPOConfig, num_envs: int, device: torch.device | str):
+    def __init__(self, cfg: PPOConfig, num_envs: int, device: torch.device | str, dist: Distributed | None = None):
         cfg.validate()
         self.cfg = cfg
         self.device = torch.device(device)
+        self.dist = dist or Distributed()
         self.spec = NetworkSpec.from_config(cfg)
         self.policy = ActorCritic(self.spec, cfg.init_std, cfg.std_bounds).to(self.device)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.learning_rate)
@@ -284,13 +290,18 @@ class PPO:
         returns = s.returns.flatten(0, 1)
         advantages = s.advantages.flatten(0, 1)
         if cfg.normalize_advantages:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+            if self.dist.enabled:
+                adv_mean, adv_std = self.dist.mean_std(advantages)
+            else:
+                adv_mean, adv_std = advantages.mean(), advantages.std()
+            advantages = (advantages - adv_mean) / (adv_std + 1e-8)
         old_std = s.std
 
         batch = obs.shape[0]
         mb_size = max(1, batch // cfg.num_minibatches)
         sums = torch.zeros(5, device=self.device)  # surrogate, value, entropy, kl, clip fraction
         done_steps, skipped = 0, 0
+        params = list(policy.parameters())
         for _ in range(cfg.num_epochs):
             perm = torch.randperm(batch, device=self.device)
             for k in range(cfg.num_minibatches):
@@ -322,8 +333,12 @@ class PPO:
 
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
-                finite = torch.isfinite(loss) & torch.isfinite(grad_norm) & torch.isfinite(std).all()
+                loss_finite = torch.isfinite(loss)
+                if self.dist.enabled:  # one all-reduce: the rank-mean gradient, KL and share of non-finite losses
+                    kl, loss_bad = self.dist.average_gradients_(params, kl, (~loss_finite).float()).unbind()
+                    loss_finite = loss_bad == 0.0
+                grad_norm = nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+                finite = loss_finite & torch.isfinite(grad_norm) & torch.isfinite(std).all()
                 kl_value, ok = torch.stack((kl, finite.float())).tolist()  # the one sync per minibatch
                 if ok < 1.0:
                     self.optimizer.zero_grad(set_to_none=True)

@@ -21,9 +21,9 @@ Checkpoint format (a dict, ``torch.save``; loads with ``weights_only=True``)::
     network            NetworkSpec as a dict (sizes, activation, actor output)
     model, optimizer   state dicts of ActorCritic and Adam
     learning_rate, entropy_coef, skipped_updates           schedule and robustness state
-    iteration, target_iterations, env_steps
+    iteration, target_iterations, env_steps             env_steps: the worlds of all ranks
     ppo_config, runner_config                              the dataclasses as dicts
-    run                {name, seed, num_envs, device, robot}
+    run                {name, seed, num_envs (per rank), device (rank 0's), robot, ranks}
     rng                {torch, cuda (list), numpy (tuple, keys as a tensor), python}
     saved_at           ISO time
 """
@@ -54,6 +54,7 @@ from rich.table import Table
 
 from nonprehensile import __version__
 from nonprehensile.config import ConfigError, PPOConfig, RunnerConfig, SimConfig
+from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit, merge_rank_stats
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.ppo import PPO, ActorCritic, NetworkSpec, StageMLP
 
@@ -379,11 +380,13 @@ def _fmt(stats: dict, key: str, fmt: str) -> str:
 class _Display:
     """A live table on a terminal; one line every ``print_interval`` iterations otherwise (a log file)."""
 
-    def __init__(self, console: Console, print_interval: int):
+    def __init__(self, console: Console | None, print_interval: int):
         self.console, self.print_interval = console, print_interval
         self.live: Live | None = None
 
-    def __enter__(self) -> _Display:
+    def __enter__(self) -> _Display | None:
+        if self.console is None:  # a rank other than 0
+            return None
         if self.console.is_terminal:
             self.live = Live(Table(), console=self.console, refresh_per_second=4)
             self.live.__enter__()
@@ -429,6 +432,21 @@ class _Display:
 
 
 @contextlib.contextmanager
+def _sigint_sets_flag():
+    """Ctrl-C sets ``flag[0]`` instead of raising (several ranks: read at the end of the iteration, so that every
+    rank stops at the same one; one stopping alone would leave the others waiting in a collective)."""
+    flag = [False]
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: flag.__setitem__(0, True))
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
 def _defer_sigint():
     """Hold Ctrl-C back until the block ends, so a checkpoint never holds a half-done update."""
     if threading.current_thread() is not threading.main_thread() or (
@@ -463,7 +481,8 @@ class TrainResult:
 
 class Runner:
     """Runs PPO on an env that follows the contract in this module's docstring: rollouts, updates, logging and
-    checkpoints for one run folder."""
+    checkpoints for one run folder. With several ranks (``dist``), each runs one on its own env; rank 0 alone
+    writes and prints, and ``env_steps`` counts the worlds of all ranks."""
 
     def __init__(
         self,
@@ -474,6 +493,7 @@ class Runner:
         *,
         run_info: dict | None = None,
         console: Console | None = None,
+        dist: Distributed | None = None,
     ):
         runner_cfg.validate()
         self.env = env
@@ -481,8 +501,9 @@ class Runner:
         self.ppo_cfg, self.cfg = ppo_cfg, runner_cfg
         self.run_dir = Path(run_dir)
         self.run_info = dict(run_info or {})
-        self.console = console or Console()
-        self.algo = PPO(ppo_cfg, env.num_envs, self.device)
+        self.dist = dist or Distributed()
+        self.console = console or Console(quiet=not self.dist.is_main)
+        self.algo = PPO(ppo_cfg, env.num_envs, self.device, self.dist)
         self.iteration = 0
         """Iterations completed."""
         self.target_iterations = runner_cfg.num_iterations
@@ -515,8 +536,10 @@ class Runner:
         }
 
     def save(self, path: str | Path | None = None) -> Path:
+        """Write a checkpoint (rank 0 only; every rank holds the same state) and return its path."""
         path = Path(path) if path is not None else self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
-        save_atomic(self.checkpoint(), path)
+        if self.dist.is_main:
+            save_atomic(self.checkpoint(), path)
         return path
 
     def load(self, ckpt: dict | str | Path, *, restore_rng: bool = True) -> None:
@@ -540,21 +563,27 @@ class Runner:
 
     def learn(self, num_iterations: int | None = None) -> TrainResult:
         """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
-        resumed checkpoint's target). Ctrl-C writes a checkpoint and returns with ``interrupted=True``."""
+        resumed checkpoint's target). Ctrl-C writes a checkpoint and returns with ``interrupted=True`` (several
+        ranks: at the end of the iteration it came in)."""
         from torch.utils.tensorboard import SummaryWriter
 
         if num_iterations is not None:
             self.target_iterations = num_iterations
         start = self.iteration
-        env, algo, steps = self.env, self.algo, self.ppo_cfg.steps_per_env
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        writer = SummaryWriter(log_dir=str(self.run_dir), purge_step=start if self.resumed else None)
+        env, algo, steps, dist = self.env, self.algo, self.ppo_cfg.steps_per_env, self.dist
+        dist.broadcast_module_(algo.policy)  # a no-op after a resume (every rank loaded the same checkpoint)
+        total_envs = sum(dist.all_gather(env.num_envs))
+        writer = None
+        if dist.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            writer = SummaryWriter(log_dir=str(self.run_dir), purge_step=start if self.resumed else None)
         episode = EpisodeStats(env.num_envs, self.device, getattr(env, "info_vector_names", None))
         counters = EnvCounters(env)
         interrupted, last_saved, stats = False, None, {}
         t_start = time.perf_counter()
+        sigint = _sigint_sets_flag() if dist.enabled else contextlib.nullcontext([False])
         try:
-            with _Display(self.console, self.cfg.print_interval) as display:
+            with sigint as stop, _Display(self.console if dist.is_main else None, self.cfg.print_interval) as display:
                 obs = env.reset()
                 for it in range(start, self.target_iterations):
                     t0 = time.perf_counter()
@@ -573,7 +602,7 @@ class Runner:
                         losses = algo.update(it)
                     t2 = time.perf_counter()
                     self.iteration = it + 1
-                    self.env_steps += steps * env.num_envs
+                    self.env_steps += steps * total_envs
                     done_here = self.iteration - start
                     per_iteration = (time.perf_counter() - t_start) / done_here
                     stats = {
@@ -586,24 +615,38 @@ class Runner:
                         "perf/eta_s": per_iteration * (self.target_iterations - self.iteration),
                         "perf/env_steps": float(self.env_steps),
                     }
-                    for key, value in stats.items():
-                        if math.isfinite(value):
-                            writer.add_scalar(key, value, it)
+                    if dist.enabled:
+                        gathered = dist.all_gather((stats, stop[0]))
+                        stats = merge_rank_stats([s for s, _ in gathered])
+                        interrupted = any(flag for _, flag in gathered)
+                    if writer is not None:
+                        for key, value in stats.items():
+                            if math.isfinite(value):
+                                writer.add_scalar(key, value, it)
                     stats.update(iteration=self.iteration, target_iterations=self.target_iterations)
-                    display.show(stats, final=self.iteration == self.target_iterations)
-                    if self.iteration % self.cfg.save_interval == 0 or self.iteration == self.target_iterations:
+                    if display is not None:
+                        display.show(stats, final=self.iteration == self.target_iterations)
+                    if (
+                        interrupted
+                        or self.iteration % self.cfg.save_interval == 0
+                        or self.iteration == self.target_iterations
+                    ):
                         last_saved = self.save()
+                    if interrupted:
+                        break
         except KeyboardInterrupt:
             interrupted = True
             last_saved = self.save()
+        finally:
+            if writer is not None:
+                writer.close()
+        if interrupted:
             self.console.print(
                 f"interrupted at iteration {self.iteration}; checkpoint {last_saved}; "
                 f"resume with: nonprehensile train --resume {self.run_dir}",
                 highlight=False,
                 soft_wrap=True,
             )
-        finally:
-            writer.close()
         if last_saved is None:  # nothing to do (already at the target)
             last_saved = self.save()
         return TrainResult(
@@ -617,13 +660,14 @@ class Runner:
 _DEVICE_RE = re.compile(r"cuda(?::(\d+))?")
 
 
-def resolve_device(device: str | None) -> str:
-    """``cpu`` or ``cuda:N``; None picks cuda:0 where Warp and PyTorch both see a CUDA device, else the CPU."""
+def resolve_device(device: str | None, local_rank: int = 0) -> str:
+    """``cpu`` or ``cuda:N``; None picks ``cuda:<local_rank>`` where Warp and PyTorch both see a CUDA device, else
+    the CPU, and ``cuda`` alone means ``cuda:<local_rank>`` (the GPU torchrun gives the rank; 0 without it)."""
     import warp as wp
 
     cuda_ok = wp.is_cuda_available() and torch.cuda.is_available()
     if device is None:
-        return "cuda:0" if cuda_ok else "cpu"
+        device = "cuda" if cuda_ok else "cpu"
     d = device.strip().lower()
     if d == "cpu":
         return "cpu"
@@ -633,7 +677,8 @@ def resolve_device(device: str | None) -> str:
     if not cuda_ok:
         why = "Warp finds no CUDA driver" if not wp.is_cuda_available() else "this PyTorch build has no CUDA"
         raise TrainSetupError(f"device {device!r} is not available here ({why}); use --device cpu")
-    index, count = int(m.group(1) or 0), min(wp.get_cuda_device_count(), torch.cuda.device_count())
+    index = int(m.group(1)) if m.group(1) is not None else local_rank
+    count = min(wp.get_cuda_device_count(), torch.cuda.device_count())
     if index >= count:
         raise TrainSetupError(f"device {device!r} is not available: this machine has {count} CUDA device(s)")
     return f"cuda:{index}"
@@ -652,6 +697,20 @@ def _check_run_name(name: str) -> None:
         raise TrainSetupError(f"--run-name {name!r}: use letters, digits and . _ - + = @ only (no spaces or /)")
 
 
+@dataclass(frozen=True, kw_only=True)
+class _RunPlan:
+    """What rank 0 makes of the flags and the file system, the same for every rank."""
+
+    run_dir: Path
+    ppo_cfg: PPOConfig
+    runner_cfg: RunnerConfig
+    seed: int
+    done_iterations: int
+    target: int | None
+    ckpt: dict | None
+    ckpt_path: Path | None
+
+
 def train(
     *,
     envs: int | None = None,
@@ -666,15 +725,97 @@ def train(
     ppo_cfg: PPOConfig | None = None,
     console: Console | None = None,
     err_console: Console | None = None,
+    env_factory=None,
 ) -> TrainResult:
     """``nonprehensile train``: check every input (TrainSetupError / CheckpointError, nothing written yet), make
     or reuse the run folder, train. ``iterations`` is the total the run should reach (a resumed run keeps its
     target unless given). On resume the PPO config is the checkpoint's; the env seed is offset by the
-    iterations done so the resumed run does not replay its first throws."""
-    from nonprehensile.robots import get_robot
+    iterations done so the resumed run does not replay its first throws. ``env_factory`` (default
+    ``create_env``) makes the env.
 
+    Under torchrun (WORLD_SIZE > 1) every rank calls this with the same arguments: ``envs`` worlds per rank on
+    ``cuda:LOCAL_RANK`` (or the CPU), seeds offset by ``RANK_SEED_STRIDE * rank``; rank 0 reads the checkpoint,
+    decides and writes the run folder, the other ranks get its decisions and print nothing (an error there is
+    ``QuietExit``; rank 0 reports it)."""
+    dist = Distributed.from_environment()
+    if not dist.is_main:
+        console, err_console = Console(quiet=True), Console(stderr=True, quiet=True)
     console = console or Console()
     err_console = err_console or Console(stderr=True)
+    try:
+        _check_flags(envs, iterations, save_interval, robot, device, run_name, dist)
+        if dist.enabled:
+            device = resolve_device(device, dist.local_rank)
+            dist.init_process_group(device)
+        plan = dist.run_on_main(lambda: _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg))
+        device = resolve_device(device, dist.local_rank)  # after the checks that need no Warp (it prints a banner)
+
+        if envs is None:
+            envs = GPU_DEFAULT_ENVS if device.startswith("cuda") else CPU_DEFAULT_ENVS
+            if not device.startswith("cuda"):
+                err_console.print(
+                    f"warning: no CUDA device; training on the CPU with {envs} worlds (a smoke run; pass --envs to "
+                    "change)",
+                    highlight=False,
+                    soft_wrap=True,
+                )
+
+        rank_seed = plan.seed + RANK_SEED_STRIDE * dist.rank
+        seed_everything(rank_seed + plan.done_iterations)  # rank 0 of a resumed run then restores its RNG state
+        make_env = env_factory or create_env
+        env = make_env(
+            envs, device, rank_seed + plan.done_iterations, robot, mid_task_share=plan.runner_cfg.mid_task_share
+        )
+        try:
+            run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
+                        "robot": robot, "ranks": dist.world_size}  # fmt: skip
+            runner = Runner(env, plan.ppo_cfg, plan.runner_cfg, plan.run_dir, run_info=run_info, console=console,
+                            dist=dist)  # fmt: skip
+            if plan.ckpt is not None:
+                runner.load(plan.ckpt, restore_rng=dist.is_main)
+                runner.target_iterations = plan.target
+            if dist.is_main:
+                _write_run_config(runner, plan.ckpt_path)
+            where = f"{envs} worlds on {device}" + (
+                f", the same on each of {dist.world_size} ranks" if dist.enabled else ""
+            )
+            console.print(f"run folder {plan.run_dir} ({where})", highlight=False, soft_wrap=True)
+            return runner.learn(runner.target_iterations)
+        finally:
+            close = getattr(env, "close", None)
+            if callable(close):
+                close()
+    except (TrainSetupError, CheckpointError):
+        if dist.is_main:
+            raise
+        raise QuietExit(2) from None
+    finally:
+        dist.close()
+
+
+def check_train(
+    *,
+    envs: int | None = None,
+    device: str | None = None,
+    iterations: int | None = None,
+    seed: int | None = None,
+    run_name: str | None = None,
+    resume: str | None = None,
+    robot: str = "iiwa7",
+    log_root: str | Path = "runs",
+    save_interval: int | None = None,
+    ppo_cfg: PPOConfig | None = None,
+) -> None:
+    """The checks of ``train`` that need neither Warp nor the other ranks, writing nothing: ``--gpus`` runs them
+    before it starts torchrun, so that a bad flag is one line rather than a failure report of every process."""
+    _check_flags(envs, iterations, save_interval, robot, device, run_name, Distributed())
+    _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg)
+
+
+def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist: Distributed) -> None:
+    """The checks that need neither the file system nor Warp."""
+    from nonprehensile.robots import get_robot
+
     if envs is not None and envs < 1:
         raise TrainSetupError(f"--envs must be at least 1, got {envs}")
     if iterations is not None and iterations < 1:
@@ -685,12 +826,18 @@ def train(
         get_robot(robot)
     except ValueError as e:
         raise TrainSetupError(str(e)) from None
-    if device is not None and device.strip().lower() != "cpu" and not _DEVICE_RE.fullmatch(device.strip().lower()):
+    d = None if device is None else device.strip().lower()
+    if d is not None and d != "cpu" and not _DEVICE_RE.fullmatch(d):
         raise TrainSetupError(f"unknown device {device!r}; use cpu, cuda or cuda:N")
+    if dist.enabled and d is not None and d not in ("cpu", "cuda"):
+        raise TrainSetupError(f"--device {device!r} under torchrun: each rank takes cuda:LOCAL_RANK; pass cuda or cpu")
     if run_name is not None:
         _check_run_name(run_name)
-    log_root = Path(log_root)
 
+
+def _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg) -> _RunPlan:
+    """The run folder, the checkpoint to resume and the configs; raises before anything is written."""
+    log_root = Path(log_root)
     ckpt, ckpt_path = None, None
     if resume is not None:
         ckpt_path = resolve_resume(resume, log_root)
@@ -709,8 +856,6 @@ def train(
         done_iterations = 0
         target = iterations
     ppo_cfg = ppo_cfg or PPOConfig()
-    seed = 1 if seed is None else seed
-    device = resolve_device(device)  # after the checks that need no Warp (its start-up prints a banner)
     try:
         defaults = RunnerConfig()
         runner_cfg = RunnerConfig(
@@ -731,31 +876,16 @@ def train(
         run_dir = log_root / run_name
         if run_dir.exists():
             raise TrainSetupError(f"run folder {run_dir} already exists; pick another --run-name or --resume it")
-
-    if envs is None:
-        envs = GPU_DEFAULT_ENVS if device.startswith("cuda") else CPU_DEFAULT_ENVS
-        if not device.startswith("cuda"):
-            err_console.print(
-                f"warning: no CUDA device; training on the CPU with {envs} worlds (a smoke run; pass --envs to change)",
-                highlight=False,
-                soft_wrap=True,
-            )
-
-    seed_everything(seed)
-    env = create_env(envs, device, seed + done_iterations, robot, mid_task_share=runner_cfg.mid_task_share)
-    try:
-        run_info = {"name": run_dir.name, "seed": seed, "num_envs": envs, "device": device, "robot": robot}
-        runner = Runner(env, ppo_cfg, runner_cfg, run_dir, run_info=run_info, console=console)
-        if ckpt is not None:
-            runner.load(ckpt)
-            runner.target_iterations = target
-        _write_run_config(runner, ckpt_path)
-        console.print(f"run folder {run_dir} ({envs} worlds on {device})", highlight=False, soft_wrap=True)
-        return runner.learn(runner.target_iterations)
-    finally:
-        close = getattr(env, "close", None)
-        if callable(close):
-            close()
+    return _RunPlan(
+        run_dir=run_dir,
+        ppo_cfg=ppo_cfg,
+        runner_cfg=runner_cfg,
+        seed=1 if seed is None else seed,
+        done_iterations=done_iterations,
+        target=target,
+        ckpt=ckpt,
+        ckpt_path=ckpt_path,
+    )
 
 
 def _write_run_config(runner: Runner, resumed_from: Path | None) -> None:
