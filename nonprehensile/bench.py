@@ -20,6 +20,8 @@ from rich.console import Console
 from rich.table import Table
 
 from nonprehensile.config import SimConfig
+from nonprehensile.runner import TrainSetupError
+from nonprehensile.runner import resolve_device as resolve_cli_device
 from nonprehensile.scene import Scene, resolve_device
 
 
@@ -136,7 +138,10 @@ def run(
         raise ValueError(f"--envs needs world counts of at least 1, got {counts}")
     if steps < 1:
         raise ValueError(f"--steps must be at least 1, got {steps}")
-    dev = resolve_device(device)
+    try:
+        dev = resolve_device(resolve_cli_device(device))  # the same device rules and messages as train/eval
+    except TrainSetupError as e:
+        raise ValueError(str(e)) from None
     console = Console()
     name = wp.get_device(dev).name if dev.is_cuda else "CPU"
     console.print(f"[bold]nonprehensile bench[/] on {dev} ({name}), robot {robot}, {steps} timed control steps each")
