@@ -7,7 +7,14 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from nonprehensile.config import ConfigError, ContactConfig, RandomizationConfig, TaskConfig, TerminationConfig
+from nonprehensile.config import (
+    ConfigError,
+    ContactConfig,
+    RandomizationConfig,
+    SimConfig,
+    TaskConfig,
+    TerminationConfig,
+)
 from nonprehensile.env import EnvConfig, make_env
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, Stage
@@ -88,6 +95,7 @@ def test_same_seed_same_throws_and_worlds_differ():
         (EnvConfig(randomization=replace(RandomizationConfig(), ball_mass_scale=(-1.0, 1.0))), "ball_mass_scale"),
         (EnvConfig(task=replace(TaskConfig(), stable_speed=0.0)), "stable_speed"),
         (EnvConfig(action_noise_std=-0.1), "action_noise_std"),
+        (EnvConfig(sim=SimConfig(solver="featherstone")), "sim.solver"),
     ],
 )
 def test_impossible_configs_are_refused_naming_the_field(config, field):
@@ -99,8 +107,6 @@ def test_bad_world_count_robot_and_device_are_one_clear_error():
     with pytest.raises(ValueError, match="at least 1"):
         Scene(0, device="cpu")
     with pytest.raises(ValueError, match="unknown robot"):
-        from nonprehensile.config import SimConfig
-
         Scene(1, device="cpu", sim=SimConfig(robot="ur5"))
     with pytest.raises(ValueError, match="does not exist"):
         Scene(1, device="cuda:7")
