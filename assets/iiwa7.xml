@@ -75,5 +75,7 @@
     <exclude body1="link6" body2="link7"/>
     <exclude body1="link7" body2="tray"/>
     <exclude body1="link6" body2="tray"/>
+    <!-- The capsules of links 5 and 7 overlap for |q6| > 1.8 rad, which the real wrist reaches freely. -->
+    <exclude body1="link5" body2="link7"/>
   </contact>
 </mujoco>
