@@ -115,7 +115,13 @@ def test_bad_world_count_robot_and_device_are_one_clear_error():
 def test_bench_bad_input_is_one_line():
     from nonprehensile.cli import app
 
-    for args in (["bench", "--envs", "0"], ["bench", "--envs", "abc"], ["bench", "--device", "tpu"]):
+    for args in (
+        ["bench", "--envs", "0"],
+        ["bench", "--envs", "-4"],
+        ["bench", "--envs", "abc"],
+        ["bench", "--device", "tpu"],
+        ["bench", "--envs", "2", "--device", "cpu", "--robot", "ur5", "--train-envs", "0"],
+    ):
         result = CliRunner().invoke(app, args)
         assert result.exit_code != 0
         assert "Traceback" not in result.output
