@@ -20,6 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from nonprehensile.config import SimConfig
+from nonprehensile.robots import get_robot
 from nonprehensile.runner import TrainSetupError
 from nonprehensile.runner import resolve_device as resolve_cli_device
 from nonprehensile.scene import Scene, resolve_device
@@ -138,6 +139,7 @@ def run(
         raise ValueError(f"--envs needs world counts of at least 1, got {counts}")
     if steps < 1:
         raise ValueError(f"--steps must be at least 1, got {steps}")
+    get_robot(robot)  # an unknown name fails here, before anything is printed
     try:
         dev = resolve_device(resolve_cli_device(device))  # the same device rules and messages as train/eval
     except TrainSetupError as e:
