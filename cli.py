@@ -41,8 +41,9 @@ def bench(
         False, "--deploy", help="Only time one deployment-runner cycle (estimation + ONNX) on one CPU core."
     ),
 ) -> None:
-    """Control steps per second of the simulated world: bare physics against physics + control law (and
-    the full task step and a training iteration, where those exist), in one run, on one card."""
+    """Steps per second on one device, as ratios inside one run: the bare physics step, + impact and
+    impedance laws, the full env step, and one PPO iteration (rollout + update); --deploy times the
+    deployment runner's cycle on one CPU core instead."""
     from nonprehensile import bench as bench_mod
 
     if deploy:
