@@ -196,16 +196,15 @@ class Env:
 
         # MuJoCo Warp indices of the ball and tray (same in every world) and the ball's nominal constants
         solver = sc.solver
-        self.mjw = solver.mjw_model if cfg.sim.solver == "mujoco" else None
-        if self.mjw is not None:
-            body_map = solver.mjc_body_to_newton.numpy()[0]
-            geom_map = solver.mjc_geom_to_newton_shape.numpy()[0]
-            labels = [s.rsplit("/", 1)[-1] for s in sc.model.shape_label]
-            self.mjc_ball_body = int(np.where(body_map == sc.ball_body)[0][0])
-            self.mjc_ball_geom = int(np.where(geom_map == labels.index("ball"))[0][0])
-            self.mjc_tray_geom = int(np.where(geom_map == labels.index("tray"))[0][0])
-            self.ball_inertia0 = wp.vec3(*self.mjw.body_inertia.numpy()[0, self.mjc_ball_body])
-            self.ball_invweight0 = wp.vec2(*self.mjw.body_invweight0.numpy()[0, self.mjc_ball_body])
+        self.mjw = solver.mjw_model
+        body_map = solver.mjc_body_to_newton.numpy()[0]
+        geom_map = solver.mjc_geom_to_newton_shape.numpy()[0]
+        labels = [s.rsplit("/", 1)[-1] for s in sc.model.shape_label]
+        self.mjc_ball_body = int(np.where(body_map == sc.ball_body)[0][0])
+        self.mjc_ball_geom = int(np.where(geom_map == labels.index("ball"))[0][0])
+        self.mjc_tray_geom = int(np.where(geom_map == labels.index("tray"))[0][0])
+        self.ball_inertia0 = wp.vec3(*self.mjw.body_inertia.numpy()[0, self.mjc_ball_body])
+        self.ball_invweight0 = wp.vec2(*self.mjw.body_invweight0.numpy()[0, self.mjc_ball_body])
         self.ball_mass0 = float(sc.model.body_mass.numpy()[sc.ball_body])
 
         t = wp.to_torch
