@@ -21,6 +21,8 @@ touches (inelastic below ``min_impact_speed``), and the ball against the arm's l
 
 import warp as wp
 
+from .world import WorldLayout, ball_state, tray_frame
+
 
 @wp.struct
 class ImpactParams:
@@ -38,15 +40,10 @@ class ImpactParams:
 def apply_ball_tray_impacts(
     # In:
     p: ImpactParams,
+    layout: WorldLayout,
     body_q: wp.array(dtype=wp.transform),
     body_qd: wp.array(dtype=wp.spatial_vector),
     body_com: wp.array(dtype=wp.vec3),
-    bodies_per_world: int,
-    tray_body: int,
-    coords_per_world: int,
-    dofs_per_world: int,
-    ball_coord: int,
-    ball_dof: int,
     restitution: wp.array(dtype=wp.float32),
     friction: wp.array(dtype=wp.float32),
     ball_mass: wp.array(dtype=wp.float32),
@@ -58,21 +55,13 @@ def apply_ball_tray_impacts(
     impact_count_out: wp.array(dtype=wp.int32),
 ):
     w = wp.tid()
-    tb = w * bodies_per_world + tray_body
+    tb = w * layout.bodies_per_world + layout.tray_body
     body_f_out[tb] = wp.spatial_vector(wp.vec3(0.0), wp.vec3(0.0))
 
-    x_tray = body_q[tb]
+    x_tray, com, v_com, omega_tray = tray_frame(layout, body_q, body_qd, body_com, w)
     n = wp.quat_rotate(wp.transform_get_rotation(x_tray), wp.vec3(0.0, 0.0, 1.0))
     p_s = wp.transform_get_translation(x_tray)
-    com = wp.transform_point(x_tray, body_com[tray_body])
-    v_com = wp.spatial_top(body_qd[tb])
-    omega_tray = wp.spatial_bottom(body_qd[tb])
-
-    qo = w * coords_per_world + ball_coord
-    do = w * dofs_per_world + ball_dof
-    p_b = wp.vec3(joint_q[qo + 0], joint_q[qo + 1], joint_q[qo + 2])
-    v_b = wp.vec3(joint_qd[do + 0], joint_qd[do + 1], joint_qd[do + 2])
-    w_b = wp.vec3(joint_qd[do + 3], joint_qd[do + 4], joint_qd[do + 5])
+    p_b, v_b, w_b = ball_state(layout, joint_q, joint_qd, w)
 
     rel = p_b - p_s
     height = wp.dot(rel, n)
@@ -104,6 +93,8 @@ def apply_ball_tray_impacts(
     w_new = w_b + wp.cross(r_c, impulse - p_n * n) / inertia
     p_new = p_b + (v_b - v_new) * t_hit
 
+    qo = w * layout.coords_per_world + layout.ball_coord
+    do = w * layout.dofs_per_world + layout.ball_dof
     for k in range(3):
         joint_q[qo + k] = p_new[k]
         joint_qd[do + k] = v_new[k]
@@ -116,17 +107,12 @@ def apply_ball_tray_impacts(
 @wp.kernel
 def read_world_state(
     # In:
+    layout: WorldLayout,
     body_q: wp.array(dtype=wp.transform),
     body_qd: wp.array(dtype=wp.spatial_vector),
     body_com: wp.array(dtype=wp.vec3),
     joint_q: wp.array(dtype=wp.float32),
     joint_qd: wp.array(dtype=wp.float32),
-    bodies_per_world: int,
-    tray_body: int,
-    coords_per_world: int,
-    dofs_per_world: int,
-    ball_coord: int,
-    ball_dof: int,
     # Out:
     arm_q_out: wp.array2d(dtype=wp.float32),
     arm_qd_out: wp.array2d(dtype=wp.float32),
@@ -141,19 +127,15 @@ def read_world_state(
     valid whichever of Newton's two State objects is current."""
     w = wp.tid()
     for i in range(7):
-        arm_q_out[w, i] = joint_q[w * coords_per_world + i]
-        arm_qd_out[w, i] = joint_qd[w * dofs_per_world + i]
-    tb = w * bodies_per_world + tray_body
-    x = body_q[tb]
+        arm_q_out[w, i] = joint_q[w * layout.coords_per_world + i]
+        arm_qd_out[w, i] = joint_qd[w * layout.dofs_per_world + i]
+    x, com, v_com, omega = tray_frame(layout, body_q, body_qd, body_com, w)
     p_s = wp.transform_get_translation(x)
-    com = wp.transform_point(x, body_com[tray_body])
-    omega = wp.spatial_bottom(body_qd[tb])
     tray_pos_out[w] = p_s
     tray_quat_out[w] = wp.transform_get_rotation(x)
     # body_qd holds the velocity of the centre of mass; the tray frame (top face centre) is offset from it
-    tray_vel_out[w] = wp.spatial_top(body_qd[tb]) + wp.cross(omega, p_s - com)
+    tray_vel_out[w] = v_com + wp.cross(omega, p_s - com)
     tray_omega_out[w] = omega
-    qo = w * coords_per_world + ball_coord
-    do = w * dofs_per_world + ball_dof
-    ball_pos_out[w] = wp.vec3(joint_q[qo + 0], joint_q[qo + 1], joint_q[qo + 2])
-    ball_vel_out[w] = wp.vec3(joint_qd[do + 0], joint_qd[do + 1], joint_qd[do + 2])
+    p_b, v_b, w_b = ball_state(layout, joint_q, joint_qd, w)
+    ball_pos_out[w] = p_b
+    ball_vel_out[w] = v_b

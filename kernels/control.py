@@ -14,6 +14,8 @@ with MuJoCo's own ``qM`` and ``qfrc_bias``.
 
 import warp as wp
 
+from .world import WorldLayout
+
 NUM_ARM_JOINTS = wp.constant(7)
 
 mat73 = wp.types.matrix(shape=(7, 3), dtype=wp.float32)
@@ -113,10 +115,9 @@ def eval_mass_and_gravity(p: ArmParams, q: vec7, gravity: wp.vec3):
 def compute_joint_torques(
     # In:
     p: ArmParams,
+    layout: WorldLayout,
     joint_q: wp.array(dtype=wp.float32),
     joint_qd: wp.array(dtype=wp.float32),
-    coords_per_world: int,
-    dofs_per_world: int,
     actions: wp.array2d(dtype=wp.float32),
     gravity: wp.array(dtype=wp.vec3),
     set_target: int,
@@ -131,8 +132,8 @@ def compute_joint_torques(
     q = vec7()
     qd = vec7()
     for i in range(7):
-        q[i] = joint_q[w * coords_per_world + i]
-        qd[i] = joint_qd[w * dofs_per_world + i]
+        q[i] = joint_q[w * layout.coords_per_world + i]
+        qd[i] = joint_qd[w * layout.dofs_per_world + i]
     # the target lives in a register: reading back what this kernel wrote would break its adjoint
     qt = vec7()
     for i in range(7):
@@ -150,7 +151,7 @@ def compute_joint_torques(
     tau = mass * qdd + g
     for i in range(7):
         t = wp.clamp(tau[i], -p.tau_limit[i], p.tau_limit[i])
-        joint_f_out[w * dofs_per_world + i] = t
+        joint_f_out[w * layout.dofs_per_world + i] = t
         tau_out[w, i] = t
 
 

@@ -9,6 +9,8 @@ ball mass are also kept in the scene's buffers, which the impact law reads.
 
 import warp as wp
 
+from .world import WorldLayout
+
 
 @wp.kernel
 def apply_world_resets(
@@ -24,10 +26,7 @@ def apply_world_resets(
     nominal_ball_mass: float,
     nominal_ball_inertia: wp.vec3,
     nominal_ball_invweight: wp.vec2,
-    coords_per_world: int,
-    dofs_per_world: int,
-    ball_coord: int,
-    ball_dof: int,
+    layout: WorldLayout,
     mjc_ball_body: int,
     mjc_ball_geom: int,
     mjc_tray_geom: int,
@@ -55,8 +54,8 @@ def apply_world_resets(
     world_mask_out[w] = flag
     if not flag:
         return
-    qo = w * coords_per_world
-    do = w * dofs_per_world
+    qo = w * layout.coords_per_world
+    do = w * layout.dofs_per_world
     for i in range(7):
         joint_q_out[qo + i] = joint_q0[w, i]
         joint_qd_out[do + i] = 0.0
@@ -65,14 +64,16 @@ def apply_world_resets(
         prev_action_out[w, i] = 0.0
     p = ball_pos0[w]
     v = ball_vel0[w]
+    bq = qo + layout.ball_coord
+    bd = do + layout.ball_dof
     for k in range(3):
-        joint_q_out[qo + ball_coord + k] = p[k]
-        joint_qd_out[do + ball_dof + k] = v[k]
-        joint_qd_out[do + ball_dof + 3 + k] = 0.0
-    joint_q_out[qo + ball_coord + 3] = 0.0
-    joint_q_out[qo + ball_coord + 4] = 0.0
-    joint_q_out[qo + ball_coord + 5] = 0.0
-    joint_q_out[qo + ball_coord + 6] = 1.0
+        joint_q_out[bq + k] = p[k]
+        joint_qd_out[bd + k] = v[k]
+        joint_qd_out[bd + 3 + k] = 0.0
+    joint_q_out[bq + 3] = 0.0
+    joint_q_out[bq + 4] = 0.0
+    joint_q_out[bq + 5] = 0.0
+    joint_q_out[bq + 6] = 1.0
     episode_step_out[w] = 0
 
     e = restitution_draw[w]
@@ -134,14 +135,9 @@ def place_mid_task_starts(
     seed: int,
     reset_count: wp.array(dtype=wp.int32),
     start_choices: wp.array(dtype=wp.int32),
+    layout: WorldLayout,
     body_q: wp.array(dtype=wp.transform),
-    bodies_per_world: int,
-    tray_body: int,
     ball_radius: float,
-    coords_per_world: int,
-    dofs_per_world: int,
-    ball_coord: int,
-    ball_dof: int,
     # Out:
     start_stage_out: wp.array(dtype=wp.int32),
     joint_q_out: wp.array(dtype=wp.float32),
@@ -164,11 +160,11 @@ def place_mid_task_starts(
     k = wp.min(int(wp.randf(rng) * float(start_choices.shape[0])), start_choices.shape[0] - 1)
     stage = start_choices[k]
     start_stage_out[w] = stage
-    x = body_q[w * bodies_per_world + tray_body]
+    x = body_q[w * layout.bodies_per_world + layout.tray_body]
     n = wp.quat_rotate(wp.transform_get_rotation(x), wp.vec3(0.0, 0.0, 1.0))
     p = wp.transform_get_translation(x) + (ball_radius + 0.001) * n
-    qo = w * coords_per_world + ball_coord
-    do = w * dofs_per_world + ball_dof
+    qo = w * layout.coords_per_world + layout.ball_coord
+    do = w * layout.dofs_per_world + layout.ball_dof
     for i in range(3):
         joint_q_out[qo + i] = p[i]
         joint_qd_out[do + i] = 0.0

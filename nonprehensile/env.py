@@ -238,9 +238,8 @@ class Env:
             reset_k.apply_world_resets,
             dim=n,
             inputs=[flags, d.joint_q0, d.ball_pos, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
-                    d.gravity, self.ball_mass0, self.ball_inertia0, self.ball_invweight0, sc.coords_per_world,
-                    sc.dofs_per_world, sc.ball_coord, sc.ball_dof, self.mjc_ball_body, self.mjc_ball_geom,
-                    self.mjc_tray_geom],
+                    d.gravity, self.ball_mass0, self.ball_inertia0, self.ball_invweight0, sc.layout,
+                    self.mjc_ball_body, self.mjc_ball_geom, self.mjc_tray_geom],
             outputs=[s.joint_q, s.joint_qd, sc.joint_target, sc.action, self.prev_action, self.episode_step,
                      sc.restitution, sc.friction, sc.ball_mass, sc.gravity, self.world_mask, mjw.opt.gravity,
                      mjw.geom_friction, mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
@@ -249,9 +248,8 @@ class Env:
         wp.launch(
             reset_k.place_mid_task_starts,
             dim=n,
-            inputs=[flags, self.cfg.mid_task_share, self.seed, self.sampler.reset_count, self.start_choices, s.body_q,
-                    sc.bodies_per_world, sc.tray_body, self.cfg.task.ball_radius, sc.coords_per_world,
-                    sc.dofs_per_world, sc.ball_coord, sc.ball_dof],
+            inputs=[flags, self.cfg.mid_task_share, self.seed, self.sampler.reset_count, self.start_choices,
+                    sc.layout, s.body_q, self.cfg.task.ball_radius],
             outputs=[self.start_stage, s.joint_q, s.joint_qd, d.target],
         )  # fmt: skip
         sc.solver.reset(s, self.world_mask, flags=newton.StateFlags.NONE)

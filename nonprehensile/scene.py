@@ -20,6 +20,7 @@ import warp as wp
 from nonprehensile.config import ContactConfig, ControlConfig, SimConfig
 from nonprehensile.kernels import contact as contact_k
 from nonprehensile.kernels import control as control_k
+from nonprehensile.kernels import world as world_k
 from nonprehensile.robots import RobotSpec, get_robot
 
 BALL_RADIUS = 0.04
@@ -162,6 +163,15 @@ class Scene:
         p.control_dt = self.sim_cfg.control_dt
         self.arm_params = p
 
+        lay = world_k.WorldLayout()
+        lay.bodies_per_world = self.bodies_per_world
+        lay.tray_body = self.tray_body
+        lay.coords_per_world = self.coords_per_world
+        lay.dofs_per_world = self.dofs_per_world
+        lay.ball_coord = self.ball_coord
+        lay.ball_dof = self.ball_dof
+        self.layout = lay
+
         ip = contact_k.ImpactParams()
         ip.ball_radius = BALL_RADIUS
         ip.tray_radius = TRAY_RADIUS
@@ -188,10 +198,6 @@ class Scene:
 
     # --- stepping -----------------------------------------------------------------------------------
 
-    def _layout_args(self) -> list:
-        return [self.bodies_per_world, self.tray_body, self.coords_per_world, self.dofs_per_world,
-                self.ball_coord, self.ball_dof]  # fmt: skip
-
     def physics_step(self, set_target: bool, with_control: bool = True) -> None:
         """One 2 ms step: impacts, joint torques, solver; swaps the states. ``with_control=False`` is the
         bare solver step (the benchmark's baseline; joint torques stay as they were)."""
@@ -200,17 +206,16 @@ class Scene:
             wp.launch(
                 contact_k.apply_ball_tray_impacts,
                 dim=self.num_worlds,
-                inputs=[self.impact_params, s.body_q, s.body_qd, m.body_com, self.bodies_per_world, self.tray_body,
-                        self.coords_per_world, self.dofs_per_world, self.ball_coord, self.ball_dof,
-                        self.restitution, self.friction, self.ball_mass, s.joint_q, s.joint_qd],
+                inputs=[self.impact_params, self.layout, s.body_q, s.body_qd, m.body_com, self.restitution,
+                        self.friction, self.ball_mass, s.joint_q, s.joint_qd],
                 outputs=[s.body_f, self.impact_count],
             )  # fmt: skip
         if with_control:
             wp.launch(
                 control_k.compute_joint_torques,
                 dim=self.num_worlds,
-                inputs=[self.arm_params, s.joint_q, s.joint_qd, self.coords_per_world, self.dofs_per_world,
-                        self.action, self.gravity, int(set_target)],
+                inputs=[self.arm_params, self.layout, s.joint_q, s.joint_qd, self.action, self.gravity,
+                        int(set_target)],
                 outputs=[self.joint_target, self.control.joint_f, self.joint_torque],
             )  # fmt: skip
         self.solver.step(self.state_0, self.state_1, self.control, None, self.sim_cfg.physics_dt)
@@ -221,7 +226,7 @@ class Scene:
         wp.launch(
             contact_k.read_world_state,
             dim=self.num_worlds,
-            inputs=[s.body_q, s.body_qd, self.model.body_com, s.joint_q, s.joint_qd, *self._layout_args()],
+            inputs=[self.layout, s.body_q, s.body_qd, self.model.body_com, s.joint_q, s.joint_qd],
             outputs=[self.joint_pos, self.joint_vel, self.tray_pos, self.tray_quat, self.tray_vel, self.tray_omega,
                      self.ball_pos, self.ball_vel],
         )  # fmt: skip

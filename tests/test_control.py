@@ -58,8 +58,8 @@ def test_torques_match_numpy_twin_on_random_states(scene):
     tau = wp.zeros((n, 7), dtype=wp.float32)
     gravity = wp.array(np.tile([0.0, 0.0, -9.81], (n, 1)).astype(np.float32), dtype=wp.vec3)
     wp.launch(ck.compute_joint_torques, dim=n,
-              inputs=[scene.arm_params, wp.array(joint_q.ravel(), dtype=wp.float32),
-                      wp.array(joint_qd.ravel(), dtype=wp.float32), 14, 13, wp.array(a, dtype=wp.float32), gravity, 1],
+              inputs=[scene.arm_params, scene.layout, wp.array(joint_q.ravel(), dtype=wp.float32),
+                      wp.array(joint_qd.ravel(), dtype=wp.float32), wp.array(a, dtype=wp.float32), gravity, 1],
               outputs=[target, joint_f, tau])  # fmt: skip
     ks, kd = np.array(cfg.stiffness), np.array(cfg.damping)
     q_t = np.clip(q + 0.004 * np.clip(a, -1, 1) * cfg.action_scale, -0.98 * q_lim, 0.98 * q_lim)

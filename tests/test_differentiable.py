@@ -29,8 +29,7 @@ def _rollout(sc: Scene, action: wp.array, steps: int, tape: wp.Tape | None) -> w
         for k in range(steps):
             s0 = states[k]
             wp.launch(ck.compute_joint_torques, dim=n,
-                      inputs=[sc.arm_params, s0.joint_q, s0.joint_qd, sc.coords_per_world, sc.dofs_per_world, action,
-                              sc.gravity, 1],
+                      inputs=[sc.arm_params, sc.layout, s0.joint_q, s0.joint_qd, action, sc.gravity, 1],
                       outputs=[targets[k], controls[k].joint_f, torques])  # fmt: skip
             sc.solver.step(s0, states[k + 1], controls[k], None, sc.sim_cfg.physics_dt)
         wp.launch(_tray_height, dim=n, inputs=[states[-1].body_q, sc.tray_body, sc.bodies_per_world], outputs=[loss])

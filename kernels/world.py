@@ -1,0 +1,47 @@
+"""Where each world's quantities sit in Newton's flat state arrays, named once for every kernel."""
+
+import warp as wp
+
+
+@wp.struct
+class WorldLayout:
+    """Per-world offsets into Newton's flat arrays (the same for every world)."""
+
+    bodies_per_world: int
+    tray_body: int
+    """Index of the tray among a world's bodies."""
+    coords_per_world: int
+    """Entries of ``joint_q`` per world: 7 arm angles, then the ball's position (3) and quaternion (4)."""
+    dofs_per_world: int
+    """Entries of ``joint_qd`` per world: 7 arm rates, then the ball's linear and angular velocity."""
+    ball_coord: int
+    """Offset of the ball's position in a world's ``joint_q``."""
+    ball_dof: int
+    """Offset of the ball's linear velocity in a world's ``joint_qd``."""
+
+
+@wp.func
+def tray_frame(
+    layout: WorldLayout,
+    body_q: wp.array(dtype=wp.transform),
+    body_qd: wp.array(dtype=wp.spatial_vector),
+    body_com: wp.array(dtype=wp.vec3),
+    w: int,
+):
+    """The tray of world ``w``: pose of its frame (top-face centre), its centre of mass in the world, the
+    velocity of that centre of mass and the angular velocity."""
+    tb = w * layout.bodies_per_world + layout.tray_body
+    x = body_q[tb]
+    com = wp.transform_point(x, body_com[layout.tray_body])
+    return x, com, wp.spatial_top(body_qd[tb]), wp.spatial_bottom(body_qd[tb])
+
+
+@wp.func
+def ball_state(layout: WorldLayout, joint_q: wp.array(dtype=float), joint_qd: wp.array(dtype=float), w: int):
+    """Position, linear and angular velocity of world ``w``'s ball (world frame)."""
+    qo = w * layout.coords_per_world + layout.ball_coord
+    do = w * layout.dofs_per_world + layout.ball_dof
+    p = wp.vec3(joint_q[qo + 0], joint_q[qo + 1], joint_q[qo + 2])
+    v = wp.vec3(joint_qd[do + 0], joint_qd[do + 1], joint_qd[do + 2])
+    omega = wp.vec3(joint_qd[do + 3], joint_qd[do + 4], joint_qd[do + 5])
+    return p, v, omega
