@@ -21,7 +21,7 @@ from rich.table import Table
 
 from nonprehensile.config import SimConfig
 from nonprehensile.robots import get_robot
-from nonprehensile.runner import TrainSetupError
+from nonprehensile.runner import TrainSetupError, create_env
 from nonprehensile.runner import resolve_device as resolve_cli_device
 from nonprehensile.scene import Scene, resolve_device
 
@@ -53,9 +53,7 @@ def _time_scene(scene: Scene, with_control: bool, steps: int) -> float:
 def _time_env(n: int, dev, robot: str, steps: int) -> float:
     import torch
 
-    from nonprehensile.env import EnvConfig, make_env
-
-    env = make_env(n, device=str(dev), seed=0, config=EnvConfig(sim=SimConfig(robot=robot)))
+    env = create_env(n, str(dev), 0, robot)
     env.reset()
     actions = torch.zeros((n, 7), device=env.device)
     for _ in range(10):
@@ -80,10 +78,9 @@ def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dic
     import torch
 
     from nonprehensile.config import PPOConfig
-    from nonprehensile.env import EnvConfig, make_env
     from nonprehensile.ppo import PPO
 
-    env = make_env(n, device=str(dev), seed=0, config=EnvConfig(sim=SimConfig(robot=robot)))
+    env = create_env(n, str(dev), 0, robot)
     cfg = PPOConfig()
     algo = PPO(cfg, n, env.device)
     obs = env.reset()
