@@ -52,7 +52,6 @@ def apply_ball_tray_impacts(
     joint_qd: wp.array(dtype=wp.float32),
     # Out:
     body_f_out: wp.array(dtype=wp.spatial_vector),
-    impact_count_out: wp.array(dtype=wp.int32),
 ):
     w = wp.tid()
     tb = w * layout.bodies_per_world + layout.tray_body
@@ -101,7 +100,6 @@ def apply_ball_tray_impacts(
         joint_qd[do + 3 + k] = w_new[k]
     force = -impulse / p.dt
     body_f_out[tb] = wp.spatial_vector(force, wp.cross(p_c - com, force))
-    wp.atomic_add(impact_count_out, 0, 1)
 
 
 @wp.kernel

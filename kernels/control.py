@@ -16,8 +16,6 @@ import warp as wp
 
 from .world import WorldLayout
 
-NUM_ARM_JOINTS = wp.constant(7)
-
 mat73 = wp.types.matrix(shape=(7, 3), dtype=wp.float32)
 mat74 = wp.types.matrix(shape=(7, 4), dtype=wp.float32)
 mat77 = wp.types.matrix(shape=(7, 7), dtype=wp.float32)

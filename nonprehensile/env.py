@@ -117,6 +117,11 @@ class Env:
         self.cfg = cfg = config or EnvConfig()
         cfg.validate()
         self.scene = Scene(num_envs, device=device, sim=cfg.sim, control=cfg.control, contact=cfg.contact)
+        for name in ("ball_radius", "tray_radius"):
+            if not np.isclose(getattr(cfg.task, name), getattr(self.scene, name)):
+                raise ConfigError(
+                    f"task.{name}: {getattr(cfg.task, name)} differs from the robot model's {getattr(self.scene, name)}"
+                )
         self.num_envs = n = self.scene.num_worlds
         self.wp_device = self.scene.device
         self.device = torch.device(str(self.wp_device))

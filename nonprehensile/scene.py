@@ -23,8 +23,6 @@ from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import world as world_k
 from nonprehensile.robots import RobotSpec, get_robot
 
-BALL_RADIUS = 0.04
-TRAY_RADIUS = 0.15
 MIN_IMPACT_SPEED = 0.15
 """Closing speeds (m/s) below which the ball–tray contact is left to MuJoCo (inelastic)."""
 
@@ -95,6 +93,10 @@ class Scene:
         self.tray_body = labels.index("tray")
         self.ball_body = labels.index("ball")
         self.bodies_per_world = robot.body_count
+        # the sizes the MJCF gives (sphere radius; cylinder radius, half height) are the ones the kernels use
+        shapes = [label.rsplit("/", 1)[-1] for label in robot.shape_label]
+        self.ball_radius = float(robot.shape_scale[shapes.index("ball")][0])
+        self.tray_radius = float(robot.shape_scale[shapes.index("tray")][0])
         robot.joint_q[:7] = list(self.robot.home)
         self._arm_params_np = _chain_from_builder(robot, labels, self.tray_body)
 
@@ -141,7 +143,6 @@ class Scene:
         self.restitution = wp.full(n, 0.5 * (cc.restitution[0] + cc.restitution[1]), dtype=f32)
         self.friction = wp.full(n, 0.5 * (cc.friction[0] + cc.friction[1]), dtype=f32)
         self.ball_mass = wp.full(n, float(self.model.body_mass.numpy()[self.ball_body]), dtype=f32)
-        self.impact_count = wp.zeros(1, dtype=wp.int32)
 
         a = self._arm_params_np
         c = self.control_cfg
@@ -173,8 +174,8 @@ class Scene:
         self.layout = lay
 
         ip = contact_k.ImpactParams()
-        ip.ball_radius = BALL_RADIUS
-        ip.tray_radius = TRAY_RADIUS
+        ip.ball_radius = self.ball_radius
+        ip.tray_radius = self.tray_radius
         ip.min_impact_speed = MIN_IMPACT_SPEED
         ip.penetration_tolerance = 0.005
         ip.dt = self.sim_cfg.physics_dt
@@ -208,7 +209,7 @@ class Scene:
                 dim=self.num_worlds,
                 inputs=[self.impact_params, self.layout, s.body_q, s.body_qd, m.body_com, self.restitution,
                         self.friction, self.ball_mass, s.joint_q, s.joint_qd],
-                outputs=[s.body_f, self.impact_count],
+                outputs=[s.body_f],
             )  # fmt: skip
         if with_control:
             wp.launch(

@@ -6,7 +6,7 @@ Every case is one world of the same scene, stepped together with the arm holding
 import numpy as np
 import pytest
 
-from nonprehensile.scene import BALL_RADIUS, Scene
+from nonprehensile.scene import Scene
 
 G = 9.81
 COR_CASES = [(e, v) for e in (0.2, 0.3, 0.4) for v in (1.0, 2.5, 4.0, 6.0)]
@@ -19,18 +19,19 @@ def run():
     n_cor, n_fast = len(COR_CASES), len(FAST_PHASES)
     n = n_cor + n_fast + N_REST
     sc = Scene(n)
+    r = sc.ball_radius
     home = np.tile(sc.robot.home, (n, 1))
     sc.set_joint_state(home, np.zeros((n, 3)), np.zeros((n, 3)))
     tray = sc.views.tray_pos.cpu().numpy().copy()
     pos, vel, e = tray.copy(), np.zeros((n, 3)), np.full(n, 0.3)
     for i, (ei, v) in enumerate(COR_CASES):
-        pos[i, 2] += BALL_RADIUS + 0.03
+        pos[i, 2] += r + 0.03
         vel[i, 2], e[i] = -v, ei
     for k, ph in enumerate(FAST_PHASES):
         i = n_cor + k
-        pos[i, 2] += BALL_RADIUS + 0.05 + ph
+        pos[i, 2] += r + 0.05 + ph
         vel[i, 2] = -8.0
-    pos[n_cor + n_fast :, 2] += BALL_RADIUS  # resting on the surface
+    pos[n_cor + n_fast :, 2] += r  # resting on the surface
     sc.set_joint_state(home, pos, vel)
     sc.restitution.assign(e.astype(np.float32))
     sc.views.action.zero_()
@@ -39,7 +40,7 @@ def run():
         sc.step()
         b, t = sc.views.ball_pos.cpu().numpy(), sc.views.tray_pos.cpu().numpy()
         vb, vt = sc.views.ball_vel.cpu().numpy(), sc.views.tray_vel.cpu().numpy()
-        gaps.append(b[:, 2] - t[:, 2] - BALL_RADIUS)
+        gaps.append(b[:, 2] - t[:, 2] - r)
         vns.append(vb[:, 2] - vt[:, 2])
         xy.append(b[:, :2] - t[:, :2])
     return np.array(gaps), np.array(vns), np.array(xy), n_cor, n_fast

@@ -96,6 +96,7 @@ def test_same_seed_same_throws_and_worlds_differ():
         (EnvConfig(task=replace(TaskConfig(), stable_speed=0.0)), "stable_speed"),
         (EnvConfig(action_noise_std=-0.1), "action_noise_std"),
         (EnvConfig(sim=SimConfig(solver="featherstone")), "sim.solver"),
+        (EnvConfig(task=replace(TaskConfig(), ball_radius=0.05)), "task.ball_radius"),
     ],
 )
 def test_impossible_configs_are_refused_naming_the_field(config, field):
