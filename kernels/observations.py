@@ -2,8 +2,8 @@
 
 One thread per world; ``compute_observations`` runs last in the step, after the env has reset the
 done worlds, so a reset world's observation is the first of its new episode (launch order in
-kernels/stages.py). ``advance_noise_counter`` (one thread) moves the noise stream on; launch it once
-per step after ``compute_observations`` when noise is on.
+kernels/stages.py). It is differentiable (``wp.Tape``). When noise is on, ``add_observation_noise`` follows
+it, then ``advance_noise_counter`` (one thread) moves the noise stream on.
 
 ``compute_observations`` in:
     params                     TaskParams (noise_std, noise_seed, release_point)
@@ -12,12 +12,12 @@ per step after ``compute_observations`` when noise is on.
     q_limit (7,) float32       symmetric position limits: joint_pos part = q / q_limit
     tray_pos, tray_quat, tray_vel, ball_pos, ball_vel, target, v_req (N,)   as for update_stages
     stage (N,) int32           the stage after this step's update (or C after a reset)
-    noise_counter (1,) int32   noise draw k of world w uses wp.rand_init(noise_seed, w + N·counter)
 out:
     obs_out (N, 52) float32
 target_minus_ball is zero before MT, release_minus_ball and vreq_minus_ball_vel are zero before TB.
 The tray quaternion is passed as given (no sign canonicalization: it is continuous in time as
 integrated). Non-finite values are written as 0 (such a world is terminated and reset anyway).
+``add_observation_noise``: noise draw k of world w uses wp.rand_init(noise_seed, w + N·noise_counter).
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def _put3(obs: wp.array2d(dtype=wp.float32), worldid: int, start: int, v: wp.vec
         obs[worldid, start + i] = _finite_or_zero(v[i] * scale)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def compute_observations(
     # In:
     params: TaskParams,
@@ -90,7 +90,6 @@ def compute_observations(
     target: wp.array(dtype=wp.vec3),
     v_req: wp.array(dtype=wp.vec3),
     stage: wp.array(dtype=wp.int32),
-    noise_counter: wp.array(dtype=wp.int32),
     # Out:
     obs_out: wp.array2d(dtype=wp.float32),
 ):
@@ -120,17 +119,31 @@ def compute_observations(
     for k in range(NUM_STAGES):
         obs_out[worldid, O_STAGE + k] = wp.where(k == s, S_STAGE, 0.0)
 
-    if params.noise_std > 0.0:
-        rng = wp.rand_init(params.noise_seed, worldid + obs_out.shape[0] * noise_counter[0])
-        for i in range(O_JOINT_POS, O_NOISE_END):
-            active = True
-            if i >= O_TARGET and i < O_RELEASE:
-                active = target_active
-            elif i >= O_RELEASE:
-                active = throw_active
-            noise = params.noise_std * wp.randn(rng)
-            if active:
-                obs_out[worldid, i] = obs_out[worldid, i] + noise
+
+@wp.kernel
+def add_observation_noise(
+    params: TaskParams,
+    stage: wp.array(dtype=wp.int32),
+    noise_counter: wp.array(dtype=wp.int32),
+    obs: wp.array2d(dtype=wp.float32),
+):
+    """Gaussian noise (std ``params.noise_std``) on every measured value of the parts the stage shows, in place.
+    Its own kernel so that ``compute_observations`` writes each value once (differentiable); the noise does not
+    depend on the state, so the in-place add passes gradients through unchanged."""
+    worldid = wp.tid()
+    s = stage[worldid]
+    target_active = s >= STAGE_MOVE_TO_TARGET
+    throw_active = s >= STAGE_THROW_BACK
+    rng = wp.rand_init(params.noise_seed, worldid + obs.shape[0] * noise_counter[0])
+    for i in range(O_JOINT_POS, O_NOISE_END):
+        active = True
+        if i >= O_TARGET and i < O_RELEASE:
+            active = target_active
+        elif i >= O_RELEASE:
+            active = throw_active
+        noise = params.noise_std * wp.randn(rng)
+        if active:
+            obs[worldid, i] += noise
 
 
 @wp.kernel(enable_backward=False)

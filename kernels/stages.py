@@ -7,7 +7,7 @@ One thread per world. The env launches, in every control step after physics:
     (env: prev_action ← action; reset the done worlds: reset_stages with done_out, throw, joint state,
      episode_step = 0, action and prev_action rows = 0)
     update_joint_history(reset = done_out) → compute_observations(last_action = action)
-    → advance_noise_counter (when observation noise is on)
+    → add_observation_noise, advance_noise_counter (when observation noise is on)
 
 All buffers come from the caller and are written in place; nothing reads back to the host, so the
 sequence can sit inside a captured CUDA graph. One TaskParams (make_task_params) serves every kernel.

@@ -278,10 +278,12 @@ class Env:
             obs_k.compute_observations,
             dim=n,
             inputs=[self.params, sc.action, sc.joint_pos, sc.joint_vel, self.q_limit, *self._task_inputs(),
-                    self.draws.target, self.draws.v_req, self.stage, self.noise_counter],
+                    self.draws.target, self.draws.v_req, self.stage],
             outputs=[self.obs],
         )  # fmt: skip
         if self.cfg.observation.noise_std > 0.0:
+            wp.launch(obs_k.add_observation_noise, dim=n, inputs=[self.params, self.stage, self.noise_counter],
+                      outputs=[self.obs])  # fmt: skip
             wp.launch(obs_k.advance_noise_counter, dim=1, inputs=[self.noise_counter])
 
     def _simulate(self) -> None:

@@ -392,7 +392,9 @@ class Task:
                 d["target"],
                 d["v_req"],
                 self.stage,
-                self.noise_counter,
             ],
             outputs=[self.obs],
         )
+        if self.params.noise_std > 0.0:
+            wp.launch(observations.add_observation_noise, dim=self.n,
+                      inputs=[self.params, self.stage, self.noise_counter], outputs=[self.obs])  # fmt: skip

@@ -104,3 +104,50 @@ def test_noise_counter_advances():
     for _ in range(3):
         wp.launch(observations.advance_noise_counter, dim=1, inputs=[t.noise_counter])
     assert t.noise_counter.numpy()[0] == 3
+
+
+@wp.kernel
+def _weighted_sum(obs: wp.array2d(dtype=wp.float32), weight: wp.array2d(dtype=wp.float32), loss: wp.array(dtype=float)):
+    w, i = wp.tid()
+    wp.atomic_add(loss, 0, obs[w, i] * weight[w, i])
+
+
+def test_gradient_through_the_observation_kernels_matches_finite_differences():
+    """wp.Tape through compute_observations and the additive noise (SPEC 3.7: differentiable observations)."""
+    n = 6
+    rng = np.random.default_rng(5)
+    w = random_world(n, rng)
+    t = Task(n, obs=ObservationConfig(noise_std=0.05, noise_seed=9))
+    t.set_stage(Stage.THROW_BACK)  # every part shown
+    t.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32, requires_grad=True)
+    weight = wp.array(rng.normal(size=(n, OBS_DIM)).astype(np.float32), dtype=wp.float32)
+
+    def loss_of(d):
+        loss = wp.zeros(1, dtype=float, requires_grad=True)
+        t.compute_observations(d)
+        wp.launch(_weighted_sum, dim=(n, OBS_DIM), inputs=[t.obs, weight], outputs=[loss])
+        return loss
+
+    d = w.device()
+    for name in ("ball_pos", "joint_q"):
+        d[name].requires_grad = True
+    tape = wp.Tape()
+    with tape:
+        loss = loss_of(d)
+    tape.backward(loss)
+    h = 1e-2
+    for name in ("ball_pos", "joint_q"):
+        grad = d[name].grad.numpy().reshape(n, -1)
+        assert np.abs(grad).max() > 0.1, name
+        base = getattr(w, name)
+        fd = np.zeros(grad.shape[1])
+        for c in range(grad.shape[1]):  # column c moved in every world: the loss changes by the column's sum
+            values = []
+            for sign in (1.0, -1.0):
+                moved = base.copy()
+                moved[:, c] += sign * h
+                setattr(w, name, moved)
+                values.append(loss_of(w.device()).numpy()[0])
+            setattr(w, name, base)
+            fd[c] = (values[0] - values[1]) / (2.0 * h)
+        np.testing.assert_allclose(grad.sum(axis=0), fd, rtol=2e-2, atol=2e-3, err_msg=name)
