@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
+import numpy as np
+
 
 class ConfigError(ValueError):
     """An impossible configuration value; the message names the field."""
@@ -91,6 +93,17 @@ class ControlConfig:
             _check_nonnegative(f"control.damping[{i}]", d)
         if not 0.0 < self.target_limit_fraction <= 1.0:
             raise ConfigError(f"control.target_limit_fraction: must lie in (0, 1], got {self.target_limit_fraction}")
+
+    def top_joint_speed(self, control_dt: float) -> np.ndarray:
+        """The joint speeds the law settles at under a full action (a = ±1), rad/s (7).
+
+        The target is q + k_a·Δt·a, re-set from q every control step, so the desired acceleration
+        Ks·k_a·Δt·a − Kd·q̇ vanishes at q̇ = Ks·k_a·Δt / Kd: 1.03 rad/s for joints 1–5 and 0.51 rad/s for
+        joints 6–7 with the spec's gains, about half the iiwa's velocity limits (tests/test_control.py
+        measures it). What the policy can make the tray do is bounded by this, not by the limits alone."""
+        ks, kd = np.asarray(self.stiffness, np.float64), np.asarray(self.damping, np.float64)
+        with np.errstate(divide="ignore"):
+            return np.where(kd > 0.0, ks * self.action_scale * control_dt / kd, np.inf)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -357,8 +370,11 @@ class ThrowConfig:
     """The target is at least this far from the catch point (a stand-in for the hover point, which is
     known only once S ends), m: MT always asks for a move (its threshold is 0.05 m)."""
     throw_speed_fraction: float = 0.8
-    """v_max = this × the tray's top speed along v_req's direction at the release pose (joint velocity
-    limits through the Jacobian)."""
+    """v_max = this × the tray's top speed along v_req's direction at the release pose: through the Jacobian,
+    each joint at the lower of its velocity limit and the impedance law's top speed
+    (``ControlConfig.top_joint_speed``, about half the limits). SPEC 3 says "the velocity limits"; with its
+    k_a and gains the law cannot reach them, and a budget from the limits (1.8 m/s) asked for more than the
+    tray can do (1.2 m/s), so no throw-back could pass the speed test."""
 
     def in_workspace(self, p: _Vec3) -> bool:
         """Whether the tray frame can be at p (the workspace: box, reach sphere and cut)."""

@@ -51,7 +51,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from nonprehensile.config import ConfigError, ControlConfig, TaskConfig
+from nonprehensile.config import ConfigError, ControlConfig, SimConfig, TaskConfig
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, STAGE_LABELS, Stage
 from nonprehensile.robots import NUM_JOINTS, RobotSpec, get_robot
 
@@ -248,7 +248,9 @@ def _budget(robot: str, release_point, fraction, launch_lo, launch_hi, gravity):
     from nonprehensile import throws
 
     toward = 0.5 * (np.asarray(launch_lo) + np.asarray(launch_hi))
-    return throws.throw_back_budget(get_robot(robot), release_point, fraction, toward=toward, gravity=gravity)
+    joint_speed = ControlConfig().top_joint_speed(SimConfig().control_dt)  # the simulator's default law
+    return throws.throw_back_budget(get_robot(robot), release_point, fraction, toward=toward, gravity=gravity,
+                                    joint_speed=joint_speed)  # fmt: skip
 
 
 # --- kinematics and dynamics of the arm (MuJoCo, host) -----------------------------------------------------------

@@ -159,6 +159,7 @@ class Env:
         # reset draws (kernels/randomize.py through throws.ResetSampler)
         self.sampler = throws.ResetSampler(sc.robot, n, seed=self.seed, contact=cfg.contact,
                                            randomization=cfg.randomization, throw=cfg.throw, task=cfg.task,
+                                           control=cfg.control, control_dt=self.control_dt,
                                            device=self.wp_device)  # fmt: skip
         self.draws = throws.ResetDraws.allocate(n, self.wp_device)
         self.world_mask = wp.zeros(n + 1, dtype=wp.bool)

@@ -23,7 +23,14 @@ import mujoco
 import numpy as np
 import warp as wp
 
-from nonprehensile.config import ContactConfig, RandomizationConfig, TaskConfig, ThrowConfig
+from nonprehensile.config import (
+    ContactConfig,
+    ControlConfig,
+    RandomizationConfig,
+    SimConfig,
+    TaskConfig,
+    ThrowConfig,
+)
 from nonprehensile.kernels.randomize import ResetParams, sample_resets
 from nonprehensile.robots import NUM_JOINTS, RobotSpec
 
@@ -268,14 +275,15 @@ def solve_tray_ik(
 
 @dataclass(frozen=True)
 class ThrowBackBudget:
-    """What the arm can give a ball at the release point: v_max(u) = fraction × sum_i |u · J_i| qd_max_i."""
+    """What the arm can give a ball at the release point: v_max(u) = fraction × sum_i |u · J_i| qd_max_i, with
+    qd_max the lower of the velocity limits and the impedance law's top joint speed."""
 
     q_release: np.ndarray
     """Release pose: tray level at the release point, rad (7)."""
     jacobian: np.ndarray
     """Translational Jacobian of the tray frame at q_release, (3, 7), m/rad."""
     qd_limit: np.ndarray
-    """Joint velocity limits, rad/s (7)."""
+    """Joint speeds the arm can reach, rad/s (7): velocity limits, cut to the law's top speed where given."""
     fraction: float
     """Share of the top speed that v_req may ask for."""
 
@@ -285,12 +293,20 @@ class ThrowBackBudget:
 
 
 def throw_back_budget(
-    robot: RobotSpec, release_point, fraction: float = 0.8, *, toward=None, gravity=(0.0, 0.0, -9.81)
+    robot: RobotSpec,
+    release_point,
+    fraction: float = 0.8,
+    *,
+    toward=None,
+    gravity=(0.0, 0.0, -9.81),
+    joint_speed=None,
 ) -> ThrowBackBudget:
     """The throw-back speed budget at ``release_point``: the tray level there, joints inside 95% of their
-    limits. The arm is redundant, so the release pose is, among the IK solutions from ``ik_starts``, the one
-    with the highest top speed along the slowest throw to ``toward`` (default: the middle of the default
-    launch box). Raises ValueError when no start reaches the point level."""
+    limits, each joint at most at ``joint_speed`` (rad/s, 7; ``ControlConfig.top_joint_speed``: the speed the
+    impedance law settles at under a full action) where that is below its velocity limit. The arm is
+    redundant, so the release pose is, among the IK solutions from ``ik_starts``, the one with the highest
+    top speed along the slowest throw to ``toward`` (default: the middle of the default launch box). Raises
+    ValueError when no start reaches the point level."""
     solutions = solve_tray_ik(robot, release_point, all_starts=True)
     if not solutions:
         raise ValueError(f"{robot.name}: release point {tuple(release_point)} not reachable with a level tray")
@@ -299,6 +315,8 @@ def throw_back_budget(
     v = min_speed_velocity(release_point, toward, gravity)
     u = v / np.linalg.norm(v)
     qd_limit = np.asarray(robot.qd_limit, dtype=np.float64)
+    if joint_speed is not None:
+        qd_limit = np.minimum(qd_limit, np.asarray(joint_speed, dtype=np.float64))
     jacobians = [tray_jacobian(robot, ik.q) for ik in solutions]
     best = int(np.argmax([top_speed(u, jac, qd_limit) for jac in jacobians]))
     return ThrowBackBudget(q_release=solutions[best].q, jacobian=jacobians[best], qd_limit=qd_limit, fraction=fraction)
@@ -403,6 +421,8 @@ class ResetSampler:
         randomization: RandomizationConfig | None = None,
         throw: ThrowConfig | None = None,
         task: TaskConfig | None = None,
+        control: ControlConfig | None = None,
+        control_dt: float | None = None,
         device=None,
     ):
         contact = contact or ContactConfig()
@@ -414,9 +434,9 @@ class ResetSampler:
         self.device = wp.get_device(device)
         self.params = make_reset_params(contact, randomization, throw, task)
         launch_mid = 0.5 * (np.asarray(throw.launch_lo) + np.asarray(throw.launch_hi))
-        self.budget = throw_back_budget(
-            robot, task.release_point, throw.throw_speed_fraction, toward=launch_mid, gravity=randomization.gravity
-        )
+        joint_speed = (control or ControlConfig()).top_joint_speed(control_dt or SimConfig().control_dt)
+        self.budget = throw_back_budget(robot, task.release_point, throw.throw_speed_fraction, toward=launch_mid,
+                                        gravity=randomization.gravity, joint_speed=joint_speed)  # fmt: skip
         self.home_q = wp.array(np.asarray(robot.home), dtype=wp.float32, device=self.device)
         self.release_jacobian = wp.array(self.budget.jacobian.T.copy(), dtype=wp.vec3, device=self.device)
         self.qd_limit = wp.array(self.budget.qd_limit, dtype=wp.float32, device=self.device)

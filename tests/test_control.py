@@ -3,6 +3,7 @@
 import mujoco
 import numpy as np
 import pytest
+import torch
 import warp as wp
 
 from nonprehensile.config import ControlConfig
@@ -109,3 +110,23 @@ def test_step_in_the_target_is_tracked_with_the_implied_damping(scene, joint):
     expected = np.exp(-zeta * np.pi / np.sqrt(1 - zeta**2))
     assert abs(overshoot - expected) < 0.02
     assert abs(y[-1] - ideal[-1]) < 0.01
+
+
+def test_a_full_action_settles_at_the_laws_top_joint_speed(scene):
+    """a = ±1 re-sets the target k_a·Δt ahead of q every control step: the joints settle at Ks·k_a·Δt / Kd
+    (ControlConfig.top_joint_speed), which is what the throw-back budget is computed from."""
+    cfg = ControlConfig()
+    home = np.asarray(scene.robot.home, np.float32)
+    scene.set_joint_state(np.tile(home, (4, 1)), np.tile([3.0, 0.0, 3.0], (4, 1)), np.zeros((4, 3)))
+    actions = np.zeros((4, 7), np.float32)
+    actions[0, [1, 5]] = 1.0
+    actions[1, [0, 3, 6]] = (-1.0, 1.0, 1.0)
+    actions[2, [2, 4]] = 1.0
+    scene.views.action.copy_(torch.from_numpy(actions))
+    for _ in range(100):  # 0.4 s: more than ten time constants (1/Kd)
+        scene.step()
+    qd = scene.views.joint_vel.numpy()[:3]
+    top = cfg.top_joint_speed(0.004)
+    moving = actions[:3] != 0.0
+    np.testing.assert_allclose(qd[moving], (actions[:3] * top)[moving], rtol=0.03)
+    assert np.all(top < np.asarray(scene.robot.qd_limit))  # below the velocity limits with the spec's gains

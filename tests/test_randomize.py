@@ -113,14 +113,16 @@ def test_v_req_matches_the_numpy_twin(sampler, draws):
 
 
 def test_uncapped_v_req_lands_on_the_launch_point():
-    # A launch box low and close to the release point: the slowest throws need at most ~75% of the top speed.
+    # A release point at the front of the workspace and a launch box low and close to it: the slowest throws
+    # (mostly down, at most 0.65 m/s) stay within the top speed the law allows there (about 0.8 m/s down).
     throw = dataclasses.replace(
-        ThrowConfig(), launch_lo=(0.8, -0.4, 0.0), launch_hi=(0.85, -0.3, 0.1), throw_speed_fraction=1.0
+        ThrowConfig(), launch_lo=(0.8, -0.25, 0.0), launch_hi=(0.85, -0.15, 0.1), throw_speed_fraction=1.0
     )
-    sampler = throws.ResetSampler(IIWA7, 64, seed=3, throw=throw)
+    task = TaskConfig(release_point=(0.6, -0.2, 0.9))
+    sampler = throws.ResetSampler(IIWA7, 64, seed=3, throw=throw, task=task)
     d = draw(sampler)
     assert not np.any(d["v_req_capped"])
-    release = np.asarray(TaskConfig().release_point)
+    release = np.asarray(task.release_point)
     flight = np.sqrt(2.0 * np.linalg.norm(d["ball_pos"] - release, axis=1) / np.linalg.norm(d["gravity"], axis=1))
     landing = throws.ballistic_position(release, d["v_req"], d["gravity"], flight)
     np.testing.assert_allclose(landing, d["ball_pos"], atol=2e-5)

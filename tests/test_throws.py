@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 from nonprehensile import throws
-from nonprehensile.config import TaskConfig, ThrowConfig
+from nonprehensile.config import ControlConfig, SimConfig, TaskConfig, ThrowConfig
 from nonprehensile.robots import IIWA7, IIWA14
 
 G = np.array([0.0, 0.0, -9.81])
@@ -141,6 +141,20 @@ def test_throw_back_budget(robot):
     )
     assert 1.0 < throws.top_speed(u, budget.jacobian, budget.qd_limit) < 4.0
     assert budget.v_max(u) < np.linalg.norm(v)  # SPEC section 3: the default throw-back is capped
+
+
+def test_the_budget_counts_the_laws_top_joint_speed():
+    """The sampler's budget uses what the impedance law can make the joints do (about half the velocity
+    limits), so a capped v_req stays within what the tray can reach."""
+    release = TaskConfig().release_point
+    top = ControlConfig().top_joint_speed(SimConfig().control_dt)
+    sampler = throws.ResetSampler(IIWA7, 4, seed=0)
+    np.testing.assert_allclose(sampler.budget.qd_limit, np.minimum(IIWA7.qd_limit, top))
+    by_limits = throws.throw_back_budget(IIWA7, release, 0.8)
+    u = np.array([0.8, 0.0, 0.6])
+    law_top = throws.top_speed(u, sampler.budget.jacobian, np.minimum(IIWA7.qd_limit, top))
+    assert sampler.budget.v_max(u) == pytest.approx(0.8 * law_top)
+    assert sampler.budget.v_max(u) < 0.7 * by_limits.v_max(u)
 
 
 def test_every_sampled_throw_is_catchable():
