@@ -88,7 +88,7 @@ def train(
     ),
 ) -> None:
     """Train the policy with PPO: a run folder with config.json, checkpoints/ and TensorBoard events, a live view
-    of the per-stage progress, Ctrl-C to stop with a checkpoint, --resume to go on. Under torchrun
+    of the per-stage progress, Ctrl-C (or SIGTERM) to stop with a checkpoint, --resume to go on. Under torchrun
     (`torchrun --nproc-per-node K -m nonprehensile.cli train ...`) each process trains on its own GPU and worlds
     with gradients averaged; rank 0 logs and writes."""
     from nonprehensile import distributed, runner

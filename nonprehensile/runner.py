@@ -431,35 +431,59 @@ class _Display:
             self.console.print(" | ".join(f"{k} {v}" for k, v in rows), highlight=False, soft_wrap=True)
 
 
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
 @contextlib.contextmanager
 def _sigint_sets_flag():
-    """Ctrl-C sets ``flag[0]`` instead of raising (several ranks: read at the end of the iteration, so that every
-    rank stops at the same one; one stopping alone would leave the others waiting in a collective)."""
+    """Ctrl-C (or SIGTERM) sets ``flag[0]`` instead of raising (several ranks: read at the end of the iteration,
+    so that every rank stops at the same one; one stopping alone would leave the others waiting in a
+    collective)."""
     flag = [False]
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: flag.__setitem__(0, True))
+    previous = {sig: signal.signal(sig, lambda signum, frame: flag.__setitem__(0, True)) for sig in _STOP_SIGNALS}
     try:
         yield flag
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """SIGTERM (``kill``, a scheduler's preemption) stops training like Ctrl-C: with a checkpoint."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @contextlib.contextmanager
 def _defer_sigint():
-    """Hold Ctrl-C back until the block ends, so a checkpoint never holds a half-done update."""
-    if threading.current_thread() is not threading.main_thread() or (
-        signal.getsignal(signal.SIGINT) is not signal.default_int_handler
-    ):
+    """Hold Ctrl-C and SIGTERM back until the block ends, so a checkpoint never holds a half-done update. A
+    signal whose handler is not the interrupting one (ignored, say, or the several-rank flag) is left alone."""
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
+    interrupting = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: _raise_interrupt}
+    deferred = [sig for sig, handler in interrupting.items() if signal.getsignal(sig) is handler]
     received: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum)) for sig in deferred}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if received:
         raise KeyboardInterrupt
 
@@ -563,8 +587,8 @@ class Runner:
 
     def learn(self, num_iterations: int | None = None) -> TrainResult:
         """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
-        resumed checkpoint's target). Ctrl-C writes a checkpoint and returns with ``interrupted=True`` (several
-        ranks: at the end of the iteration it came in)."""
+        resumed checkpoint's target). Ctrl-C or SIGTERM writes a checkpoint and returns with
+        ``interrupted=True`` (several ranks: at the end of the iteration it came in)."""
         from torch.utils.tensorboard import SummaryWriter
 
         if num_iterations is not None:
@@ -583,7 +607,11 @@ class Runner:
         t_start = time.perf_counter()
         sigint = _sigint_sets_flag() if dist.enabled else contextlib.nullcontext([False])
         try:
-            with sigint as stop, _Display(self.console if dist.is_main else None, self.cfg.print_interval) as display:
+            with (
+                _sigterm_interrupts(),
+                sigint as stop,
+                _Display(self.console if dist.is_main else None, self.cfg.print_interval) as display,
+            ):
                 obs = env.reset()
                 for it in range(start, self.target_iterations):
                     t0 = time.perf_counter()
@@ -598,11 +626,11 @@ class Runner:
                     if self.device.type == "cuda":
                         torch.cuda.synchronize(self.device)  # once per iteration, for honest timings
                     t1 = time.perf_counter()
-                    with _defer_sigint():
+                    with _defer_sigint():  # an interrupt here saves after the update and its count
                         losses = algo.update(it)
+                        self.iteration = it + 1
+                        self.env_steps += steps * total_envs
                     t2 = time.perf_counter()
-                    self.iteration = it + 1
-                    self.env_steps += steps * total_envs
                     done_here = self.iteration - start
                     per_iteration = (time.perf_counter() - t_start) / done_here
                     stats = {

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import signal
 
 import pytest
 import torch
@@ -199,6 +201,25 @@ def test_keyboard_interrupt_writes_a_checkpoint_and_returns(tmp_path):
     assert result.checkpoint.name == "model_000001.pt" and result.checkpoint.is_file()
     assert read_checkpoint(result.checkpoint)["iteration"] == 1
     assert not list((tmp_path / "run" / "checkpoints").glob(".*tmp"))  # no temporary file left behind
+
+
+def test_sigterm_writes_a_checkpoint_and_returns(tmp_path, monkeypatch):
+    """``kill`` (a scheduler's preemption) saves like Ctrl-C, and not in the middle of an update."""
+    runner = make_runner(tmp_path)
+    update = runner.algo.update
+    calls = []
+
+    def update_then_terminated(it):
+        calls.append(it)
+        if len(calls) == 2:  # SIGTERM arrives inside the second update: it finishes, then training stops
+            os.kill(os.getpid(), signal.SIGTERM)
+        return update(it)
+
+    monkeypatch.setattr(runner.algo, "update", update_then_terminated)
+    result = runner.learn(5)
+    assert result.interrupted and result.iteration == 2
+    assert read_checkpoint(result.checkpoint)["iteration"] == 2
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
 
 
 def test_episode_stats_reduce_info_keys_by_kind():
