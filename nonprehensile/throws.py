@@ -142,7 +142,7 @@ class TrayIK:
     position_error: float
     """|tray frame - point|, m."""
     tilt: float
-    """Angle between the tray normal and +z, rad."""
+    """Angle between the tray normal and the one asked for (+z: level), rad."""
     collides: bool
     """Whether the arm or tray touches itself at q (MuJoCo contacts other than the ball's)."""
     converged: bool
@@ -205,6 +205,7 @@ def _solve_tray_ik_from(
     iterations: int,
     position_tolerance: float,
     tilt_tolerance: float,
+    normal: np.ndarray,
 ) -> TrayIK:
     data = mujoco.MjData(model)
     body = model.body(TRAY_BODY).id
@@ -212,12 +213,12 @@ def _solve_tray_ik_from(
     q = np.clip(np.asarray(q_start, dtype=np.float64), -q_max, q_max)
     q_rest = q.copy()
     jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
-    z = np.array([0.0, 0.0, 1.0])
+    z = normal
     for _ in range(iterations):
         _kinematics(model, data, q)
         rot = data.xmat[body].reshape(3, 3)
         error_pos = target - data.xpos[body]
-        error_rot = np.cross(rot[:, 2], z)  # the rotation that levels the tray
+        error_rot = np.cross(rot[:, 2], z)  # the rotation that turns the tray's normal onto z
         if np.linalg.norm(error_pos) < 0.1 * position_tolerance and np.linalg.norm(error_rot) < 0.1 * tilt_tolerance:
             break
         mujoco.mj_jacBody(model, data, jacp, jacr, body)
@@ -232,7 +233,7 @@ def _solve_tray_ik_from(
         q = np.clip(q + dq, -q_max, q_max)
     _kinematics(model, data, q)
     position_error = float(np.linalg.norm(target - data.xpos[body]))
-    tilt = float(np.arccos(np.clip(data.xmat[body][8], -1.0, 1.0)))
+    tilt = float(np.arccos(np.clip(data.xmat[body].reshape(3, 3)[:, 2] @ z, -1.0, 1.0)))
     collides = _self_contact(model, data)
     converged = position_error < position_tolerance and tilt < tilt_tolerance and not collides
     return TrayIK(q=q, position_error=position_error, tilt=tilt, collides=collides, converged=converged)
@@ -248,8 +249,10 @@ def solve_tray_ik(
     position_tolerance: float = 1e-4,
     tilt_tolerance: float = 1e-3,
     all_starts: bool = False,
+    normal=(0.0, 0.0, 1.0),
 ):
-    """Joint positions that put the tray frame at ``point`` (m, base frame) with the tray level.
+    """Joint positions that put the tray frame at ``point`` (m, base frame) with the tray level (or its
+    normal along the unit vector ``normal``; ``tilt`` is then the angle from it).
 
     Damped least squares on five rows (3 position, 2 tilt: the tray's yaw is free), the null space pulled
     towards the start pose, joints clipped to ``limit_fraction`` of their limits at every step; a solution
@@ -259,11 +262,12 @@ def solve_tray_ik(
     """
     model = _load_model(robot.mjcf_path)
     target = np.asarray(point, dtype=np.float64)
+    unit = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
     starts = [np.asarray(q_start, dtype=np.float64)] if q_start is not None else ik_starts(robot, target)
     solutions = []
     for q0 in starts:
         ik = _solve_tray_ik_from(
-            model, robot, target, q0, limit_fraction, iterations, position_tolerance, tilt_tolerance
+            model, robot, target, q0, limit_fraction, iterations, position_tolerance, tilt_tolerance, unit
         )
         if ik.converged and not all_starts:
             return ik
