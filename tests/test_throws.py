@@ -194,3 +194,15 @@ def test_every_sampled_throw_is_catchable():
             caught[chunk[todo]] |= hit
     assert np.all(caught), f"{np.count_nonzero(~caught)} of {n} throws miss the workspace"
     assert np.linalg.norm(offsets[-1]) < TRAY_RADIUS
+
+
+def test_ik_turns_the_tray_to_a_given_normal():
+    normal = np.array([0.6, 0.0, 0.8])  # 37° towards the thrower: how a catch meets the ball
+    point = np.array([0.58, 0.05, 0.88])
+    ik = throws.solve_tray_ik(IIWA7, point, normal=normal)
+    assert ik.converged, ik
+    position, rotation = throws.tray_pose(IIWA7, ik.q)
+    np.testing.assert_allclose(position, point, atol=1e-3)
+    assert rotation[:, 2] @ normal > np.cos(2e-3)
+    level = throws.solve_tray_ik(IIWA7, point)
+    assert throws.tray_pose(IIWA7, level.q)[1][2, 2] > np.cos(2e-3)  # the default stays level
