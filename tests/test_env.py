@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 from nonprehensile.config import (
     ConfigError,
     ContactConfig,
+    ObservationConfig,
     RandomizationConfig,
     SimConfig,
     TaskConfig,
@@ -145,3 +146,16 @@ def test_mid_task_starts_put_the_ball_on_the_tray_in_the_drawn_stage():
     plain.reset()
     assert torch.all(plain.stage_t == Stage.CATCH)
     assert torch.all(plain.scene.views.ball_pos[:, 0] > 2.0)
+
+
+def test_observation_noise_reaches_the_env_observations():
+    """ObservationConfig.noise_std: the env's observations are the clean ones plus noise on the measured parts
+    (same seed, same throws), and the stage one-hot stays exact."""
+    clean = make_env(4, seed=8).reset().clone()
+    noisy_cfg = EnvConfig(observation=replace(ObservationConfig(), noise_std=0.05, noise_seed=3))
+    noisy = make_env(4, seed=8, config=noisy_cfg).reset().clone()
+    diff = (noisy - clean).numpy()
+    measured = diff[:, OBS["joint_pos"].start : OBS["tray_quat"].stop]
+    assert 0.03 < measured.std() < 0.07
+    np.testing.assert_array_equal(diff[:, OBS["stage_onehot"]], 0.0)
+    np.testing.assert_array_equal(diff[:, OBS["prev_action"]], 0.0)
