@@ -469,11 +469,15 @@ class PPOConfig:
     """Gradients are clipped to this global norm."""
     normalize_advantages: bool = True
     """Normalize the advantages over the whole rollout (zero mean, unit std)."""
-    init_std: float = 1.0
-    """Initial action standard deviation (actions span [-1, 1])."""
-    std_bounds: tuple[float, float] = (0.05, 1.5)
+    init_std: float = 0.5
+    """Initial action standard deviation (actions span [-1, 1]). Measured on 256 CPU worlds, same seed, at
+    iteration 750 (4.6 M steps): with 0.5 (and std ≤ 1.0) the policy caught 48% of 256 throws, with rsl_rl's
+    1.0 (std ≤ 1.5) 6%, no better than untrained; the std grew to 1.28 there, where most sampled actions
+    are clipped (docs/results.md)."""
+    std_bounds: tuple[float, float] = (0.05, 1.0)
     """The action std is clamped to this range (its log-std parameter too), so it can neither collapse nor
-    explode."""
+    explode. The surrogate widens the std early on (0.5 → 0.9 in 750 iterations); 1.0 keeps sampled actions
+    mostly inside the clip to [-1, 1]."""
     entropy_coef_min: float = 0.001
     """c_min of the dynamic entropy coefficient (paper IV-G): its value at a large std."""
     entropy_coef_max: float = 0.01

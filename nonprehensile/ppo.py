@@ -82,7 +82,12 @@ class ActorCritic(nn.Module):
     """Separate actor (Softsign mean in (-1, 1)) and critic of the same trunk, and a state-independent log-std
     clamped to ``std_bounds``."""
 
-    def __init__(self, spec: NetworkSpec, init_std: float = 1.0, std_bounds: tuple[float, float] = (0.05, 1.5)):
+    def __init__(
+        self,
+        spec: NetworkSpec,
+        init_std: float = PPOConfig.init_std,
+        std_bounds: tuple[float, float] = PPOConfig.std_bounds,
+    ):
         super().__init__()
         self.spec = spec
         self.actor = StageMLP(spec, spec.action_dim, nn.Softsign())
