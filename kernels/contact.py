@@ -21,6 +21,7 @@ touches (inelastic below ``min_impact_speed``), and the ball against the arm's l
 
 import warp as wp
 
+from .task_math import tray_normal
 from .world import WorldLayout, ball_state, tray_frame
 
 
@@ -58,7 +59,7 @@ def apply_ball_tray_impacts(
     body_f_out[tb] = wp.spatial_vector(wp.vec3(0.0), wp.vec3(0.0))
 
     x_tray, com, v_com, omega_tray = tray_frame(layout, body_q, body_qd, body_com, w)
-    n = wp.quat_rotate(wp.transform_get_rotation(x_tray), wp.vec3(0.0, 0.0, 1.0))
+    n = tray_normal(wp.transform_get_rotation(x_tray))
     p_s = wp.transform_get_translation(x_tray)
     p_b, v_b, w_b = ball_state(layout, joint_q, joint_qd, w)
 

@@ -9,7 +9,9 @@ ball mass are also kept in the scene's buffers, which the impact law reads.
 
 import warp as wp
 
-from .world import WorldLayout
+from .stages import STAGE_HOVER_AT_TARGET
+from .task_math import tray_normal
+from .world import WorldLayout, set_ball_state
 
 
 @wp.kernel
@@ -62,14 +64,8 @@ def apply_world_resets(
         joint_target_out[w, i] = joint_q0[w, i]
         action_out[w, i] = 0.0
         prev_action_out[w, i] = 0.0
-    p = ball_pos0[w]
-    v = ball_vel0[w]
+    set_ball_state(layout, joint_q_out, joint_qd_out, w, ball_pos0[w], ball_vel0[w])
     bq = qo + layout.ball_coord
-    bd = do + layout.ball_dof
-    for k in range(3):
-        joint_q_out[bq + k] = p[k]
-        joint_qd_out[bd + k] = v[k]
-        joint_qd_out[bd + 3 + k] = 0.0
     joint_q_out[bq + 3] = 0.0
     joint_q_out[bq + 4] = 0.0
     joint_q_out[bq + 5] = 0.0
@@ -161,13 +157,7 @@ def place_mid_task_starts(
     stage = start_choices[k]
     start_stage_out[w] = stage
     x = body_q[w * layout.bodies_per_world + layout.tray_body]
-    n = wp.quat_rotate(wp.transform_get_rotation(x), wp.vec3(0.0, 0.0, 1.0))
-    p = wp.transform_get_translation(x) + (ball_radius + 0.001) * n
-    qo = w * layout.coords_per_world + layout.ball_coord
-    do = w * layout.dofs_per_world + layout.ball_dof
-    for i in range(3):
-        joint_q_out[qo + i] = p[i]
-        joint_qd_out[do + i] = 0.0
-        joint_qd_out[do + 3 + i] = 0.0
-    if stage == 4:  # HT: hover at the target, so the target is here
+    p = wp.transform_get_translation(x) + (ball_radius + 0.001) * tray_normal(wp.transform_get_rotation(x))
+    set_ball_state(layout, joint_q_out, joint_qd_out, w, p, wp.vec3(0.0))
+    if stage == STAGE_HOVER_AT_TARGET:  # hover at the target, so the target is here
         target_out[w] = p

@@ -45,3 +45,21 @@ def ball_state(layout: WorldLayout, joint_q: wp.array(dtype=float), joint_qd: wp
     v = wp.vec3(joint_qd[do + 0], joint_qd[do + 1], joint_qd[do + 2])
     omega = wp.vec3(joint_qd[do + 3], joint_qd[do + 4], joint_qd[do + 5])
     return p, v, omega
+
+
+@wp.func
+def set_ball_state(
+    layout: WorldLayout,
+    joint_q: wp.array(dtype=float),
+    joint_qd: wp.array(dtype=float),
+    w: int,
+    p: wp.vec3,
+    v: wp.vec3,
+):
+    """Put world ``w``'s ball at ``p`` with linear velocity ``v`` and no spin (its orientation is left as is)."""
+    qo = w * layout.coords_per_world + layout.ball_coord
+    do = w * layout.dofs_per_world + layout.ball_dof
+    for i in range(3):
+        joint_q[qo + i] = p[i]
+        joint_qd[do + i] = v[i]
+        joint_qd[do + 3 + i] = 0.0
