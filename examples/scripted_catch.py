@@ -17,7 +17,8 @@ relative to the tray so that rolling slows down.
 
 Before that, the action drives each joint towards its goal at the law's top speed: the impedance law sets the target
 to q + k_a·Δt·a, so a = (q* − q) / (k_a·Δt), clipped to [−1, 1].
-Reported: the share of throws that reached S (ball on the tray), H (ball stable on it), and their ends.
+Reported, for each world's first episode (``evaluate.EpisodeTracker``): the share of throws that reached S
+(ball on the tray) and H (ball stable on it), and how the episodes ended ("running": not yet).
 It shows what the arm, the control law and the impact law allow, not what PPO will find.
 """
 
@@ -32,6 +33,8 @@ import warp as wp
 
 from nonprehensile import throws
 from nonprehensile.env import EnvConfig, make_env
+from nonprehensile.evaluate import EpisodeTracker
+from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS, Stage
 
 
@@ -135,8 +138,9 @@ def main() -> None:
     env.reset()
     q_goal, q_early, switch = plan(env, args.below, args.retreat, args.lead, args.face)
     step_rad = env.cfg.control.action_scale * env.control_dt
-    reached = np.zeros((args.worlds, len(STAGE_LABELS)), dtype=bool)
-    ended = np.full(args.worlds, -1)
+    episodes = EpisodeTracker(env)
+    reached = np.full(args.worlds, -1)  # the highest stage of each world's first episode; -1 while it runs
+    ends = np.full(args.worlds, "running", dtype=object)
     views = env.scene.views
     tracker = Tracker(env) if args.track else None
     touched = np.zeros(args.worlds, dtype=bool)
@@ -145,35 +149,35 @@ def main() -> None:
         q = views.joint_pos.cpu().numpy()
         goal = np.where((k < switch)[:, None], q_early, q_goal)
         act = np.clip((goal - q) / step_rad, -1.0, 1.0)
-        stage = env.stage_t.cpu().numpy()
-        live = ended < 0
-        reached[live, stage[live]] = True
+        live = reached < 0
         if tracker is not None:
             tray_pos, tray_vel = views.tray_pos.cpu().numpy(), views.tray_vel.cpu().numpy()
             ball_pos, ball_vel = views.ball_pos.cpu().numpy(), views.ball_vel.cpu().numpy()
-            first = (stage >= Stage.STABILIZE) & ~touched
+            first = (env.stage_t.cpu().numpy() >= Stage.STABILIZE) & ~touched
             hold_z[first] = tray_pos[first, 2]
             touched |= first
             for w in np.flatnonzero(touched & live):
                 act[w] = tracker.action(w, q[w], tray_pos[w], tray_vel[w], ball_pos[w], ball_vel[w], hold_z[w])
-        action = torch.as_tensor(act, dtype=torch.float32, device=env.device)
-        _, _, done, _, _ = env.step(action)
-        done = done.cpu().numpy()
-        cause = env.cause_t.cpu().numpy()
-        ended[live & done] = cause[live & done]
-        if (ended >= 0).all():
+        _, _, done, time_out, _ = env.step(torch.as_tensor(act, dtype=torch.float32, device=env.device))
+        ended = {key: value.cpu().numpy() for key, value in episodes.update(done, time_out).items()}
+        for w in np.flatnonzero(done.cpu().numpy() & live):
+            reached[w] = ended["reached"][w]
+            cause = Termination(int(ended["cause"][w]))
+            ends[w] = (
+                cause.name.lower() if cause != Termination.NONE else "success" if ended["success"][w] else "time_out"
+            )
+        if (reached >= 0).all():
             break
+    running = reached < 0
+    reached[running] = episodes.max_reached.cpu().numpy()[running]
     print(
         f"{args.worlds} throws, below {args.below} m, retreat {args.retreat} m, lead {args.lead} s, "
         f"face {args.face}, tracking {'on' if args.track else 'off'}"
     )
-    for s in (Stage.STABILIZE, Stage.HOVER):
-        print(f"  reached {STAGE_LABELS[s]}: {reached[:, s].mean():.3f}")
-    from nonprehensile.kernels.terminations import Termination
-
-    causes, counts = np.unique(ended, return_counts=True)
-    names = {int(c): c.name.lower() for c in Termination} | {int(Termination.NONE): "time_out"}
-    print("  ends: " + ", ".join(f"{names.get(int(c), 'running')} {n}" for c, n in zip(causes, counts, strict=True)))
+    for stage in (Stage.STABILIZE, Stage.HOVER):
+        print(f"  reached {STAGE_LABELS[stage]}: {(reached >= stage).mean():.3f}")
+    labels, counts = np.unique(ends.astype(str), return_counts=True)
+    print("  ends: " + ", ".join(f"{label} {n}" for label, n in zip(labels, counts, strict=True)))
 
 
 if __name__ == "__main__":
