@@ -145,6 +145,15 @@ def run(
     name = wp.get_device(dev).name if dev.is_cuda else "CPU"
     console.print(f"[bold]nonprehensile bench[/] on {dev} ({name}), robot {robot}, {steps} timed control steps each")
     rows = []
+    train = None
+
+    def write_json() -> None:
+        # after every row, so a run cut off by a time limit keeps what it measured
+        if json_out:
+            out = {"device": str(dev), "card": name, "robot": robot, "steps": steps, "rows": rows, "train": train}
+            with open(json_out, "w") as f:
+                json.dump(out, f, indent=2)
+
     for n in counts:
         scene = Scene(n, device=str(dev), sim=SimConfig(robot=robot))
         physics = _time_scene(scene, with_control=False, steps=steps)
@@ -154,6 +163,7 @@ def run(
         rows.append({"worlds": n, "physics_sps": physics, "world_sps": world, "env_sps": env,
                      "world_over_physics": physics / world, "env_over_physics": physics / env})  # fmt: skip
         console.print(f"  {n:>6} worlds: physics {physics:,.0f}, world {world:,.0f}, env {env:,.0f} steps/s")
+        write_json()
     table = Table(title=f"control steps per second (all worlds) on {name}")
     for col in ("worlds", "bare physics", "+ impacts + control law", "full env step", "world / physics",
                 "env / physics"):  # fmt: skip
@@ -163,7 +173,6 @@ def run(
                       f"{r['world_over_physics']:.3f}×", f"{r['env_over_physics']:.3f}×")  # fmt: skip
     console.print(table)
     console.print("(ratios are time per step relative to the bare physics step)")
-    train = None
     if train_worlds:
         train = time_training_iteration(train_worlds, dev, robot)
         console.print(
@@ -171,8 +180,5 @@ def run(
             f"update {100 * train['update_share']:.1f}% of the iteration "
             f"(rollout {train['rollout_s_per_iteration']:.3f} s, update {train['update_s_per_iteration']:.3f} s)"
         )
-    if json_out:
-        with open(json_out, "w") as f:
-            out = {"device": str(dev), "card": name, "robot": robot, "steps": steps, "rows": rows, "train": train}
-            json.dump(out, f, indent=2)
+        write_json()
     return rows

@@ -125,7 +125,7 @@ def test_a_full_action_settles_at_the_laws_top_joint_speed(scene):
     scene.views.action.copy_(torch.from_numpy(actions))
     for _ in range(100):  # 0.4 s: more than ten time constants (1/Kd)
         scene.step()
-    qd = scene.views.joint_vel.numpy()[:3]
+    qd = scene.views.joint_vel.cpu().numpy()[:3]
     top = cfg.top_joint_speed(0.004)
     moving = actions[:3] != 0.0
     np.testing.assert_allclose(qd[moving], (actions[:3] * top)[moving], rtol=0.03)
