@@ -81,6 +81,11 @@ def train(
     robot: str = typer.Option("iiwa7", help="iiwa7 or iiwa14."),
     log_dir: str = typer.Option("runs", help="Folder that holds one folder per run."),
     save_interval: int = typer.Option(None, help="Iterations between checkpoints (default: 100)."),
+    mid_task_share: float = typer.Option(
+        None,
+        help="Curriculum: share of episodes that start mid-task (S, MT, HT or TB, the ball at rest on the tray) "
+        "instead of with a throw (default: 0.3, or a resumed run's).",
+    ),
     gpus: int = typer.Option(
         None,
         help="Train on this many GPUs of this machine: starts torchrun with one process per GPU (--envs is per "
@@ -94,7 +99,8 @@ def train(
     from nonprehensile import distributed, runner
 
     options = dict(envs=envs, device=device, iterations=iterations, seed=seed, run_name=run_name, resume=resume,
-                   robot=robot, log_root=log_dir, save_interval=save_interval)  # fmt: skip
+                   robot=robot, log_root=log_dir, save_interval=save_interval,
+                   mid_task_share=mid_task_share)  # fmt: skip
     if gpus is not None:
         try:
             distributed.check_launch(gpus, device)
@@ -148,13 +154,17 @@ def play(
 @app.command(name="eval")
 def eval_(
     checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
-    episodes: int = typer.Option(1000, help="Episodes (throws) to count."),
+    episodes: int = typer.Option(1000, help="Episodes to count."),
     seed: int = typer.Option(0, help="Seed of the throws (offset by 1,000,000 from the training seeds)."),
     json_out: str = typer.Option(None, "--json", help="Also write the results to this JSON file."),
     envs: int = typer.Option(
         None, help="Simulated worlds (default: 1024 on a GPU, 16 on the CPU; at most --episodes)."
     ),
     device: str = typer.Option(None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)."),
+    start_stage: str = typer.Option(
+        "C", help="Stage every episode starts in: C (a throw), or S, MT, HT, TB with the ball at rest on the tray."
+    ),
+    noise: bool = typer.Option(False, "--noise", help="Training's observation and action noise on."),
     deploy_sim: bool = typer.Option(
         False,
         "--deploy-sim",
@@ -182,7 +192,7 @@ def eval_(
                                        device=device, json_out=json_out)  # fmt: skip
         else:
             evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
-                              json_out=json_out)  # fmt: skip
+                              json_out=json_out, start_stage=start_stage, noise=noise)  # fmt: skip
     except (evaluate.EvalError, runner.CheckpointError, runner.TrainSetupError, ConfigError, deploy.DeployError) as e:
         fail(str(e))
 

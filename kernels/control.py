@@ -172,3 +172,34 @@ def eval_arm_dynamics(
     mass_out[w] = mass
     for i in range(7):
         gravity_force_out[w, i] = g[i]
+
+
+@wp.kernel
+def prepare_actions(
+    # In:
+    actions_in: wp.array2d(dtype=wp.float32),
+    noise_std: float,
+    seed: int,
+    counter: wp.array(dtype=wp.int32),
+    # In/Out:
+    action: wp.array2d(dtype=wp.float32),
+    episode_step: wp.array(dtype=wp.int32),
+    # Out:
+    prev_action_out: wp.array2d(dtype=wp.float32),
+):
+    """One thread per (world, joint), first in every control step: keep the last action as the previous one,
+    add Gaussian action noise (std ``noise_std`` in action units; 0 disables; step t's draws come from a key
+    hashed from (seed, counter), as the observation noise's), zero non-finite actions, clip to [-1, 1], and
+    count the step in ``episode_step``."""
+    w, j = wp.tid()
+    prev_action_out[w, j] = action[w, j]
+    a = actions_in[w, j]
+    if noise_std > 0.0:
+        rng = wp.rand_init(int(wp.rand_init(seed, counter[0])), w * 7 + j)
+        a = a + noise_std * wp.randn(rng)
+    # non-finite actions are zeroed, not propagated into the physics
+    if not wp.isfinite(a):
+        a = 0.0
+    action[w, j] = wp.clamp(a, -1.0, 1.0)
+    if j == 0:
+        episode_step[w] = episode_step[w] + 1

@@ -6,7 +6,7 @@ kernels/stages.py). It is differentiable (``wp.Tape``). When noise is on, ``add_
 it, then ``advance_noise_counter`` (one thread) moves the noise stream on.
 
 ``compute_observations`` in:
-    params                     TaskParams (noise_std, noise_seed, release_point)
+    params                     TaskParams (release_point)
     last_action (N, 7) float32 the action applied this step: the policy's "previous action" next step
     joint_q, joint_qd (N, 7) float32
     q_limit (7,) float32       symmetric position limits: joint_pos part = q / q_limit
@@ -17,13 +17,15 @@ out:
 target_minus_ball is zero before MT, release_minus_ball and vreq_minus_ball_vel are zero before TB.
 The tray quaternion is passed as given (no sign canonicalization: it is continuous in time as
 integrated). Non-finite values are written as 0 (such a world is terminated and reset anyway).
-``add_observation_noise``: noise draw k of world w uses wp.rand_init(noise_seed, w + N·noise_counter).
+``add_observation_noise``: world w's draws of step t come from wp.rand_init(step_noise_key(noise_seed, t), w).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import warp as wp
 
+from nonprehensile.config import ObservationConfig
 from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
 
 from .stages import NUM_STAGES, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK
@@ -120,33 +122,52 @@ def compute_observations(
         obs_out[worldid, O_STAGE + k] = wp.where(k == s, S_STAGE, 0.0)
 
 
+def noise_std_per_value(cfg: ObservationConfig, q_limit) -> np.ndarray:
+    """(52,) float32: the std of the noise on each observation value in policy units, 0 where none is added
+    (ObservationConfig's physical stds times the layout's scales; joint positions also divided by the limits)."""
+    std = np.zeros(OBS_DIM, dtype=np.float64)
+    for name, value in cfg.part_std().items():
+        std[OBS[name]] = value * OBS_SCALE[name]
+    std[OBS["joint_pos"]] /= np.asarray(q_limit, dtype=np.float64)
+    return std.astype(np.float32)
+
+
+@wp.func
+def step_noise_key(seed: int, counter: int) -> int:
+    """A fresh seed for every step: hashing the step counter, rather than adding it to the offset, keeps the
+    streams of different steps apart (an offset counter·N + w wraps int32 after 2^31 / N steps)."""
+    return int(wp.rand_init(seed, counter))
+
+
 @wp.kernel
 def add_observation_noise(
     params: TaskParams,
+    noise_std: wp.array(dtype=wp.float32),
     stage: wp.array(dtype=wp.int32),
     noise_counter: wp.array(dtype=wp.int32),
     obs: wp.array2d(dtype=wp.float32),
 ):
-    """Gaussian noise (std ``params.noise_std``) on every measured value of the parts the stage shows, in place.
-    Its own kernel so that ``compute_observations`` writes each value once (differentiable); the noise does not
-    depend on the state, so the in-place add passes gradients through unchanged."""
+    """Gaussian noise (std ``noise_std[i]`` for value i, from ``noise_std_per_value``) on every measured value of
+    the parts the stage shows, in place. Its own kernel so that ``compute_observations`` writes each value once
+    (differentiable); the noise does not depend on the state, so the in-place add passes gradients through
+    unchanged."""
     worldid = wp.tid()
     s = stage[worldid]
     target_active = s >= STAGE_MOVE_TO_TARGET
     throw_active = s >= STAGE_THROW_BACK
-    rng = wp.rand_init(params.noise_seed, worldid + obs.shape[0] * noise_counter[0])
+    rng = wp.rand_init(step_noise_key(params.noise_seed, noise_counter[0]), worldid)
     for i in range(O_JOINT_POS, O_NOISE_END):
         active = True
         if i >= O_TARGET and i < O_RELEASE:
             active = target_active
         elif i >= O_RELEASE:
             active = throw_active
-        noise = params.noise_std * wp.randn(rng)
+        noise = noise_std[i] * wp.randn(rng)
         if active:
             obs[worldid, i] += noise
 
 
 @wp.kernel(enable_backward=False)
 def advance_noise_counter(counter: wp.array(dtype=wp.int32)):
-    """One thread: move the observation noise stream on by one step."""
+    """One thread: move a noise stream (observations or actions) on by one step."""
     counter[0] = counter[0] + 1

@@ -104,6 +104,21 @@ def top_speed_along(direction: wp.vec3, jacobian: wp.array(dtype=wp.vec3), qd_li
     return s
 
 
+@wp.func
+def draw_target(params: ResetParams, rng: wp.uint32, away_from: wp.vec3) -> wp.vec3:
+    """A move-to-target point uniform in the target box at least target_min_distance from ``away_from`` (rejection
+    draws from the stream ``rng``; the box corner farthest from it if none qualifies)."""
+    state = rng
+    target = farthest_corner(params.target_lo, params.target_hi, away_from)
+    for _k in range(TARGET_TRIES):
+        u = wp.vec3(wp.randf(state), wp.randf(state), wp.randf(state))
+        t = box_point(params.target_lo, params.target_hi, u)
+        if wp.length(t - away_from) >= params.target_min_distance:
+            target = t
+            break
+    return target
+
+
 @wp.kernel
 def sample_resets(
     # In:
@@ -170,13 +185,7 @@ def sample_resets(
     ball_vel_out[worldid] = ball_vel
 
     # Target: uniform in its box, rejecting points near the catch point (where the ball will hover).
-    target = farthest_corner(params.target_lo, params.target_hi, catch_point)
-    for _k in range(TARGET_TRIES):
-        t = box_point(params.target_lo, params.target_hi, wp.vec3(wp.randf(rng), wp.randf(rng), wp.randf(rng)))
-        if wp.length(t - catch_point) >= params.target_min_distance:
-            target = t
-            break
-    target_out[worldid] = target
+    target_out[worldid] = draw_target(params, rng, catch_point)
 
     # Throw back to the ball's own (perturbed) launch point, capped at what the arm can do along that line.
     v_req = min_speed_velocity(params.release_point, ball_pos, gravity)

@@ -9,6 +9,7 @@ ball mass are also kept in the scene's buffers, which the impact law reads.
 
 import warp as wp
 
+from .randomize import ResetParams, draw_target
 from .stages import STAGE_HOVER_AT_TARGET
 from .task_math import tray_normal
 from .world import WorldLayout, set_ball_state
@@ -134,6 +135,7 @@ def place_mid_task_starts(
     layout: WorldLayout,
     body_q: wp.array(dtype=wp.transform),
     ball_radius: float,
+    reset_params: ResetParams,
     # Out:
     start_stage_out: wp.array(dtype=wp.int32),
     joint_q_out: wp.array(dtype=wp.float32),
@@ -142,7 +144,9 @@ def place_mid_task_starts(
 ):
     """Curriculum: a ``share`` of the resetting worlds start mid-task, the ball resting on the centre of the
     level tray of the initial pose, in a stage drawn from ``start_choices``; the others start with the
-    throw (stage C). A world that starts at the target hover (HT) gets its target where the ball is.
+    throw (stage C). A world that starts at the target hover (HT) gets its target where the ball is; one that
+    starts before it gets a new target if the drawn one (kept away from the catch point) lies within
+    target_min_distance of where its ball actually starts, so that MT always asks for a move.
     Runs after forward kinematics of the reset pose (``body_q``)."""
     w = wp.tid()
     if reset[w] == 0:
@@ -159,5 +163,7 @@ def place_mid_task_starts(
     x = body_q[w * layout.bodies_per_world + layout.tray_body]
     p = wp.transform_get_translation(x) + (ball_radius + 0.001) * tray_normal(wp.transform_get_rotation(x))
     set_ball_state(layout, joint_q_out, joint_qd_out, w, p, wp.vec3(0.0))
-    if stage == STAGE_HOVER_AT_TARGET:  # hover at the target, so the target is here
+    if stage >= STAGE_HOVER_AT_TARGET:  # hover at the target, so the target is here
         target_out[w] = p
+    elif wp.length(target_out[w] - p) < reset_params.target_min_distance:
+        target_out[w] = draw_target(reset_params, rng, p)

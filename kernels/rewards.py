@@ -1,14 +1,33 @@
 """Rewards (SPEC section 6): every term in one fused kernel, weighted by one stage × term table.
 
-One thread per world. ``compute_rewards`` runs after ``evaluate_terminations``; ``update_joint_history``
-runs at the end of the step, after the env has reset the done worlds (launch order in
-kernels/stages.py). The reward of a step uses the table row of ``stage_prev``, the stage the world was
-in when the policy chose the action (so a completion is paid by the row of the stage it completes, and
-a termination penalty grows with the stage the world was in).
+One thread per world. ``compute_rewards`` runs after ``evaluate_terminations``; ``update_potentials`` and
+``update_joint_history`` run at the end of the step, after the env has reset the done worlds (launch order
+in kernels/stages.py).
+
+Two kinds of term, both weighted by the table row of a stage:
+
+- **State terms** (``reward_distance`` … ``reward_throw_orientation``, the first ``NUM_STATE_TERMS``
+  rows) are not paid per step. They make a potential Φ(s) = Σ_k w[stage(s), k] · term_k(s), with the row
+  of the stage the state is in, and the step pays the potential-based shaping
+  ``potential_scale · (γ Φ(s′) − Φ(s))`` (Ng, Harada & Russell 1999), with Φ = 0 after a termination or a
+  success and γ the learner's discount. Every row's state weights sum to 1 and every term is at most 1, so
+  Φ ≤ 1 with equality in a stage's ideal state. Shaping of this form sums along any path to
+  γ^T Φ(s_T) − Φ(s_0): it guides every step, yet cannot make staying anywhere worth more than moving on.
+- **Step terms** (completion bonuses, termination and reversion penalties, joint-limit, sign-change,
+  acceleration and jerk costs) are paid in the step they happen, by the row of ``stage_prev``, the stage
+  the world was in when the policy chose the action (a completion is paid by the row of the stage it
+  completes; a termination penalty grows with the stage the world was in).
+
+Why not the paper's per-step rewards (docs/results.md, "Progress must pay"): paid every step, a reward
+r is worth about r / (1 − γ) = 200 r to a world that keeps it until a bootstrapped time-out, so a ball
+held still in S…HT outbid every completion bonus and the throw (which ends the episode) never paid.
+With the shaping above and the stage budgets (TerminationConfig.stage_budget_steps), every policy's
+return is −Φ(s_0) plus its discounted bonuses minus its penalties and costs: progress is what pays.
 
 Raw terms do not depend on the stage; all stage dependence is the table. ``reward_*`` terms have
-weights ≥ 0, ``cost_*`` terms are ≥ 0 and have weights ≤ 0 (a test checks). p_ee, v_ee, z_ee are the
-tray's top-face centre, linear velocity and normal; Z = +z (world up).
+weights ≥ 0, ``cost_*`` terms are ≥ 0 and have weights ≤ 0 (a test checks). p_rest is where a resting
+ball's centre is (the tray's top-face centre plus one ball radius along the normal), v_ee and z_ee the
+tray's linear velocity and normal; Z = +z (world up).
 
 ``compute_rewards`` in:
     params                     TaskParams (kernels/task_math.py)
@@ -19,14 +38,17 @@ tray's top-face centre, linear velocity and normal; Z = +z (world up).
     q_limit, qd_limit (7,) float32     symmetric joint limits
     action, prev_action (N, 7) float32 the action applied this step (clipped) and the one before
     tray_pos, tray_quat, tray_vel, ball_pos, ball_vel, target, v_req (N,)   as for update_stages
+    stage (N,) int32                   the stage after this step's update (the row of Φ(s′))
     stage_prev, completed, first_completion, reverted (N,) int32   update_stages' event outputs
-    terminated, cause (N,) int32       evaluate_terminations' outputs
+    terminated, success, cause (N,) int32   evaluate_terminations' outputs
+    phi (N,) float32                   Φ(s) of the state the step started from (update_potentials)
 out:
     reward_terms_out (N, NUM_TERMS) float32   raw value of every term (unweighted), for logging
-    reward_out (N,) float32                   Σ_k weights[stage_prev, k] · term_k
+    reward_out (N,) float32                   the shaping plus Σ_k weights[stage_prev, k] · step term_k
+    phi_next_out (N,) float32                 Φ(s′) (before the terminal zero), for update_potentials
     qdd_out (N, 7) float32                    this step's joint acceleration (for update_joint_history)
-A world with non-finite state gets all raw terms 0 except cost_termination = 1: its reward is just the
-termination penalty, so NaN never reaches the learner.
+A world with non-finite state gets all raw terms 0 except cost_termination = 1 and Φ(s′) = 0: its reward is
+the termination penalty minus the shaping's −Φ(s), so NaN never reaches the learner.
 
 Differentiable: wp.Tape gives gradients of the reward w.r.t. the ball and tray states (the count and
 event terms are piecewise constant).
@@ -43,40 +65,54 @@ from nonprehensile.layout import NUM_STAGES
 from .task_math import TaskParams, tray_normal
 from .terminations import CAUSE_NON_FINITE
 
-# The stage × term weight table, the only place reward weights are typed (SPEC section 6).
-# Rows are the terms in the kernel's order (the columns of reward_terms_out).
-# Tuned where the spec leaves weights open: the sign-change penalty at the spec's 1 per joint measured
-# −3.2 per step under the initial policy (std 1, 16 worlds, 150 steps) against about +0.5 of task reward,
-# so it would drown every other term; 0.05 per joint keeps it a nudge (−0.16 per step at the start).
+# The stage × term weight table, the only place reward weights are typed (SPEC section 6, as amended by
+# "Progress must pay"). Rows are the terms in the kernel's order (the columns of reward_terms_out); the
+# first NUM_STATE_TERMS rows are state terms (the potential Φ, weights per stage summing to 1), the rest
+# step terms. Where this departs from the paper's table, and why (docs/results.md, "Progress must pay"):
+# - the paper's per-step awake reward (0.2 … 1.8) and the constant-1 orientation cells of S…HT are gone:
+#   constants paid per step are exactly what made stalling pay; a constant inside Φ would only shift it;
+# - TB keeps the holding terms that a throw does not fight (ball near the rest spot, moving with the
+#   tray) beside the throw terms, so entering TB costs little potential;
+# - S has a completion bonus (10): stabilizing no longer pays per step, and the H bonus is 250 steps away;
+# - the success bonus is 50 (from 30): the throw is the hardest step and the furthest discounted; a failed
+#   throw costs TB's termination penalty, the same as running out TB's budget, so trying never costs more.
+# - the smoothness costs are a tenth of session 2's (which were already below the spec's 1 per joint for the
+#   sign change): with no reward paid per step, a cost paid every step is worth up to 200× itself, and a
+#   policy that ends the episode escapes it. Under the initial policy (std 0.5, training noise, 64 worlds,
+#   150 steps) session 2's weights cost 0.28 per step (sign change 0.15, jerk 0.11, acceleration 0.03),
+#   about 56 over the discount horizon, more than any termination penalty: dropping the ball would have
+#   paid. These cost 0.028 per step, about 6 over the horizon, below the smallest penalty (10).
 #   term name                      C      S      H      MT     HT     TB
 REWARD_TABLE: tuple[tuple[str, tuple[float, float, float, float, float, float]], ...] = (
-    ("reward_distance",           (1.0,   1.0,   1.0,   1.0,   1.0,   0.0)),  # 1/(1+|p_ee-p_b|²)
-    ("reward_orientation",        (1.0,   0.0,   0.0,   0.0,   0.0,   0.0)),  # -(z_ee · v̂_b)
-    ("reward_orientation_held",   (0.0,   1.0,   1.0,   1.0,   1.0,   0.0)),  # constant 1: the "c" cells
-    ("reward_relvel",             (1.0,   1.0,   1.0,   1.0,   1.0,   0.0)),  # e^-|p_ee-p_b|² / (1+|v_ee-v_b|²)
-    ("reward_stability",          (0.0,   1.0,   1.0,   1.0,   1.0,   0.0)),  # 1/(1+|v_b|)
-    ("reward_gravity",            (0.0,   1.0,   1.0,   1.0,   1.0,   0.0)),  # z_ee · Z
-    ("reward_target",             (0.0,   0.0,   0.0,   1.0,   1.0,   0.0)),  # 1/(1+k|p_target-p_b|²)
-    ("reward_throw_velocity",     (0.0,   0.0,   0.0,   0.0,   0.0,   1.0)),  # 1/(1+|v_ee-v_req|²)
-    ("reward_throw_position",     (0.0,   0.0,   0.0,   0.0,   0.0,   1.0)),  # 1/(1+|p_ee-p_release|²)
-    ("reward_throw_orientation",  (0.0,   0.0,   0.0,   0.0,   0.0,   1.0)),  # cos∠(v_req, v_b)
-    ("reward_awake",              (0.2,   0.4,   0.8,   1.2,   1.6,   1.8)),  # constant 1
-    ("reward_completion",         (5.0,   0.0,  15.0,  25.0,  35.0,  30.0)),  # 1 when the row's stage is completed
+    # state terms: Φ(s) = Σ w[stage(s)] · term(s); each stage column sums to 1
+    ("reward_distance",           (1/3,   0.25,  0.25,  0.15,  0.15,  0.15)),  # 1/(1+|p_rest-p_b|²)
+    ("reward_orientation",        (1/3,   0.0,   0.0,   0.0,   0.0,   0.0)),   # -(z_ee · v̂_b)
+    ("reward_relvel",             (1/3,   0.25,  0.25,  0.15,  0.15,  0.15)),  # e^-|p_rest-p_b|² / (1+|v_ee-v_b|²)
+    ("reward_stability",          (0.0,   0.25,  0.25,  0.15,  0.15,  0.0)),   # 1/(1+|v_b|)
+    ("reward_gravity",            (0.0,   0.25,  0.25,  0.15,  0.15,  0.0)),   # z_ee · Z
+    ("reward_target",             (0.0,   0.0,   0.0,   0.4,   0.4,   0.0)),   # 1/(1+k|p_target-p_b|²)
+    ("reward_throw_velocity",     (0.0,   0.0,   0.0,   0.0,   0.0,   0.3)),   # 1/(1+|v_ee-v_req|²)
+    ("reward_throw_position",     (0.0,   0.0,   0.0,   0.0,   0.0,   0.2)),   # 1/(1+|p_rest-p_release|²)
+    ("reward_throw_orientation",  (0.0,   0.0,   0.0,   0.0,   0.0,   0.2)),   # cos∠(v_req, v_b)
+    # step terms, paid by the row of the stage the step started in
+    ("reward_completion",         (5.0,  10.0,  15.0,  25.0,  35.0,  50.0)),  # 1 when the row's stage is completed
     ("cost_termination",        (-10.0, -15.0, -20.0, -25.0, -30.0, -35.0)),  # 1 on termination; 10·(1+0.5·stage)
     ("cost_reversion",           (-0.4,  -0.4,  -0.4,  -0.4,  -0.4,  -0.4)),  # 1 on a drop back one stage
     ("cost_joint_pos_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of position limit
     ("cost_joint_vel_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of velocity limit
-    ("cost_action_sign_change",  (-0.05, -0.05, -0.05, -0.05, -0.05, -0.05)),  # joints whose softshrink(a) flips
-    ("cost_joint_acc",           (-1e-3, -1e-3, -1e-3, -1e-3, -1e-3, -1e-3)),  # |qdd|, rad/s²
-    ("cost_joint_jerk",          (-1e-5, -1e-5, -1e-5, -1e-5, -1e-5, -1e-5)),  # |qddd|, rad/s³
+    ("cost_action_sign_change",  (-5e-3, -5e-3, -5e-3, -5e-3, -5e-3, -5e-3)),  # joints whose softshrink(a) flips
+    ("cost_joint_acc",           (-1e-4, -1e-4, -1e-4, -1e-4, -1e-4, -1e-4)),  # |qdd|, rad/s²
+    ("cost_joint_jerk",          (-1e-6, -1e-6, -1e-6, -1e-6, -1e-6, -1e-6)),  # |qddd|, rad/s³
 )  # fmt: skip
 
 TERM_NAMES: tuple[str, ...] = tuple(name for name, _ in REWARD_TABLE)
 NUM_TERMS = len(TERM_NAMES)
+STATE_TERM_NAMES: tuple[str, ...] = TERM_NAMES[: TERM_NAMES.index("reward_completion")]
+"""The terms that make the potential Φ (the first rows of the table)."""
+NUM_STATE_TERMS = wp.constant(len(STATE_TERM_NAMES))
 
 T_DISTANCE = wp.constant(TERM_NAMES.index("reward_distance"))
 T_ORIENTATION = wp.constant(TERM_NAMES.index("reward_orientation"))
-T_ORIENTATION_HELD = wp.constant(TERM_NAMES.index("reward_orientation_held"))
 T_RELVEL = wp.constant(TERM_NAMES.index("reward_relvel"))
 T_STABILITY = wp.constant(TERM_NAMES.index("reward_stability"))
 T_GRAVITY = wp.constant(TERM_NAMES.index("reward_gravity"))
@@ -84,7 +120,6 @@ T_TARGET = wp.constant(TERM_NAMES.index("reward_target"))
 T_THROW_VELOCITY = wp.constant(TERM_NAMES.index("reward_throw_velocity"))
 T_THROW_POSITION = wp.constant(TERM_NAMES.index("reward_throw_position"))
 T_THROW_ORIENTATION = wp.constant(TERM_NAMES.index("reward_throw_orientation"))
-T_AWAKE = wp.constant(TERM_NAMES.index("reward_awake"))
 T_COMPLETION = wp.constant(TERM_NAMES.index("reward_completion"))
 T_TERMINATION = wp.constant(TERM_NAMES.index("cost_termination"))
 T_REVERSION = wp.constant(TERM_NAMES.index("cost_reversion"))
@@ -93,12 +128,15 @@ T_JOINT_VEL_LIMIT = wp.constant(TERM_NAMES.index("cost_joint_vel_limit"))
 T_ACTION_SIGN_CHANGE = wp.constant(TERM_NAMES.index("cost_action_sign_change"))
 T_JOINT_ACC = wp.constant(TERM_NAMES.index("cost_joint_acc"))
 T_JOINT_JERK = wp.constant(TERM_NAMES.index("cost_joint_jerk"))
+assert T_THROW_ORIENTATION == NUM_STATE_TERMS - 1  # the state terms come first, in _state_terms' order
 
 JOINTS = wp.constant(7)
+state_terms_vec = wp.types.vector(length=len(STATE_TERM_NAMES), dtype=wp.float32)
 
 
 def reward_weight_table(cfg: RewardConfig | None = None) -> np.ndarray:
-    """The (NUM_STAGES, NUM_TERMS) float32 weights: REWARD_TABLE with cfg.weight_overrides applied."""
+    """The (NUM_STAGES, NUM_TERMS) float32 weights: REWARD_TABLE with cfg.weight_overrides applied. The state
+    weights of every stage must sum to 1 (Φ ≤ 1, with 1 in each stage's ideal state)."""
     rows = dict(REWARD_TABLE)
     for name, weights in (cfg or RewardConfig()).weight_overrides:
         if name not in rows:
@@ -106,12 +144,54 @@ def reward_weight_table(cfg: RewardConfig | None = None) -> np.ndarray:
         if len(weights) != NUM_STAGES:
             raise ConfigError(f"rewards.weight_overrides[{name!r}]: need {NUM_STAGES} weights, got {len(weights)}")
         rows[name] = tuple(weights)
-    return np.asarray([rows[name] for name in TERM_NAMES], dtype=np.float32).T.copy()
+    table = np.asarray([rows[name] for name in TERM_NAMES], dtype=np.float64).T
+    sums = table[:, : len(STATE_TERM_NAMES)].sum(axis=1)
+    if not np.allclose(sums, 1.0, atol=1e-6):
+        raise ConfigError(
+            f"rewards.weight_overrides: the state-term weights of each stage must sum to 1, got {np.round(sums, 4)}"
+        )
+    return table.astype(np.float32)
 
 
 def make_reward_weights(cfg: RewardConfig | None = None, device=None) -> wp.array:
     """The weight table as the wp.array2d ``compute_rewards`` takes."""
     return wp.array(reward_weight_table(cfg), dtype=wp.float32, device=device)
+
+
+@wp.func
+def _state_terms(
+    params: TaskParams,
+    tray_pos: wp.vec3,
+    tray_quat: wp.quat,
+    v_ee: wp.vec3,
+    p_b: wp.vec3,
+    v_b: wp.vec3,
+    target: wp.vec3,
+    vr: wp.vec3,
+) -> state_terms_vec:
+    """The raw state terms of one world, in the table's order."""
+    z_ee = tray_normal(tray_quat)
+    p_rest = tray_pos + params.ball_radius * z_ee
+    d2 = wp.length_sq(p_rest - p_b)
+    out = state_terms_vec()
+    out[T_DISTANCE] = 1.0 / (1.0 + d2)
+    out[T_ORIENTATION] = -wp.dot(z_ee, wp.normalize(v_b))
+    out[T_RELVEL] = wp.exp(-d2) / (1.0 + wp.length_sq(v_ee - v_b))
+    out[T_STABILITY] = 1.0 / (1.0 + wp.length(v_b))
+    out[T_GRAVITY] = z_ee[2]
+    out[T_TARGET] = 1.0 / (1.0 + params.target_sharpness * wp.length_sq(target - p_b))
+    out[T_THROW_VELOCITY] = 1.0 / (1.0 + wp.length_sq(v_ee - vr))
+    out[T_THROW_POSITION] = 1.0 / (1.0 + wp.length_sq(p_rest - params.release_point))
+    out[T_THROW_ORIENTATION] = wp.dot(wp.normalize(vr), wp.normalize(v_b))
+    return out
+
+
+@wp.func
+def _potential(weights: wp.array2d(dtype=wp.float32), s: int, terms: state_terms_vec) -> float:
+    phi = 0.0
+    for k in range(NUM_STATE_TERMS):
+        phi += weights[s, k] * terms[k]
+    return phi
 
 
 @wp.func
@@ -163,30 +243,24 @@ def compute_rewards(
     ball_vel: wp.array(dtype=wp.vec3),
     target: wp.array(dtype=wp.vec3),
     v_req: wp.array(dtype=wp.vec3),
+    stage: wp.array(dtype=wp.int32),
     stage_prev: wp.array(dtype=wp.int32),
     completed: wp.array(dtype=wp.int32),
     first_completion: wp.array(dtype=wp.int32),
     reverted: wp.array(dtype=wp.int32),
     terminated: wp.array(dtype=wp.int32),
+    success: wp.array(dtype=wp.int32),
     cause: wp.array(dtype=wp.int32),
+    phi: wp.array(dtype=wp.float32),
     # Out:
     reward_terms_out: wp.array2d(dtype=wp.float32),
     reward_out: wp.array(dtype=wp.float32),
+    phi_next_out: wp.array(dtype=wp.float32),
     qdd_out: wp.array2d(dtype=wp.float32),
 ):
     worldid = wp.tid()
     s = stage_prev[worldid]
     bad = cause[worldid] == CAUSE_NON_FINITE
-
-    p_ee = tray_pos[worldid]
-    v_ee = tray_vel[worldid]
-    z_ee = tray_normal(tray_quat[worldid])
-    p_b = ball_pos[worldid]
-    v_b = ball_vel[worldid]
-    vr = v_req[worldid]
-
-    d2 = wp.length_sq(p_ee - p_b)
-    dv2 = wp.length_sq(v_ee - v_b)
     dt = params.control_dt
 
     # Joint terms: limit counts, sign flips, finite-difference acceleration and jerk.
@@ -209,24 +283,18 @@ def compute_rewards(
         jerk2 += qddd * qddd
         qdd_out[worldid, j] = wp.where(bad, 0.0, qdd)
 
-    done_completion = completed[worldid] >= 0 and (first_completion[worldid] != 0 or params.bonus_once == 0)
-
     terms = reward_terms_out
-    r = wp.float32(0.0)
-    r += _emit(terms, weights, worldid, s, T_DISTANCE, 1.0 / (1.0 + d2), bad)
-    r += _emit(terms, weights, worldid, s, T_ORIENTATION, -wp.dot(z_ee, wp.normalize(v_b)), bad)
-    r += _emit(terms, weights, worldid, s, T_ORIENTATION_HELD, 1.0, bad)
-    r += _emit(terms, weights, worldid, s, T_RELVEL, wp.exp(-d2) / (1.0 + dv2), bad)
-    r += _emit(terms, weights, worldid, s, T_STABILITY, 1.0 / (1.0 + wp.length(v_b)), bad)
-    r += _emit(terms, weights, worldid, s, T_GRAVITY, z_ee[2], bad)
-    dt2 = wp.length_sq(target[worldid] - p_b)
-    r += _emit(terms, weights, worldid, s, T_TARGET, 1.0 / (1.0 + params.target_sharpness * dt2), bad)
-    r += _emit(terms, weights, worldid, s, T_THROW_VELOCITY, 1.0 / (1.0 + wp.length_sq(v_ee - vr)), bad)
-    dr2 = wp.length_sq(p_ee - params.release_point)
-    r += _emit(terms, weights, worldid, s, T_THROW_POSITION, 1.0 / (1.0 + dr2), bad)
-    cos_throw = wp.dot(wp.normalize(vr), wp.normalize(v_b))
-    r += _emit(terms, weights, worldid, s, T_THROW_ORIENTATION, cos_throw, bad)
-    r += _emit(terms, weights, worldid, s, T_AWAKE, 1.0, bad)
+    # The potential of the state the step ends in, with the row of the stage it ends in.
+    state = _state_terms(params, tray_pos[worldid], tray_quat[worldid], tray_vel[worldid], ball_pos[worldid],
+                         ball_vel[worldid], target[worldid], v_req[worldid])  # fmt: skip
+    for k in range(NUM_STATE_TERMS):
+        terms[worldid, k] = wp.where(bad, 0.0, state[k])
+    phi_next = wp.where(bad, 0.0, _potential(weights, stage[worldid], state))
+    phi_next_out[worldid] = phi_next
+    ends = terminated[worldid] != 0 or success[worldid] != 0
+    r = params.potential_scale * (params.shaping_gamma * wp.where(ends, 0.0, phi_next) - phi[worldid])
+
+    done_completion = completed[worldid] >= 0 and (first_completion[worldid] != 0 or params.bonus_once == 0)
     r += _emit(terms, weights, worldid, s, T_COMPLETION, wp.where(done_completion, 1.0, 0.0), bad)
     r += _emit(terms, weights, worldid, s, T_TERMINATION, wp.where(terminated[worldid] != 0, 1.0, 0.0), False)
     r += _emit(terms, weights, worldid, s, T_REVERSION, wp.where(reverted[worldid] != 0, 1.0, 0.0), bad)
@@ -236,6 +304,36 @@ def compute_rewards(
     r += _emit(terms, weights, worldid, s, T_JOINT_ACC, _sqrt_safe(acc2), bad)
     r += _emit(terms, weights, worldid, s, T_JOINT_JERK, _sqrt_safe(jerk2), bad)
     reward_out[worldid] = r
+
+
+@wp.kernel(enable_backward=False)
+def update_potentials(
+    # In:
+    params: TaskParams,
+    weights: wp.array2d(dtype=wp.float32),
+    reset: wp.array(dtype=wp.int32),
+    phi_next: wp.array(dtype=wp.float32),
+    tray_pos: wp.array(dtype=wp.vec3),
+    tray_quat: wp.array(dtype=wp.quat),
+    tray_vel: wp.array(dtype=wp.vec3),
+    ball_pos: wp.array(dtype=wp.vec3),
+    ball_vel: wp.array(dtype=wp.vec3),
+    target: wp.array(dtype=wp.vec3),
+    v_req: wp.array(dtype=wp.vec3),
+    stage: wp.array(dtype=wp.int32),
+    # Out:
+    phi_out: wp.array(dtype=wp.float32),
+):
+    """Φ of the state the next step starts from: ``compute_rewards``' Φ(s′), or for a world that was reset
+    (``reset`` = terminations' done_out) the potential of its new episode's first state. Launch after the
+    reset, before the next step."""
+    worldid = wp.tid()
+    if reset[worldid] == 0:
+        phi_out[worldid] = phi_next[worldid]
+        return
+    state = _state_terms(params, tray_pos[worldid], tray_quat[worldid], tray_vel[worldid], ball_pos[worldid],
+                         ball_vel[worldid], target[worldid], v_req[worldid])  # fmt: skip
+    phi_out[worldid] = _potential(weights, stage[worldid], state)
 
 
 @wp.kernel(enable_backward=False)

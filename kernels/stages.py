@@ -28,6 +28,10 @@ in/out (the stage machine's state, zeroed for a world by ``reset_stages``):
     hold_steps (N,) int32     consecutive qualifying steps in H or HT (the entry step counts if stable)
     hover_point (N,) vec3     ball position when S ended (the H reference)
     completed_mask (N,) int32 bit k set once stage k was completed this episode
+    frontier (N,) int32       the highest stage reached this episode (the start stage after a reset)
+    frontier_steps (N,) int32 control steps since the frontier was first reached (0 on the step it is
+                              reached; a reversion and re-entry do not restart it): the stage budget
+                              (evaluate_terminations) is counted on it
 out (events of this step, overwritten every step):
     stage_prev_out (N,) int32      the stage at the start of the step (the reward row of this step)
     completed_out (N,) int32       the stage completed this step, or -1
@@ -102,6 +106,8 @@ def update_stages(
     hold_steps: wp.array(dtype=wp.int32),
     hover_point: wp.array(dtype=wp.vec3),
     completed_mask: wp.array(dtype=wp.int32),
+    frontier: wp.array(dtype=wp.int32),
+    frontier_steps: wp.array(dtype=wp.int32),
     # Out:
     stage_prev_out: wp.array(dtype=wp.int32),
     completed_out: wp.array(dtype=wp.int32),
@@ -196,6 +202,12 @@ def update_stages(
             first = 1
         completed_mask[worldid] = mask | bit
 
+    if new_s > frontier[worldid]:
+        frontier[worldid] = new_s
+        frontier_steps[worldid] = 0
+    else:
+        frontier_steps[worldid] = frontier_steps[worldid] + 1
+
     stage[worldid] = new_s
     hold_steps[worldid] = hold
     completed_out[worldid] = completed
@@ -215,6 +227,8 @@ def reset_stages(
     hold_steps_out: wp.array(dtype=wp.int32),
     hover_point_out: wp.array(dtype=wp.vec3),
     completed_mask_out: wp.array(dtype=wp.int32),
+    frontier_out: wp.array(dtype=wp.int32),
+    frontier_steps_out: wp.array(dtype=wp.int32),
     throw_miss_out: wp.array(dtype=wp.float32),
 ):
     """Start the stage machine of every world with ``reset[w] != 0`` in ``start_stage[w]`` (C for a throw;
@@ -229,4 +243,6 @@ def reset_stages(
     hold_steps_out[worldid] = 0
     hover_point_out[worldid] = ball_pos[worldid]
     completed_mask_out[worldid] = 0
+    frontier_out[worldid] = start_stage[worldid]
+    frontier_steps_out[worldid] = 0
     throw_miss_out[worldid] = -1.0

@@ -14,6 +14,9 @@ import warp as wp
 
 from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
 
+vec6i = wp.types.vector(length=6, dtype=wp.int32)
+"""One int per stage (C … TB)."""
+
 
 @wp.struct
 class TaskParams:
@@ -39,6 +42,7 @@ class TaskParams:
     drop_depth: float
     miss_margin: float
     time_out_steps: int
+    stage_budget: vec6i
     # Rewards (RewardConfig).
     control_dt: float
     penalty_joint_pos_fraction: float
@@ -46,8 +50,9 @@ class TaskParams:
     softshrink: float
     target_sharpness: float
     bonus_once: int
+    potential_scale: float
+    shaping_gamma: float
     # Observations (ObservationConfig).
-    noise_std: float
     noise_seed: int
 
 
@@ -85,13 +90,15 @@ def make_task_params(
     p.drop_depth = terminations.drop_depth
     p.miss_margin = terminations.miss_margin
     p.time_out_steps = terminations.time_out_steps
+    p.stage_budget = vec6i(*terminations.stage_budget_steps)
     p.control_dt = control_dt
     p.penalty_joint_pos_fraction = rewards.joint_pos_fraction
     p.penalty_joint_vel_fraction = rewards.joint_vel_fraction
     p.softshrink = rewards.softshrink
     p.target_sharpness = rewards.target_sharpness
     p.bonus_once = int(rewards.bonus_once)
-    p.noise_std = observations.noise_std
+    p.potential_scale = rewards.potential_scale
+    p.shaping_gamma = rewards.gamma
     p.noise_seed = observations.noise_seed
     return p
 

@@ -11,6 +11,7 @@ in kernels/stages.py). Flags are int32 0/1.
     stage (N,) int32             stage after this step's update
     stage_prev (N,) int32        stage at the start of the step (update_stages' stage_prev_out)
     throw_result (N,) int32      update_stages' throw_result_out
+    frontier, frontier_steps (N,) int32   update_stages' highest stage reached and steps since it was reached
     episode_step (N,) int32      control steps taken in this episode, this one included (1 after the
                                  first step); the env advances it before this launch
 out:
@@ -31,8 +32,14 @@ Causes, checked in this order, the first that holds is recorded:
     BALL_THROUGH_TRAY  the world was past the catch (stage_prev ≥ S) and the ball centre is below the
                        top face along the normal, inside the radius (tunnelled or pushed through)
     BALL_DROPPED       stage ≥ S and ball z < tray z - drop_depth
-    BALL_MISSED        stage == C, ball falling (v_z < 0) and ball z < tray z - miss_margin
+    BALL_MISSED        stage == C, ball falling (v_z < 0) and either below the tray plane along the normal
+                       (behind the face: the paper's test) or, in world z, more than miss_margin below the
+                       lowest point of the disc's rim (fallen past the edge). A ball above the lower half of
+                       a tilted tray is not missed.
     THROW_FAILED       the ball left the tray in TB without meeting the throw-back condition
+    STAGE_TIMEOUT      the episode's frontier stage (the highest reached) was reached stage_budget[frontier]
+                       control steps ago and is not completed: stalling in a stage ends the episode as a
+                       failure, so it cannot pay more than finishing (kernels/rewards.py)
 A termination outranks a success at the same step; both outrank the time-out.
 """
 
@@ -58,6 +65,7 @@ class Termination(IntEnum):
     BALL_DROPPED = 6
     BALL_MISSED = 7
     THROW_FAILED = 8
+    STAGE_TIMEOUT = 9
 
 
 CAUSE_NONE = wp.constant(0)
@@ -69,6 +77,7 @@ CAUSE_BALL_THROUGH_TRAY = wp.constant(5)
 CAUSE_BALL_DROPPED = wp.constant(6)
 CAUSE_BALL_MISSED = wp.constant(7)
 CAUSE_THROW_FAILED = wp.constant(8)
+CAUSE_STAGE_TIMEOUT = wp.constant(9)
 NUM_CAUSES = len(Termination)
 
 END_COUNT_EPISODES = wp.constant(0)
@@ -104,6 +113,8 @@ def evaluate_terminations(
     stage: wp.array(dtype=wp.int32),
     stage_prev: wp.array(dtype=wp.int32),
     throw_result: wp.array(dtype=wp.int32),
+    frontier: wp.array(dtype=wp.int32),
+    frontier_steps: wp.array(dtype=wp.int32),
     episode_step: wp.array(dtype=wp.int32),
     # Out:
     cause_out: wp.array(dtype=wp.int32),
@@ -142,15 +153,21 @@ def evaluate_terminations(
         cause = CAUSE_TRAY_TOO_LOW
     else:
         n = tray_normal(qt)
-        through = ball_height(pb, pt, n) < 0.0 and ball_radial(pb, pt, n) <= params.tray_radius
+        h = ball_height(pb, pt, n)
+        through = h < 0.0 and ball_radial(pb, pt, n) <= params.tray_radius
+        # world z of the disc's lowest rim point: the centre lowered by the radius times the tilt's sine
+        rim_low_z = pt[2] - params.tray_radius * wp.sqrt(wp.max(1.0 - n[2] * n[2], 0.0))
+        f = frontier[worldid]
         if stage_prev[worldid] >= STAGE_STABILIZE and through:
             cause = CAUSE_BALL_THROUGH_TRAY
         elif s >= STAGE_STABILIZE and pb[2] < pt[2] - params.drop_depth:
             cause = CAUSE_BALL_DROPPED
-        elif s == STAGE_CATCH and vb[2] < 0.0 and pb[2] < pt[2] - params.miss_margin:
+        elif s == STAGE_CATCH and vb[2] < 0.0 and (h < 0.0 or pb[2] < rim_low_z - params.miss_margin):
             cause = CAUSE_BALL_MISSED
         elif throw_result[worldid] == THROW_FAILED:
             cause = CAUSE_THROW_FAILED
+        elif throw_result[worldid] != THROW_SUCCESS and frontier_steps[worldid] >= params.stage_budget[f]:
+            cause = CAUSE_STAGE_TIMEOUT
 
     terminated = int(cause != CAUSE_NONE)
     success = int(terminated == 0 and throw_result[worldid] == THROW_SUCCESS)

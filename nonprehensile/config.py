@@ -200,10 +200,16 @@ class TerminationConfig:
     """After the catch (stage S or later): terminate when the ball centre is this far below the tray
     centre in world z, m (the paper's "more than 10 cm" reading, SPEC section 4)."""
     miss_margin: float = 0.0
-    """In C: terminate when the ball is falling and its centre is more than this below the tray's
-    top-face centre in world z, m (the ball can no longer be caught)."""
+    """In C: terminate when the ball is falling and its centre is more than this below the lowest point of
+    the tray's rim in world z, m (fallen past the edge; a ball behind the face is missed as well)."""
     time_out_steps: int = 2500
     """Time-out after this many control steps (10 s at 250 Hz); not a failure, bootstrapped."""
+    stage_budget_steps: tuple[int, int, int, int, int, int] = (500, 375, 500, 625, 250, 500)
+    """Control steps each stage (C, S, H, MT, HT, TB) may take from the step it is first reached until it is
+    completed; past that the episode ends as ``stage_timeout``, a termination with its penalty. With time-outs
+    bootstrapped, staying in a stage is otherwise worth as much as holding on forever, which no completion
+    bonus can outbid (docs/results.md, "Progress must pay"). A reversion does not restart the clock. H and HT
+    need 250 and 60 held steps; the rest is room for a second try."""
 
     def validate(self) -> None:
         for name in ("joint_pos_fraction", "joint_vel_fraction"):
@@ -215,6 +221,8 @@ class TerminationConfig:
         _check_nonnegative("terminations.miss_margin", self.miss_margin)
         if self.time_out_steps < 1:
             raise ConfigError(f"terminations.time_out_steps: must be >= 1, got {self.time_out_steps}")
+        if len(self.stage_budget_steps) != 6 or min(self.stage_budget_steps) < 1:
+            raise ConfigError(f"terminations.stage_budget_steps: need 6 values >= 1, got {self.stage_budget_steps}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -236,6 +244,13 @@ class RewardConfig:
     bonus_once: bool = True
     """Pay each task-completion bonus at most once per episode, so that a reversion followed by the same
     completion (e.g. bounce off and re-catch) cannot farm bonuses."""
+    potential_scale: float = 10.0
+    """c in the shaping c·(γΦ(s′) − Φ(s)) of the state terms (Φ ≤ 1; kernels/rewards.py): the most the
+    shaping can pay or take back over a whole episode. 10 keeps it below the completion bonuses it guides
+    the policy to (5 … 50), so these decide what is worth doing."""
+    gamma: float = 0.995
+    """γ of the shaping: it must be the learner's discount (PPOConfig.gamma; the trainer sets it) for the
+    shaping to leave the best policy unchanged."""
 
     def validate(self) -> None:
         for name in ("joint_pos_fraction", "joint_vel_fraction"):
@@ -244,6 +259,9 @@ class RewardConfig:
                 raise ConfigError(f"rewards.{name}: must lie in (0, 1], got {value}")
         _check_nonnegative("rewards.softshrink", self.softshrink)
         _check_nonnegative("rewards.target_sharpness", self.target_sharpness)
+        _check_nonnegative("rewards.potential_scale", self.potential_scale)
+        if not 0.0 < self.gamma <= 1.0:
+            raise ConfigError(f"rewards.gamma: must lie in (0, 1], got {self.gamma}")
         for row in self.weight_overrides:
             if len(row) != 2 or len(row[1]) != 6 or not all(math.isfinite(w) for w in row[1]):
                 raise ConfigError(f"rewards.weight_overrides: need (name, 6 finite weights), got {row!r}")
@@ -251,17 +269,53 @@ class RewardConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class ObservationConfig:
-    """The 52-value observation (SPEC section 5; layout in nonprehensile/layout.py)."""
+    """The 52-value observation (SPEC section 5; layout in nonprehensile/layout.py) and its noise.
 
-    noise_std: float = 0.0
-    """Std of Gaussian noise added to the scaled observation (policy units) of the measured parts:
-    joint positions and velocities, ball and tray states, and the active task vectors. Not added to the
-    previous action, the stage one-hot, or parts zeroed by the stage. 0 disables."""
+    Noise is Gaussian, drawn afresh every step for every world, on the measured parts only: joint positions and
+    velocities, ball and tray states, and the task vectors the stage shows (not the previous action, the stage
+    one-hot, or parts the stage zeroes). Each std below is in physical units and is converted to policy units by
+    the observation's scale. Off by default; training turns it on (``noise_scale`` = 1, as in the paper),
+    ``eval --noise`` too."""
+
+    noise_scale: float = 0.0
+    """Multiplies every std below; 0 disables the noise."""
+    joint_pos_noise: float = 0.002
+    """Joint positions, rad (~2 mm at the tray for a 1 m lever)."""
+    joint_vel_noise: float = 0.05
+    """Joint velocities, rad/s."""
+    ball_pos_noise: float = 0.005
+    """Ball position (and the target and release points relative to it), m: a motion-capture tracker."""
+    ball_vel_noise: float = 0.05
+    """Ball velocity (and v_req relative to it), m/s."""
+    tray_pos_noise: float = 0.002
+    """Tray position, m (forward kinematics of the measured joints on the robot)."""
+    tray_vel_noise: float = 0.02
+    """Tray velocity, m/s."""
+    tray_quat_noise: float = 0.005
+    """Each tray quaternion component (about 0.6° of rotation)."""
     noise_seed: int = 0
     """Seed of the observation noise."""
 
+    def part_std(self) -> dict[str, float]:
+        """Physical noise std of each measured observation part (layout.OBS_PARTS names), noise_scale applied."""
+        k = self.noise_scale
+        return {
+            "joint_pos": k * self.joint_pos_noise,
+            "joint_vel": k * self.joint_vel_noise,
+            "ball_pos": k * self.ball_pos_noise,
+            "tray_pos": k * self.tray_pos_noise,
+            "ball_vel": k * self.ball_vel_noise,
+            "tray_vel": k * self.tray_vel_noise,
+            "tray_quat": k * self.tray_quat_noise,
+            "target_minus_ball": k * self.ball_pos_noise,
+            "release_minus_ball": k * self.ball_pos_noise,
+            "vreq_minus_ball_vel": k * self.ball_vel_noise,
+        }
+
     def validate(self) -> None:
-        _check_nonnegative("observations.noise_std", self.noise_std)
+        for name in ("noise_scale", "joint_pos_noise", "joint_vel_noise", "ball_pos_noise", "ball_vel_noise",
+                     "tray_pos_noise", "tray_vel_noise", "tray_quat_noise"):  # fmt: skip
+            _check_nonnegative(f"observations.{name}", getattr(self, name))
 
 
 # (TASK-CONFIG-END)

@@ -18,7 +18,7 @@ per-world physics parameters, MuJoCo buffers), observations. On CUDA it is one c
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import newton
 import numpy as np
@@ -38,6 +38,7 @@ from nonprehensile.config import (
     TerminationConfig,
     ThrowConfig,
 )
+from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import observations as obs_k
 from nonprehensile.kernels import reset as reset_k
 from nonprehensile.kernels import rewards as reward_k
@@ -60,7 +61,8 @@ class EnvConfig:
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
     throw: ThrowConfig = field(default_factory=ThrowConfig)
     action_noise_std: float = 0.0
-    """Std of Gaussian noise added to the policy's actions before the clip to [-1, 1]; 0 disables."""
+    """Std of Gaussian noise added to the policy's actions before the clip to [-1, 1]; 0 disables (training
+    uses ``TRAINING_ACTION_NOISE``)."""
     mid_task_share: float = 0.0
     """Curriculum: share of episodes that start with the ball resting on the tray in a later stage
     (``mid_task_stages``) instead of with a throw. Training may use it; ``eval`` always throws (0)."""
@@ -81,35 +83,35 @@ class EnvConfig:
             raise ConfigError(f"mid_task_share: must lie in [0, 1], got {self.mid_task_share}")
         if not self.mid_task_stages or any(not 0 < s < NUM_STAGES for s in self.mid_task_stages):
             raise ConfigError(f"mid_task_stages: need stage ids in 1..{NUM_STAGES - 1}, got {self.mid_task_stages}")
+        budget = self.termination.stage_budget_steps
+        for stage, held in (
+            (Stage.HOVER, self.task.hover_steps),
+            (Stage.HOVER_AT_TARGET, self.task.target_hover_steps),
+        ):
+            if budget[stage] <= held:
+                raise ConfigError(
+                    f"terminations.stage_budget_steps: {STAGE_LABELS[stage]} gets {budget[stage]} steps but must be "
+                    f"held for {held}"
+                )
 
 
-@wp.kernel
-def _prepare_actions(
-    actions_in: wp.array2d(dtype=wp.float32),
-    noise_std: float,
-    seed: int,
-    counter: wp.array(dtype=wp.int32),
-    action: wp.array2d(dtype=wp.float32),
-    prev_action_out: wp.array2d(dtype=wp.float32),
-    episode_step: wp.array(dtype=wp.int32),
-):
-    w, j = wp.tid()
-    prev_action_out[w, j] = action[w, j]
-    a = actions_in[w, j]
-    if noise_std > 0.0:
-        rng = wp.rand_init(seed, (counter[0] * action.shape[0] + w) * 7 + j)
-        a = a + noise_std * wp.randn(rng)
-    # non-finite actions are zeroed, not propagated into the physics
-    if not wp.isfinite(a):
-        a = 0.0
-    action[w, j] = wp.clamp(a, -1.0, 1.0)
-    if j == 0:
-        episode_step[w] = episode_step[w] + 1
+TRAINING_ACTION_NOISE = 0.05
+"""Std of the action noise in training, in action units (5% of a full joint-rate command)."""
 
 
-@wp.kernel
-def _advance_counter(counter: wp.array(dtype=wp.int32)):
-    counter[0] = counter[0] + 1
+def training_config(robot: str = "iiwa7", *, mid_task_share: float = 0.0, gamma: float = 0.995) -> EnvConfig:
+    """The env config ``train`` (and ``bench``) runs: the defaults for ``robot`` with observation and action noise
+    on (SPEC section 5, as in the paper), the curriculum share of mid-task starts, and the reward shaping's γ set
+    to the learner's (it must match for the shaping to leave the best policy unchanged)."""
+    cfg = EnvConfig()
+    return replace(
+        cfg,
+        sim=replace(cfg.sim, robot=robot),
+        observation=replace(cfg.observation, noise_scale=1.0),
+        reward=replace(cfg.reward, gamma=gamma),
+        action_noise_std=TRAINING_ACTION_NOISE,
+        mid_task_share=mid_task_share,
+    )
 
 
 class Env:
@@ -174,6 +176,8 @@ class Env:
         self.hold_steps = zeros_i()
         self.hover_point = wp.zeros(n, dtype=wp.vec3)
         self.completed_mask = zeros_i()
+        self.frontier = zeros_i()
+        self.frontier_steps = zeros_i()
         self.stage_prev = zeros_i()
         self.completed = zeros_i()
         self.first_completion = zeros_i()
@@ -190,9 +194,13 @@ class Env:
         self.qdd = wp.zeros((n, 7), dtype=wp.float32)
         self.reward_terms = wp.zeros((n, reward_k.NUM_TERMS), dtype=wp.float32)
         self.reward = wp.zeros(n, dtype=wp.float32)
+        self.phi = wp.zeros(n, dtype=wp.float32)
+        self.phi_next = wp.zeros(n, dtype=wp.float32)
         self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
         self.noise_counter = zeros_i(1)
         self.action_noise_counter = zeros_i(1)
+        self.obs_noise_std = wp.array(obs_k.noise_std_per_value(cfg.observation, q_lim), dtype=wp.float32)
+        self.obs_noise_on = bool(np.any(self.obs_noise_std.numpy() > 0.0))
         # cumulative episode statistics
         self.end_count = zeros_i(term_k.NUM_END_COUNTS)
         self.reached_count = zeros_i(NUM_STAGES)
@@ -255,7 +263,7 @@ class Env:
             reset_k.place_mid_task_starts,
             dim=n,
             inputs=[flags, self.cfg.mid_task_share, self.seed, self.sampler.reset_count, self.start_choices,
-                    sc.layout, s.body_q, self.cfg.task.ball_radius],
+                    sc.layout, s.body_q, self.cfg.task.ball_radius, self.sampler.params],
             outputs=[self.start_stage, s.joint_q, s.joint_qd, d.target],
         )  # fmt: skip
         sc.solver.reset(s, self.world_mask, flags=newton.StateFlags.NONE)
@@ -264,8 +272,9 @@ class Env:
             stage_k.reset_stages,
             dim=n,
             inputs=[flags, sc.ball_pos, self.start_stage],
-            outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.throw_miss],
-        )
+            outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.frontier,
+                     self.frontier_steps, self.throw_miss],
+        )  # fmt: skip
 
     def _task_inputs(self) -> list:
         sc = self.scene
@@ -275,6 +284,10 @@ class Env:
         sc, n = self.scene, self.num_envs
         wp.launch(reward_k.update_joint_history, dim=(n, 7), inputs=[sc.joint_vel, self.qdd, reset_flags],
                   outputs=[self.qd_prev, self.qdd_prev])  # fmt: skip
+        wp.launch(reward_k.update_potentials, dim=n,
+                  inputs=[self.params, self.weights, reset_flags, self.phi_next, *self._task_inputs(),
+                          self.draws.target, self.draws.v_req, self.stage],
+                  outputs=[self.phi])  # fmt: skip
         wp.launch(
             obs_k.compute_observations,
             dim=n,
@@ -282,25 +295,26 @@ class Env:
                     self.draws.target, self.draws.v_req, self.stage],
             outputs=[self.obs],
         )  # fmt: skip
-        if self.cfg.observation.noise_std > 0.0:
-            wp.launch(obs_k.add_observation_noise, dim=n, inputs=[self.params, self.stage, self.noise_counter],
+        if self.obs_noise_on:
+            wp.launch(obs_k.add_observation_noise, dim=n,
+                      inputs=[self.params, self.obs_noise_std, self.stage, self.noise_counter],
                       outputs=[self.obs])  # fmt: skip
             wp.launch(obs_k.advance_noise_counter, dim=1, inputs=[self.noise_counter])
 
     def _simulate(self) -> None:
         sc, n = self.scene, self.num_envs
-        wp.launch(_prepare_actions, dim=(n, ACTION_DIM),
+        wp.launch(control_k.prepare_actions, dim=(n, ACTION_DIM),
                   inputs=[self.actions_in, self.cfg.action_noise_std, self.seed + 7919, self.action_noise_counter],
-                  outputs=[sc.action, self.prev_action, self.episode_step])  # fmt: skip
+                  outputs=[sc.action, self.episode_step, self.prev_action])  # fmt: skip
         if self.cfg.action_noise_std > 0.0:
-            wp.launch(_advance_counter, dim=1, inputs=[self.action_noise_counter])
+            wp.launch(obs_k.advance_noise_counter, dim=1, inputs=[self.action_noise_counter])
         sc.simulate()
         wp.launch(
             stage_k.update_stages,
             dim=n,
             inputs=[self.params, *self._task_inputs(), self.draws.target, self.draws.ball_pos,
                     self.draws.v_req, self.draws.v_req_capped, sc.gravity, self.stage, self.hold_steps,
-                    self.hover_point, self.completed_mask],
+                    self.hover_point, self.completed_mask, self.frontier, self.frontier_steps],
             outputs=[self.stage_prev, self.completed, self.first_completion, self.reverted, self.throw_result,
                      self.throw_miss],
         )  # fmt: skip
@@ -308,7 +322,8 @@ class Env:
             term_k.evaluate_terminations,
             dim=n,
             inputs=[self.params, sc.joint_pos, sc.joint_vel, self.q_limit, self.qd_limit, *self._task_inputs(),
-                    self.stage, self.stage_prev, self.throw_result, self.episode_step],
+                    self.stage, self.stage_prev, self.throw_result, self.frontier, self.frontier_steps,
+                    self.episode_step],
             outputs=[self.cause, self.terminated, self.time_out, self.success, self.done, self.end_count],
         )  # fmt: skip
         wp.launch(
@@ -316,9 +331,9 @@ class Env:
             dim=n,
             inputs=[self.params, self.weights, sc.joint_pos, sc.joint_vel, self.qd_prev, self.qdd_prev,
                     self.q_limit, self.qd_limit, sc.action, self.prev_action, *self._task_inputs(),
-                    self.draws.target, self.draws.v_req, self.stage_prev, self.completed, self.first_completion,
-                    self.reverted, self.terminated, self.cause],
-            outputs=[self.reward_terms, self.reward, self.qdd],
+                    self.draws.target, self.draws.v_req, self.stage, self.stage_prev, self.completed,
+                    self.first_completion, self.reverted, self.terminated, self.success, self.cause, self.phi],
+            outputs=[self.reward_terms, self.reward, self.phi_next, self.qdd],
         )  # fmt: skip
         wp.launch(
             reset_k.count_episode_ends,

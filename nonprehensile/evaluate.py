@@ -1,11 +1,12 @@
 """``nonprehensile eval``: deterministic policy episodes on evaluation seeds, per-stage success rates with 95%
 Wilson intervals, episode ends by cause and the throw-back accuracy.
 
-Every episode starts with a throw (the env's reset throws). ``episodes`` are counted exactly and without a bias
-towards short episodes: world w contributes its first ``episodes // N`` (+1 for the first ``episodes % N``
-worlds) episodes and whatever it plays after its quota is ignored; taking the first episodes to end over all
-worlds would favour early failures. The env seed is ``seed + EVAL_SEED_OFFSET``, far from the training seeds
-(the run's seed plus the iterations done).
+Every episode starts with a throw (the env's reset throws), or with ``--start-stage`` in a later stage as the
+training curriculum starts it, so that each skill can be measured alone. ``episodes`` are counted exactly and
+without a bias towards short episodes: world w contributes its first ``episodes // N`` (+1 for the first
+``episodes % N`` worlds) episodes and whatever it plays after its quota is ignored; taking the first episodes
+to end over all worlds would favour early failures. The env seed is ``seed + EVAL_SEED_OFFSET``, far from the
+training seeds (the run's seed plus the iterations done).
 
 The JSON file (``--json``) holds::
 
@@ -16,10 +17,13 @@ The JSON file (``--json``) holds::
     worlds            int    simulated worlds
     seed, env_seed    int    --seed, and the env seed it gives (seed + 1_000_000)
     device            str
+    start_stage       str    the stage every episode started in (C: a throw; S, MT, HT, TB: the ball at rest on
+                             the tray, as the training curriculum starts them)
+    noise             bool   training's observation and action noise was on (``--noise``)
     control_steps     int    control steps simulated (per world)
     wall_time_s       float
     stages            {label: {reached: int, rate: float, ci95: [lo, hi]}} for C, S, H, MT, HT, TB: the share of
-                      throws whose episode reached the stage (C: all of them)
+                      episodes that reached the stage (the start stage and those before it: all of them)
     success           {count: int, rate: float, ci95: [lo, hi]}: the whole sequence, throw back included
     ends              {label: {count: int, rate: float}}: how the episodes ended, one of each Termination cause
                       (non_finite … throw_failed), success or time_out; the counts add up to ``episodes``
@@ -109,12 +113,32 @@ def check_writable(path: str | Path, flag: str) -> Path:
     return path
 
 
-def env_config(robot: str):
-    """The env config play and eval run with: the training defaults for ``robot`` (tests shorten episodes)."""
-    from nonprehensile.env import EnvConfig
+def env_config(robot: str, start_stage: Stage = Stage.CATCH, noise: bool = False):
+    """The env config play and eval run with: the defaults for ``robot`` (no noise, every episode a throw), or with
+    every episode starting in ``start_stage`` as the training curriculum starts it (the ball at rest on the tray),
+    and with training's observation and action noise if ``noise`` (tests shorten episodes)."""
+    from nonprehensile.env import EnvConfig, training_config
 
     cfg = EnvConfig()
-    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=robot))
+    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=robot))
+    if start_stage != Stage.CATCH:
+        cfg = dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(start_stage),))
+    if noise:
+        train = training_config(robot)
+        cfg = dataclasses.replace(cfg, observation=train.observation, action_noise_std=train.action_noise_std)
+    return cfg
+
+
+def parse_stage(label: str) -> Stage:
+    """A stage from its label (C, S, H, MT, HT, TB; any case); EvalError naming the choices otherwise."""
+    key = label.strip().upper()
+    if key not in STAGE_LABELS:
+        raise EvalError(f"--start-stage {label!r}: use one of {', '.join(STAGE_LABELS)}")
+    stage = Stage(STAGE_LABELS.index(key))
+    if stage == Stage.HOVER:
+        # the curriculum has no H start: H needs the hover point where S ended
+        raise EvalError("--start-stage H: episodes cannot start in H (its hover point is where S ends); use S")
+    return stage
 
 
 def default_envs(device: str) -> int:
@@ -284,12 +308,16 @@ def evaluate(
     envs: int | None = None,
     device: str | None = None,
     json_out: str | Path | None = None,
+    start_stage: str = "C",
+    noise: bool = False,
     config=None,
     console: Console | None = None,
 ) -> dict:
     """``nonprehensile eval``: check the inputs (EvalError / CheckpointError / TrainSetupError, nothing run yet),
-    run ``episodes`` deterministic episodes, print a table, write ``json_out``; returns the JSON's dict."""
+    run ``episodes`` deterministic episodes from ``start_stage`` (C: a throw), print a table, write ``json_out``;
+    returns the JSON's dict."""
     console = console or Console()
+    stage = parse_stage(start_stage)
     if episodes < 1:
         raise EvalError(f"--episodes must be at least 1, got {episodes}")
     if envs is not None and envs < 1:
@@ -302,7 +330,7 @@ def evaluate(
     device = runner.resolve_device(device)
     actor = runner.load_policy(path, device)
     num_envs = min(envs or default_envs(device), episodes)
-    cfg = config if config is not None else env_config(robot)
+    cfg = config if config is not None else env_config(robot, stage, noise)
 
     from nonprehensile.env import make_env
 
@@ -320,6 +348,8 @@ def evaluate(
         "seed": seed,
         "env_seed": env_seed,
         "device": device,
+        "start_stage": STAGE_LABELS[stage],
+        "noise": noise,
         "control_steps": steps,
         "wall_time_s": wall,
         **summarize(records, env.control_dt),
@@ -331,7 +361,12 @@ def evaluate(
 
 
 def print_report(r: dict, console: Console) -> None:
-    title = f"{r['episodes']} episodes of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds)"
+    start = r.get("start_stage", "C")
+    start = "from a throw" if start == "C" else f"from {start} starts"
+    noise = ", noise on" if r.get("noise") else ""
+    title = (
+        f"{r['episodes']} episodes {start} of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds{noise})"
+    )
     table = Table(title=title, title_justify="left")
     table.add_column("stage reached")
     table.add_column("episodes", justify="right")

@@ -53,7 +53,7 @@ from rich.live import Live
 from rich.table import Table
 
 from nonprehensile import __version__
-from nonprehensile.config import ConfigError, PPOConfig, RunnerConfig, SimConfig
+from nonprehensile.config import ConfigError, PPOConfig, RunnerConfig
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit, merge_rank_stats
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.ppo import PPO, ActorCritic, NetworkSpec, StageMLP
@@ -712,11 +712,12 @@ def resolve_device(device: str | None, local_rank: int = 0) -> str:
     return f"cuda:{index}"
 
 
-def create_env(num_envs: int, device: str, seed: int, robot: str, mid_task_share: float = 0.0):
-    """The task env for ``robot`` with the training curriculum; tests replace this function."""
-    from nonprehensile.env import EnvConfig, make_env
+def create_env(num_envs: int, device: str, seed: int, robot: str, mid_task_share: float = 0.0, gamma: float = 0.995):
+    """The task env for ``robot`` as training runs it (``env.training_config``: noise on, the curriculum, the
+    shaping discount ``gamma`` = the learner's); tests replace this function."""
+    from nonprehensile.env import make_env, training_config
 
-    cfg = EnvConfig(sim=SimConfig(robot=robot), mid_task_share=mid_task_share)
+    cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)
     return make_env(num_envs, device, seed, cfg)
 
 
@@ -750,6 +751,7 @@ def train(
     robot: str = "iiwa7",
     log_root: str | Path = "runs",
     save_interval: int | None = None,
+    mid_task_share: float | None = None,
     ppo_cfg: PPOConfig | None = None,
     console: Console | None = None,
     err_console: Console | None = None,
@@ -775,7 +777,9 @@ def train(
         if dist.enabled:
             device = resolve_device(device, dist.local_rank)
             dist.init_process_group(device)
-        plan = dist.run_on_main(lambda: _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg))
+        plan = dist.run_on_main(
+            lambda: _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share)
+        )
         device = resolve_device(device, dist.local_rank)  # after the checks that need no Warp (it prints a banner)
 
         if envs is None:
@@ -791,9 +795,8 @@ def train(
         rank_seed = plan.seed + RANK_SEED_STRIDE * dist.rank
         seed_everything(rank_seed + plan.done_iterations)  # rank 0 of a resumed run then restores its RNG state
         make_env = env_factory or create_env
-        env = make_env(
-            envs, device, rank_seed + plan.done_iterations, robot, mid_task_share=plan.runner_cfg.mid_task_share
-        )
+        env = make_env(envs, device, rank_seed + plan.done_iterations, robot,
+                       mid_task_share=plan.runner_cfg.mid_task_share, gamma=plan.ppo_cfg.gamma)  # fmt: skip
         try:
             run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
                         "robot": robot, "ranks": dist.world_size}  # fmt: skip
@@ -832,12 +835,13 @@ def check_train(
     robot: str = "iiwa7",
     log_root: str | Path = "runs",
     save_interval: int | None = None,
+    mid_task_share: float | None = None,
     ppo_cfg: PPOConfig | None = None,
 ) -> None:
     """The checks of ``train`` that need neither Warp nor the other ranks, writing nothing: ``--gpus`` runs them
     before it starts torchrun, so that a bad flag is one line rather than a failure report of every process."""
     _check_flags(envs, iterations, save_interval, robot, device, run_name, Distributed())
-    _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg)
+    _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share)
 
 
 def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist: Distributed) -> None:
@@ -863,8 +867,9 @@ def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist:
         _check_run_name(run_name)
 
 
-def _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg) -> _RunPlan:
-    """The run folder, the checkpoint to resume and the configs; raises before anything is written."""
+def _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share=None) -> _RunPlan:
+    """The run folder, the checkpoint to resume and the configs; raises before anything is written. A resumed run
+    keeps its curriculum share unless given."""
     log_root = Path(log_root)
     ckpt, ckpt_path = None, None
     if resume is not None:
@@ -886,10 +891,14 @@ def _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_c
     ppo_cfg = ppo_cfg or PPOConfig()
     try:
         defaults = RunnerConfig()
+        if mid_task_share is None:
+            resumed = (ckpt or {}).get("runner_config", {})
+            mid_task_share = float(resumed.get("mid_task_share", defaults.mid_task_share))
         runner_cfg = RunnerConfig(
             num_iterations=target or defaults.num_iterations,
             save_interval=save_interval or defaults.save_interval,
             log_root=str(log_root),
+            mid_task_share=mid_task_share,
         )
         runner_cfg.validate()
         ppo_cfg.validate()
@@ -933,7 +942,7 @@ def _write_run_config(runner: Runner, resumed_from: Path | None) -> None:
             config = {}
         config.setdefault("resumed", []).append({**session, "checkpoint": str(resumed_from)})
     else:
-        env_cfg = getattr(runner.env, "config", None)
+        env_cfg = getattr(runner.env, "cfg", None)  # Env.cfg; a test env may have none
         config = {
             "run": session,
             "resumed_from": None if resumed_from is None else str(resumed_from),

@@ -148,14 +148,23 @@ def reward_twin(
     cfg: RewardConfig | None = None,
     task: TaskConfig | None = None,
     control_dt: float = 0.004,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(reward_terms (N, NUM_TERMS), reward (N,), qdd (N, 7)) as compute_rewards defines them."""
+    stage: np.ndarray | None = None,
+    phi: np.ndarray | None = None,
+    success: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(reward_terms (N, NUM_TERMS), reward (N,), qdd (N, 7), phi_next (N,)) as compute_rewards defines them.
+    ``stage``: the stage after the update (Φ(s′)'s row; default stage_prev), ``phi``: Φ(s) (default 0),
+    ``success``: evaluate_terminations' success flags (default none)."""
     cfg = cfg or RewardConfig()
     task = task or TaskConfig()
+    stage = stage_prev if stage is None else stage
+    phi = np.zeros(w.n) if phi is None else phi
+    success = np.zeros(w.n, dtype=np.int32) if success is None else success
     names = rewards.TERM_NAMES
     table = rewards.reward_weight_table(cfg).astype(np.float64)
     z = quat_rotate(w.tray_quat, np.array([0.0, 0.0, 1.0]))
-    d2 = np.sum((w.tray_pos - w.ball_pos) ** 2, axis=-1)
+    p_rest = w.tray_pos + task.ball_radius * z
+    d2 = np.sum((p_rest - w.ball_pos) ** 2, axis=-1)
     dv2 = np.sum((w.tray_vel - w.ball_vel) ** 2, axis=-1)
     qdd = (w.joint_qd - w.qd_prev) / control_dt
     qddd = (qdd - w.qdd_prev) / control_dt
@@ -164,15 +173,13 @@ def reward_twin(
     raw = {
         "reward_distance": 1.0 / (1.0 + d2),
         "reward_orientation": -np.sum(z * _unit(w.ball_vel), axis=-1),
-        "reward_orientation_held": np.ones(w.n),
         "reward_relvel": np.exp(-d2) / (1.0 + dv2),
         "reward_stability": 1.0 / (1.0 + np.linalg.norm(w.ball_vel, axis=-1)),
         "reward_gravity": z[:, 2],
         "reward_target": 1.0 / (1.0 + cfg.target_sharpness * np.sum((w.target - w.ball_pos) ** 2, axis=-1)),
         "reward_throw_velocity": 1.0 / (1.0 + np.sum((w.tray_vel - w.v_req) ** 2, axis=-1)),
-        "reward_throw_position": 1.0 / (1.0 + np.sum((w.tray_pos - np.array(task.release_point)) ** 2, axis=-1)),
+        "reward_throw_position": 1.0 / (1.0 + np.sum((p_rest - np.array(task.release_point)) ** 2, axis=-1)),
         "reward_throw_orientation": np.sum(_unit(w.v_req) * _unit(w.ball_vel), axis=-1),
-        "reward_awake": np.ones(w.n),
         "reward_completion": paid.astype(np.float64),
         "cost_termination": (terminated != 0).astype(np.float64),
         "cost_reversion": (reverted != 0).astype(np.float64),
@@ -186,9 +193,13 @@ def reward_twin(
     bad = cause == int(terminations.Termination.NON_FINITE)
     terms[bad] = 0.0
     terms[bad, names.index("cost_termination")] = 1.0
-    reward = np.sum(table[stage_prev] * terms, axis=-1)
+    n_state = len(rewards.STATE_TERM_NAMES)
+    phi_next = np.sum(table[stage, :n_state] * terms[:, :n_state], axis=-1)
+    ends = (terminated != 0) | (success != 0)
+    shaping = cfg.potential_scale * (cfg.gamma * np.where(ends, 0.0, phi_next) - phi)
+    reward = shaping + np.sum(table[stage_prev, n_state:] * terms[:, n_state:], axis=-1)
     qdd = np.where(bad[:, None], 0.0, qdd)
-    return terms, reward, qdd
+    return terms, reward, qdd, phi_next
 
 
 def observation_twin(w: World, stage: np.ndarray, task: TaskConfig | None = None) -> np.ndarray:
@@ -247,6 +258,8 @@ class Task:
         self.hold_steps = i32()
         self.hover_point = wp.zeros(n, dtype=wp.vec3)
         self.completed_mask = i32()
+        self.frontier = i32()
+        self.frontier_steps = i32()
         self.stage_prev = i32()
         self.completed = i32(-1)
         self.first_completion = i32()
@@ -261,12 +274,20 @@ class Task:
         self.end_count = i32(0, terminations.NUM_END_COUNTS)
         self.reward_terms = wp.zeros((n, rewards.NUM_TERMS), dtype=wp.float32)
         self.reward = wp.zeros(n, dtype=wp.float32)
+        self.phi = wp.zeros(n, dtype=wp.float32)
+        self.phi_next = wp.zeros(n, dtype=wp.float32)
         self.qdd = wp.zeros((n, 7), dtype=wp.float32)
         self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
         self.noise_counter = i32(0, 1)
+        std = observations.noise_std_per_value(obs or ObservationConfig(), Q_LIMIT)
+        self.noise_std = wp.array(std, dtype=wp.float32)
 
-    def set_stage(self, stage, hold=None, hover_point=None, completed_mask=None):
+    def set_stage(self, stage, hold=None, hover_point=None, completed_mask=None, frontier=None, frontier_steps=0):
+        """The stage machine's state; the frontier defaults to the stage, reached ``frontier_steps`` ago."""
         self.stage.assign(np.broadcast_to(np.asarray(stage, dtype=np.int32), (self.n,)).copy())
+        frontier = stage if frontier is None else frontier
+        self.frontier.assign(np.broadcast_to(np.asarray(frontier, dtype=np.int32), (self.n,)).copy())
+        self.frontier_steps.assign(np.broadcast_to(np.asarray(frontier_steps, dtype=np.int32), (self.n,)).copy())
         if hold is not None:
             self.hold_steps.assign(np.broadcast_to(np.asarray(hold, dtype=np.int32), (self.n,)).copy())
         if hover_point is not None:
@@ -296,6 +317,8 @@ class Task:
                 self.hold_steps,
                 self.hover_point,
                 self.completed_mask,
+                self.frontier,
+                self.frontier_steps,
             ],
             outputs=[
                 self.stage_prev,
@@ -316,7 +339,15 @@ class Task:
                 d["ball_pos"],
                 wp.zeros(self.n, dtype=wp.int32),
             ],
-            outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.throw_miss],
+            outputs=[
+                self.stage,
+                self.hold_steps,
+                self.hover_point,
+                self.completed_mask,
+                self.frontier,
+                self.frontier_steps,
+                self.throw_miss,
+            ],
         )
 
     def evaluate_terminations(self, d: dict[str, wp.array]):
@@ -337,6 +368,8 @@ class Task:
                 self.stage,
                 self.stage_prev,
                 self.throw_result,
+                self.frontier,
+                self.frontier_steps,
                 d["episode_step"],
             ],
             outputs=[self.cause, self.terminated, self.time_out, self.success, self.done, self.end_count],
@@ -364,14 +397,38 @@ class Task:
                 d["ball_vel"],
                 d["target"],
                 d["v_req"],
+                self.stage,
                 self.stage_prev,
                 self.completed,
                 self.first_completion,
                 self.reverted,
                 self.terminated,
+                self.success,
                 self.cause,
+                self.phi,
             ],
-            outputs=[self.reward_terms, self.reward, self.qdd],
+            outputs=[self.reward_terms, self.reward, self.phi_next, self.qdd],
+        )
+
+    def update_potentials(self, reset: np.ndarray, d: dict[str, wp.array]):
+        wp.launch(
+            rewards.update_potentials,
+            dim=self.n,
+            inputs=[
+                self.params,
+                self.weights,
+                wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32),
+                self.phi_next,
+                d["tray_pos"],
+                d["tray_quat"],
+                d["tray_vel"],
+                d["ball_pos"],
+                d["ball_vel"],
+                d["target"],
+                d["v_req"],
+                self.stage,
+            ],
+            outputs=[self.phi],
         )
 
     def compute_observations(self, d: dict[str, wp.array]):
@@ -395,6 +452,7 @@ class Task:
             ],
             outputs=[self.obs],
         )
-        if self.params.noise_std > 0.0:
+        if np.any(self.noise_std.numpy() > 0.0):
             wp.launch(observations.add_observation_noise, dim=self.n,
-                      inputs=[self.params, self.stage, self.noise_counter], outputs=[self.obs])  # fmt: skip
+                      inputs=[self.params, self.noise_std, self.stage, self.noise_counter],
+                      outputs=[self.obs])  # fmt: skip

@@ -57,7 +57,7 @@ def _become_rank(rank: int, world_size: int, port: int) -> None:
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
 
 
-def toy_env(num_envs, device, seed, robot, mid_task_share=0.0):
+def toy_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995):
     env = ToyReachEnv(num_envs, device=device, seed=seed)
     env.seed = seed
     return env
@@ -74,7 +74,7 @@ class CtrlCEnv(ToyReachEnv):
         return super().step(actions)
 
 
-def ctrl_c_env(num_envs, device, seed, robot, mid_task_share=0.0, sigint_at=0):
+def ctrl_c_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995, sigint_at=0):
     env = CtrlCEnv(num_envs, device=device, seed=seed)
     env.sigint_at = sigint_at
     return env

@@ -149,13 +149,29 @@ def test_mid_task_starts_put_the_ball_on_the_tray_in_the_drawn_stage():
 
 
 def test_observation_noise_reaches_the_env_observations():
-    """ObservationConfig.noise_std: the env's observations are the clean ones plus noise on the measured parts
-    (same seed, same throws), and the stage one-hot stays exact."""
+    """ObservationConfig.noise_scale: the env's observations are the clean ones plus noise of the configured
+    physical stds on the measured parts (same seed, same throws), and the stage one-hot stays exact."""
+    from nonprehensile.kernels.observations import noise_std_per_value
+
     clean = make_env(4, seed=8).reset().clone()
-    noisy_cfg = EnvConfig(observation=replace(ObservationConfig(), noise_std=0.05, noise_seed=3))
-    noisy = make_env(4, seed=8, config=noisy_cfg).reset().clone()
-    diff = (noisy - clean).numpy()
-    measured = diff[:, OBS["joint_pos"].start : OBS["tray_quat"].stop]
-    assert 0.03 < measured.std() < 0.07
+    noisy_cfg = EnvConfig(observation=replace(ObservationConfig(), noise_scale=1.0, noise_seed=3))
+    env = make_env(4, seed=8, config=noisy_cfg)
+    noisy = env.reset().clone()
+    diff = (noisy - clean).cpu().numpy()
+    std = noise_std_per_value(noisy_cfg.observation, env.scene.robot.limits()[0])
+    measured = slice(OBS["joint_pos"].start, OBS["tray_quat"].stop)
+    assert 0.75 < (diff[:, measured] / std[measured]).std() < 1.25
     np.testing.assert_array_equal(diff[:, OBS["stage_onehot"]], 0.0)
     np.testing.assert_array_equal(diff[:, OBS["prev_action"]], 0.0)
+
+
+def test_training_config_turns_the_noise_on_and_eval_keeps_it_off():
+    from nonprehensile.env import TRAINING_ACTION_NOISE, training_config
+    from nonprehensile.evaluate import env_config
+
+    train = training_config("iiwa7", mid_task_share=0.3, gamma=0.99)
+    assert train.observation.noise_scale == 1.0 and train.action_noise_std == TRAINING_ACTION_NOISE > 0.0
+    assert train.reward.gamma == 0.99 and train.mid_task_share == 0.3
+    assert env_config("iiwa7").observation.noise_scale == 0.0 and env_config("iiwa7").action_noise_std == 0.0
+    noisy_eval = env_config("iiwa7", noise=True)
+    assert noisy_eval.observation == train.observation and noisy_eval.action_noise_std == train.action_noise_std

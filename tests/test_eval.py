@@ -15,7 +15,7 @@ from test_viz import short_config
 from nonprehensile import evaluate
 from nonprehensile.env import make_env
 from nonprehensile.kernels.terminations import Termination
-from nonprehensile.layout import NUM_STAGES, STAGE_LABELS
+from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_tracker_agrees_with_the_env_counters():
 
 
 def test_eval_json_has_the_documented_fields(checkpoint, tmp_path, monkeypatch):
-    monkeypatch.setattr(evaluate, "env_config", lambda robot: short_config(30))
+    monkeypatch.setattr(evaluate, "env_config", lambda robot, *_: short_config(30))
     out = tmp_path / "eval.json"
     args = ("--checkpoint", str(checkpoint), "--episodes", "5", "--envs", "2", "--device", "cpu", "--json", str(out))
     result = invoke("eval", *args)
@@ -148,3 +148,17 @@ def test_eval_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--device", "tpu"), "tpu")
     monkeypatch.setattr(evaluate, "shipped_policy", lambda: None)
     assert_one_line_error(invoke("eval"), "pass --checkpoint")
+
+
+def test_start_stage_config_and_bad_stages():
+    cfg = evaluate.env_config("iiwa7", evaluate.parse_stage("ht"))
+    assert cfg.mid_task_share == 1.0 and cfg.mid_task_stages == (int(Stage.HOVER_AT_TARGET),)
+    assert evaluate.env_config("iiwa7", evaluate.parse_stage("C")).mid_task_share == 0.0
+    for bad, words in (("X", "C, S, H, MT, HT, TB"), ("H", "hover point")):
+        with pytest.raises(evaluate.EvalError, match=words.split(",")[0]):
+            evaluate.parse_stage(bad)
+
+
+def test_eval_refuses_an_unknown_start_stage(checkpoint):
+    result = invoke("eval", "--checkpoint", str(checkpoint), "--device", "cpu", "--start-stage", "Q")
+    assert_one_line_error(result, "--start-stage", "TB")

@@ -6,7 +6,7 @@ from task_twin import Q_LIMIT, Task, World, observation_twin, random_world
 
 from nonprehensile.config import ObservationConfig
 from nonprehensile.kernels import observations
-from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_PARTS, Stage
+from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_PARTS, OBS_SCALE, Stage
 
 PER_STAGE = 64
 MASKED = ("target_minus_ball", "release_minus_ball", "vreq_minus_ball_vel")
@@ -72,16 +72,28 @@ def test_non_finite_values_are_written_as_zero():
     np.testing.assert_allclose(got[0, OBS["ball_pos"]], [0.0, 0.25, 0.0])
 
 
+NOISY = ObservationConfig(noise_scale=1.0, noise_seed=123)
+
+
+def test_noise_std_per_value_is_physical_times_scale():
+    std = observations.noise_std_per_value(NOISY, Q_LIMIT)
+    np.testing.assert_allclose(std[OBS["ball_pos"]], NOISY.ball_pos_noise * OBS_SCALE["ball_pos"])
+    np.testing.assert_allclose(std[OBS["joint_vel"]], NOISY.joint_vel_noise * OBS_SCALE["joint_vel"])
+    np.testing.assert_allclose(std[OBS["joint_pos"]], NOISY.joint_pos_noise / Q_LIMIT, rtol=1e-6)
+    np.testing.assert_allclose(std[OBS["vreq_minus_ball_vel"]], NOISY.ball_vel_noise * OBS_SCALE["vreq_minus_ball_vel"])
+    assert np.all(std[OBS["prev_action"]] == 0.0) and np.all(std[OBS["stage_onehot"]] == 0.0)
+    assert np.all(observations.noise_std_per_value(ObservationConfig(), Q_LIMIT) == 0.0)  # off by default
+
+
 def test_noise_is_seeded_per_world_and_step_and_spares_fixed_parts():
     rng = np.random.default_rng(9)
     n = PER_STAGE * NUM_STAGES
     w = random_world(n, rng)
     stage = _stages(n)
     clean = observation_twin(w, stage)
-    cfg = ObservationConfig(noise_std=0.05, noise_seed=123)
-    a = _observe(w, stage, cfg, counter=4)
-    b = _observe(w, stage, cfg, counter=4)
-    c = _observe(w, stage, cfg, counter=5)
+    a = _observe(w, stage, NOISY, counter=4)
+    b = _observe(w, stage, NOISY, counter=4)
+    c = _observe(w, stage, NOISY, counter=5)
     np.testing.assert_array_equal(a, b)
     assert np.mean(a != c) > 0.5
     noise = a - clean
@@ -90,20 +102,29 @@ def test_noise_is_seeded_per_world_and_step_and_spares_fixed_parts():
     np.testing.assert_allclose(noise[:, OBS["stage_onehot"]], 0.0, atol=0)
     for name in MASKED:
         np.testing.assert_array_equal(a[clean[:, OBS[name]].any(axis=1) == 0, OBS[name]], 0.0)
-    # Noisy: everything measured, with the configured std; worlds differ.
-    measured = noise[:, OBS["joint_pos"].start : OBS["tray_quat"].stop]
-    np.testing.assert_allclose(measured.std(), 0.05, rtol=0.05)
-    assert abs(measured.mean()) < 0.005
-    assert not np.allclose(measured[0], measured[1])
-    active_target = noise[stage >= Stage.MOVE_TO_TARGET][:, OBS["target_minus_ball"]]
-    np.testing.assert_allclose(active_target.std(), 0.05, rtol=0.15)
+    # Noisy: everything measured, with the configured std per value; worlds differ.
+    std = observations.noise_std_per_value(NOISY, Q_LIMIT)
+    measured = slice(OBS["joint_pos"].start, OBS["tray_quat"].stop)
+    unit = noise[:, measured] / std[measured]
+    np.testing.assert_allclose(unit.std(), 1.0, rtol=0.05)
+    assert abs(unit.mean()) < 0.05
+    assert not np.allclose(noise[0, measured], noise[1, measured])
+    active = stage >= Stage.MOVE_TO_TARGET
+    target = noise[active][:, OBS["target_minus_ball"]] / std[OBS["target_minus_ball"]]
+    np.testing.assert_allclose(target.std(), 1.0, rtol=0.15)
 
 
-def test_noise_counter_advances():
-    t = Task(1)
-    for _ in range(3):
-        wp.launch(observations.advance_noise_counter, dim=1, inputs=[t.noise_counter])
-    assert t.noise_counter.numpy()[0] == 3
+def test_noise_streams_do_not_repeat_when_the_step_counter_is_large():
+    """The per-step key is hashed: counters far past 2^31 / (N · 7), where an offset counter·N + w wrapped, still
+    give fresh draws, and draws of steps t and t + 2^32 / N (the old wrap period) differ."""
+    rng = np.random.default_rng(1)
+    n = 64  # a power of two: the old offset repeated exactly after 2^32 / n steps
+    w = random_world(n, rng)
+    stage = (np.arange(n) % NUM_STAGES).astype(np.int32)
+    period = 2**32 // n
+    a = _observe(w, stage, NOISY, counter=1000)
+    b = _observe(w, stage, NOISY, counter=1000 + period)
+    assert np.mean(a != b) > 0.5
 
 
 @wp.kernel
@@ -117,7 +138,7 @@ def test_gradient_through_the_observation_kernels_matches_finite_differences():
     n = 6
     rng = np.random.default_rng(5)
     w = random_world(n, rng)
-    t = Task(n, obs=ObservationConfig(noise_std=0.05, noise_seed=9))
+    t = Task(n, obs=ObservationConfig(noise_scale=1.0, noise_seed=9))
     t.set_stage(Stage.THROW_BACK)  # every part shown
     t.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32, requires_grad=True)
     weight = wp.array(rng.normal(size=(n, OBS_DIM)).astype(np.float32), dtype=wp.float32)

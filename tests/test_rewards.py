@@ -43,6 +43,7 @@ def _run(w: World, events, cfg=None):
     stage_prev, completed, first, reverted, terminated, cause = events
     t = Task(w.n, reward=cfg)
     for arr, value in (
+        (t.stage, stage_prev),
         (t.stage_prev, stage_prev),
         (t.completed, completed),
         (t.first_completion, first),
@@ -58,19 +59,31 @@ def _run(w: World, events, cfg=None):
 def test_table_matches_the_spec():
     table = rewards.reward_weight_table()
     assert table.shape == (NUM_STAGES, rewards.NUM_TERMS) and table.dtype == np.float32
-    np.testing.assert_allclose(table[:, _col("reward_awake")], [0.2, 0.4, 0.8, 1.2, 1.6, 1.8])
-    np.testing.assert_allclose(table[:, _col("reward_completion")], [5, 0, 15, 25, 35, 30])
+    np.testing.assert_allclose(table[:, _col("reward_completion")], [5, 10, 15, 25, 35, 50])
     np.testing.assert_allclose(table[:, _col("cost_termination")], [-10 * (1 + 0.5 * s) for s in range(NUM_STAGES)])
     np.testing.assert_allclose(table[:, _col("cost_reversion")], -0.4)
-    # The "c" cells of SPEC's table: orientation is the constant 1 in S..HT.
-    np.testing.assert_allclose(table[:, _col("reward_orientation")], [1, 0, 0, 0, 0, 0])
-    np.testing.assert_allclose(table[:, _col("reward_orientation_held")], [0, 1, 1, 1, 1, 0])
-    tb_only = ["reward_throw_velocity", "reward_throw_position", "reward_throw_orientation"]
-    for name in NAMES:
-        on = table[:, _col(name)] != 0
-        if name in tb_only:
-            assert on.tolist() == [False] * 5 + [True], name
-    assert table[Stage.THROW_BACK, _col("reward_distance")] == 0.0
+    # Φ ≤ 1 in every stage, with 1 in the stage's ideal state: the state weights of each stage sum to 1
+    n_state = len(rewards.STATE_TERM_NAMES)
+    np.testing.assert_allclose(table[:, :n_state].sum(axis=1), 1.0, rtol=1e-6)
+    assert rewards.STATE_TERM_NAMES == NAMES[:n_state] and "reward_completion" not in rewards.STATE_TERM_NAMES
+    # SPEC's table: which term is on in which stage (orientation only while catching, target from MT, the
+    # throw terms in TB only, stability and gravity on while holding but not during the throw)
+    on = {name: (table[:, _col(name)] != 0).tolist() for name in rewards.STATE_TERM_NAMES}
+    assert on["reward_orientation"] == [True] + [False] * 5
+    assert on["reward_target"] == [False] * 3 + [True, True, False]
+    for name in ("reward_throw_velocity", "reward_throw_position", "reward_throw_orientation"):
+        assert on[name] == [False] * 5 + [True], name
+    for name in ("reward_stability", "reward_gravity"):
+        assert on[name] == [False, True, True, True, True, False], name
+    for name in ("reward_distance", "reward_relvel"):
+        assert all(on[name]), name
+    assert "reward_awake" not in NAMES  # a per-step constant is what made stalling pay
+
+
+def test_state_weights_must_sum_to_one():
+    bad = RewardConfig(weight_overrides=(("reward_distance", (1.0,) * 6),))
+    with pytest.raises(ConfigError, match="sum to 1"):
+        rewards.reward_weight_table(bad)
 
 
 def test_weight_signs_are_in_the_names():
@@ -102,16 +115,69 @@ def test_kernel_matches_twin_in_every_stage(bonus_once):
     events = _random_events(n, rng)
     cfg = RewardConfig(bonus_once=bonus_once)
     t = _run(w, events, cfg)
-    terms, reward, qdd = reward_twin(w, *events, cfg=cfg)
+    terms, reward, qdd, phi_next = reward_twin(w, *events, cfg=cfg)
     got = t.reward_terms.numpy()
     for k, name in enumerate(NAMES):
         rtol = 1e-3 if name in ("cost_joint_acc", "cost_joint_jerk") else 1e-5
         np.testing.assert_allclose(got[:, k], terms[:, k], rtol=rtol, atol=1e-5, err_msg=name)
     np.testing.assert_allclose(t.reward.numpy(), reward, rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(t.qdd.numpy(), qdd, rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(t.phi_next.numpy(), phi_next, rtol=1e-5, atol=1e-5)
     # Every stage row is exercised, and the table row of stage_prev is the one applied.
     for s in range(NUM_STAGES):
         assert np.any(np.abs(terms[events[0] == s] @ rewards.reward_weight_table()[s]) > 0)
+
+
+def test_shaping_uses_the_new_stage_row_and_zero_after_the_end():
+    """r = c·(γΦ(s′) − Φ(s)) + step terms: Φ(s′) with the row of the stage after the update, 0 where the episode
+    ends by termination or success (not at a time-out), Φ(s) as given."""
+    rng = np.random.default_rng(4)
+    n = 4 * NUM_STAGES
+    w = _float32(random_world(n, rng))
+    stage_prev = np.repeat(np.arange(NUM_STAGES), 4).astype(np.int32)
+    stage = np.minimum(stage_prev + rng.integers(0, 2, size=n), NUM_STAGES - 1).astype(np.int32)
+    terminated = np.tile([0, 1, 0, 0], NUM_STAGES).astype(np.int32)
+    success = np.tile([0, 0, 1, 0], NUM_STAGES).astype(np.int32)
+    cause = np.where(terminated != 0, int(Termination.BALL_DROPPED), 0).astype(np.int32)
+    phi = rng.uniform(0.0, 1.0, size=n).astype(np.float32)
+    zeros = np.zeros(n, dtype=np.int32)
+    t = Task(n)
+    for arr, value in ((t.stage, stage), (t.stage_prev, stage_prev), (t.completed, zeros - 1), (t.success, success),
+                       (t.terminated, terminated), (t.cause, cause)):  # fmt: skip
+        arr.assign(value)
+    t.phi.assign(phi)
+    t.compute_rewards(w.device())
+    terms, reward, _, phi_next = reward_twin(w, stage_prev, zeros - 1, zeros, zeros, terminated, cause,
+                                             stage=stage, phi=phi.astype(np.float64), success=success)  # fmt: skip
+    np.testing.assert_allclose(t.reward.numpy(), reward, rtol=1e-4, atol=1e-3)
+    cfg = RewardConfig()
+    table = rewards.reward_weight_table()
+    n_state = len(rewards.STATE_TERM_NAMES)
+    ends = (terminated | success) != 0
+    expected_phi = np.sum(table[stage, :n_state] * terms[:, :n_state], axis=1)
+    np.testing.assert_allclose(phi_next, expected_phi)
+    step = np.sum(table[stage_prev, n_state:] * terms[:, n_state:], axis=1)
+    shaping = cfg.potential_scale * (cfg.gamma * np.where(ends, 0.0, expected_phi) - phi)
+    np.testing.assert_allclose(t.reward.numpy(), shaping + step, rtol=1e-4, atol=1e-3)
+    assert np.all(phi_next <= 1.0 + 1e-6)
+
+
+def test_update_potentials_keeps_phi_next_and_recomputes_reset_worlds():
+    rng = np.random.default_rng(6)
+    n = 8
+    w = _float32(random_world(n, rng))
+    d = w.device()
+    t = Task(n)
+    t.stage.assign(np.arange(n, dtype=np.int32) % NUM_STAGES)
+    t.phi_next.assign(np.full(n, 0.25, dtype=np.float32))
+    reset = np.array([1, 0] * (n // 2), dtype=np.int32)
+    t.update_potentials(reset, d)
+    zeros = np.zeros(n, dtype=np.int32)
+    stage = t.stage.numpy()
+    _, _, _, phi0 = reward_twin(w, stage, zeros - 1, zeros, zeros, zeros, zeros)
+    got = t.phi.numpy()
+    np.testing.assert_allclose(got[reset == 0], 0.25)
+    np.testing.assert_allclose(got[reset == 1], phi0[reset == 1], rtol=1e-5, atol=1e-6)
 
 
 def test_hand_computed_joint_terms():
@@ -127,7 +193,7 @@ def test_hand_computed_joint_terms():
     np.testing.assert_allclose(got[_col("cost_joint_jerk")], 62500.0, rtol=1e-4)
     assert got[_col("cost_joint_pos_limit")] == 1.0
     assert got[_col("cost_joint_vel_limit")] == 0.0
-    np.testing.assert_allclose(got[_col("reward_distance")], 1.0 / (1.0 + 0.04**2), rtol=1e-6)
+    np.testing.assert_allclose(got[_col("reward_distance")], 1.0, rtol=1e-6)  # the ball rests where it should
     np.testing.assert_allclose(got[_col("reward_gravity")], 1.0)
 
 
@@ -148,7 +214,8 @@ def test_non_finite_world_gets_only_the_termination_penalty():
     stages_ = list(range(NUM_STAGES))
     nf = int(Termination.NON_FINITE)
     t = _run(w, (stages_, [-1] * 6, [0] * 6, [1] * 6, [1] * 6, [nf] * 6))
-    np.testing.assert_allclose(t.reward.numpy(), [-10 * (1 + 0.5 * s) for s in stages_], rtol=1e-6)
+    np.testing.assert_allclose(t.reward.numpy(), [-10 * (1 + 0.5 * s) for s in stages_], rtol=1e-6)  # Φ(s) = 0
+    assert np.all(t.phi_next.numpy() == 0.0)
     terms = t.reward_terms.numpy()
     assert np.all(np.isfinite(terms)) and np.all(np.isfinite(t.qdd.numpy()))
     assert np.count_nonzero(terms) == NUM_STAGES
@@ -167,6 +234,8 @@ def test_gradient_wrt_ball_and_tray_position_matches_finite_differences():
     reward = wp.zeros(n, dtype=wp.float32, requires_grad=True)
     terms = wp.zeros((n, rewards.NUM_TERMS), dtype=wp.float32, requires_grad=True)
     qdd = wp.zeros((n, 7), dtype=wp.float32, requires_grad=True)
+    phi_next = wp.zeros(n, dtype=wp.float32, requires_grad=True)
+    t.phi.assign(np.full(n, 0.5, dtype=np.float32))
 
     def launch(bp, tp, out):
         inputs = [
@@ -187,14 +256,17 @@ def test_gradient_wrt_ball_and_tray_position_matches_finite_differences():
             d["ball_vel"],
             d["target"],
             d["v_req"],
+            t.stage,
             t.stage_prev,
             t.completed,
             t.first_completion,
             t.reverted,
             t.terminated,
+            t.success,
             t.cause,
+            t.phi,
         ]
-        wp.launch(rewards.compute_rewards, dim=n, inputs=inputs, outputs=[terms, out, qdd])
+        wp.launch(rewards.compute_rewards, dim=n, inputs=inputs, outputs=[terms, out, phi_next, qdd])
 
     tape = wp.Tape()
     with tape:

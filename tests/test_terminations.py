@@ -2,8 +2,9 @@
 
 import numpy as np
 import pytest
-from task_twin import Q_LIMIT, QD_LIMIT, TRAY_POS, Task, World
+from task_twin import Q_LIMIT, QD_LIMIT, TRAY_POS, Task, World, quat_from_axis_angle
 
+from nonprehensile.config import TerminationConfig
 from nonprehensile.kernels import terminations
 from nonprehensile.kernels.stages import ThrowResult
 from nonprehensile.kernels.terminations import END_COUNT_LABELS, NUM_END_COUNTS, Termination
@@ -13,6 +14,7 @@ C, S, H, MT, HT, TB = list(Stage)
 REST = TRAY_POS + [0.0, 0.0, 0.04]
 Q_AT_98 = np.concatenate([[0.981 * Q_LIMIT[0]], np.zeros(6)])
 QD_AT_98 = np.concatenate([np.zeros(3), [-0.981 * QD_LIMIT[3]], np.zeros(3)])
+TILT_40 = quat_from_axis_angle([0, 1, 0], np.radians(40.0))
 
 
 def test_cause_constants_mirror_the_enum():
@@ -100,14 +102,47 @@ CASES = [
         Termination.NONE,
     ),
     ("failed throw", TB, TB, ThrowResult.FAILED, {"ball_pos": REST + [0, 0, 0.1]}, Termination.THROW_FAILED),
+    # A tray tilted 40° about y (normal towards +x, the thrower): its +x half is the low one.
+    (
+        "C: ball 4 cm above the low half of a tilted tray, below its centre, is not missed",
+        C,
+        C,
+        0,
+        {"ball_pos": TRAY_POS + [0.102, 0, -0.034], "ball_vel": [-3, 0, -2], "tray_quat": TILT_40},
+        Termination.NONE,
+    ),
+    (
+        "C: ball behind the face of a tilted tray is missed",
+        C,
+        C,
+        0,
+        {"ball_pos": TRAY_POS + [-0.05, 0, 0.03], "ball_vel": [-3, 0, -2], "tray_quat": TILT_40},
+        Termination.BALL_MISSED,
+    ),
+    (
+        "C: ball in front of a tilted tray's face but below its rim is missed",
+        C,
+        C,
+        0,
+        {"ball_pos": TRAY_POS + [0.4, 0, -0.25], "ball_vel": [-3, 0, -2], "tray_quat": TILT_40},
+        Termination.BALL_MISSED,
+    ),
+    (
+        "C: ball in front of a tilted tray's face, above its rim, is not missed",
+        C,
+        C,
+        0,
+        {"ball_pos": TRAY_POS + [0.4, 0, -0.05], "ball_vel": [-3, 0, -2], "tray_quat": TILT_40},
+        Termination.NONE,
+    ),
 ]
 
 
-def _evaluate(stage, stage_prev, throw, episode_step=1, n=1, w=None):
+def _evaluate(stage, stage_prev, throw, episode_step=1, n=1, w=None, frontier=None, frontier_steps=0):
     w = w or World(n=n)
     w.episode_step = np.broadcast_to(np.asarray(episode_step, dtype=np.int32), (w.n,)).copy()
     t = Task(w.n)
-    t.set_stage(stage)
+    t.set_stage(stage, frontier=frontier, frontier_steps=frontier_steps)
     t.stage_prev.assign(np.broadcast_to(np.asarray(stage_prev, dtype=np.int32), (w.n,)).copy())
     t.throw_result.assign(np.broadcast_to(np.asarray(throw, dtype=np.int32), (w.n,)).copy())
     t.evaluate_terminations(w.device())
@@ -168,3 +203,32 @@ def test_success():
     assert t.time_out.numpy().tolist() == [0, 0]
     assert t.done.numpy().tolist() == [1, 1]
     assert t.end_count.numpy()[int(terminations.END_COUNT_SUCCESS)] == 1
+
+
+def test_stage_timeout_counts_from_the_frontier():
+    """A stage not completed within its budget since the episode first reached it ends the episode; the budget is
+    the frontier's (the highest stage reached), also while the world has dropped back below it."""
+    budget = TerminationConfig().stage_budget_steps
+    stage = [MT, MT, S, S, S, TB, TB]
+    frontier = [MT, MT, S, H, H, TB, TB]
+    steps = [budget[MT] - 1, budget[MT], budget[S], budget[S], budget[H], budget[TB], budget[TB]]
+    throw = [0, 0, 0, 0, 0, ThrowResult.SUCCESS, 0]
+    t = _evaluate(stage, stage, throw, n=len(stage), frontier=frontier, frontier_steps=steps)
+    timeout = int(Termination.STAGE_TIMEOUT)
+    assert t.cause.numpy().tolist() == [0, timeout, timeout, 0, timeout, 0, timeout]
+    assert t.success.numpy().tolist() == [0, 0, 0, 0, 0, 1, 0]  # a success in the budget's last step counts
+
+
+def test_stage_budget_is_counted_by_the_stage_machine():
+    """update_stages: the frontier moves up with the stage and its clock restarts; a reversion keeps both."""
+    w = World(n=3)
+    t = Task(3)
+    # S → H (stable ball), H → S (ball off the tray: reversion), C stays C (ball in flight)
+    t.set_stage([S, H, C], hold=[0, 5, 0], frontier=[S, H, C], frontier_steps=[10, 20, 30])
+    w.ball_pos[1] = REST + [0, 0, 0.1]
+    w.ball_pos[2] = [2.0, 0, 1.3]
+    w.ball_vel[2] = [-4, 0, -1]
+    t.update_stages(w.device())
+    assert t.stage.numpy().tolist() == [H, S, C]
+    assert t.frontier.numpy().tolist() == [H, H, C]
+    assert t.frontier_steps.numpy().tolist() == [0, 21, 31]

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from nonprehensile import runner
 from nonprehensile.cli import app
+from nonprehensile.env import training_config
 
 made: list[ToyReachEnv] = []
 
@@ -21,9 +22,10 @@ def toy_env(monkeypatch):
     """Replace the task env with the toy env; record what the command asked for."""
     made.clear()
 
-    def create_env(num_envs, device, seed, robot, mid_task_share=0.0, **kw):
+    def create_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995, **kw):
         env = ToyReachEnv(num_envs, device=device, seed=seed, **kw)
-        env.robot, env.seed, env.mid_task_share = robot, seed, mid_task_share
+        env.robot, env.seed, env.mid_task_share, env.gamma = robot, seed, mid_task_share, gamma
+        env.cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)  # what config.json records
         made.append(env)
         return env
 
@@ -141,3 +143,20 @@ def test_train_with_the_real_env(tmp_path):
     assert result.exit_code == 0, result.output
     assert (tmp_path / "e" / "checkpoints" / "model_000002.pt").is_file()
     assert list((tmp_path / "e").glob("events.out.tfevents.*"))
+
+
+def test_train_curriculum_share_and_env_config_are_recorded(tmp_path, toy_env):
+    common = ("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path))
+    result = invoke(*common, "--iterations", "1", "--run-name", "m", "--mid-task-share", "0.6")
+    assert result.exit_code == 0, result.output
+    assert made[0].mid_task_share == 0.6 and made[0].gamma == 0.995  # the shaping's γ is the learner's
+    config = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert config["runner"]["mid_task_share"] == 0.6
+    assert config["env"]["reward"]["gamma"] == 0.995 and config["env"]["observation"]["noise_scale"] == 1.0
+    assert invoke(*common, "--resume", "m", "--iterations", "2").exit_code == 0
+    assert made[1].mid_task_share == 0.6  # a resumed run keeps its curriculum
+
+
+def test_train_refuses_a_curriculum_share_outside_0_1(tmp_path, toy_env):
+    result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--mid-task-share", "1.5")
+    assert_one_line_error(result, "mid_task_share")

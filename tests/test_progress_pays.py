@@ -1,0 +1,238 @@
+"""Progress must pay (SPEC section 6): the reward of the kernels, measured along scripted episodes.
+
+Every trajectory is a sequence of world states s_0, s_1, … fed through the task kernels in the env's order
+(update_stages → evaluate_terminations → compute_rewards → update_potentials) with the default configs and the
+trainer's γ; its value is the discounted return from s_0 until the episode ends (a time-out is bootstrapped with
+the last reward kept forever). The ball is "held" when it rests on the level tray and moves with it.
+
+1. The per-step reward of a stage's ideal state (every state term of its row at its best) does not fall from one
+   stage to the next.
+2. From the start of every stage, finishing it in its nominal time and going on ideally to success is worth more
+   than staying in the stage (the best state that does not complete it, until the episode ends) and more than
+   reverting and re-entering it over and over.
+3. Releasing a good throw (success ends the episode) is worth more than holding on instead.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from task_twin import TRAY_POS, Task, World
+
+from nonprehensile.config import PPOConfig, RewardConfig, SimConfig, TaskConfig, TerminationConfig
+from nonprehensile.kernels.terminations import Termination
+from nonprehensile.layout import Stage
+
+C, S, H, MT, HT, TB = list(Stage)
+GAMMA = PPOConfig().gamma
+TASK = TaskConfig()
+R = TASK.ball_radius
+UP = np.array([0.0, 0.0, 1.0])
+REST = TRAY_POS + R * UP  # where the held ball's centre is at the hover point
+TARGET = np.array([0.45, 0.10, 0.97])  # 0.145 m from REST, inside the training target box
+RELEASE = np.array(TASK.release_point)
+CONTROL_DT = SimConfig().control_dt
+V_REQ = 0.94 * np.array([1.0, 0.14, 1.0]) / np.linalg.norm([1.0, 0.14, 1.0])  # capped, as every v_req is
+
+
+@dataclass
+class State:
+    tray_pos: np.ndarray
+    tray_vel: np.ndarray
+    ball_pos: np.ndarray
+    ball_vel: np.ndarray
+
+
+def held(p: np.ndarray, v=(0.0, 0.0, 0.0)) -> State:
+    """The ball resting at ``p`` on the level tray, both moving with velocity ``v``."""
+    v = np.asarray(v, dtype=np.float64)
+    return State(p - R * UP, v, np.asarray(p, dtype=np.float64), v)
+
+
+def above(p: np.ndarray, gap: float, v=(0.0, 0.0, 0.0)) -> State:
+    """The ball ``gap`` above its rest spot ``p`` (off the tray once gap > catch_gap), moving with the tray."""
+    s = held(p, v)
+    s.ball_pos = s.ball_pos + gap * UP
+    return s
+
+
+def move(a: np.ndarray, b: np.ndarray, steps: int) -> list[State]:
+    """The held ball carried from a to b at constant velocity in ``steps`` control steps, then at rest at b."""
+    v = (b - a) / (steps * CONTROL_DT)
+    return [held(a + (b - a) * (i / steps), v) for i in range(1, steps)] + [held(b)]
+
+
+def finish(start: Stage) -> list[State]:
+    """Finishing ``start`` in its nominal time, then every later stage ideally, to a successful throw."""
+    s: list[State] = []
+    if start <= C:
+        s += [above(REST, 0.03, (0, 0, -0.2)), held(REST, (0, 0, -0.2))]  # falling with the tray, then on it
+    if start <= S:
+        s += [held(REST)]  # at rest: stable
+    if start <= H:
+        s += [held(REST)] * (TASK.hover_steps - 1)  # the S→H step counts as the first held step
+    if start <= MT:
+        s += move(REST, TARGET, 250)  # 0.145 m in 1 s, stable all the way
+    if start <= HT:
+        s += [held(TARGET)] * TASK.target_hover_steps
+    # TB: carry the ball to where the throw starts, move at v_req for 0.1 s up to the release point, let go
+    wind_up = RELEASE - R * UP - 0.1 * V_REQ
+    s += move(TARGET, wind_up + R * UP, 150)
+    s += [held(wind_up + R * UP + V_REQ * CONTROL_DT * i, V_REQ) for i in range(1, 26)]
+    s += [above(RELEASE, 0.03, V_REQ)]
+    return s
+
+
+def start_state(start: Stage) -> State:
+    return {C: above(REST, 0.05, (0, 0, -0.2)), S: held(REST, (0.31, 0, 0)), H: held(REST), MT: held(REST),
+            HT: held(TARGET), TB: held(TARGET)}[start]  # fmt: skip
+
+
+def stall(start: Stage, steps: int = 3000) -> list[State]:
+    """The best state of the stage that does not complete it, kept until the episode ends."""
+    near_target = TARGET + np.array([TASK.target_radius + 0.01, 0.0, 0.0])
+    keep = {
+        C: above(REST, TASK.catch_gap + 0.001, (0, 0, -0.05)),  # just above the tray, falling with it
+        S: held(REST, (TASK.stable_speed + 0.01, 0, 0)),  # on the tray, a hair too fast to be stable
+        MT: held(near_target),  # at rest just outside the target radius (the dithering of the review)
+        TB: held(RELEASE),  # at the release point, never letting go
+    }[start]
+    return [keep] * steps
+
+
+def cycle(start: Stage, steps: int = 3000) -> list[State]:
+    """Dropping back one stage and re-entering, over and over."""
+    unstable = TASK.stable_speed + 0.01
+    if start == S:  # the ball hops off the tray (S → C) and lands back (C → S)
+        period = [above(REST, 0.03), held(REST, (unstable, 0, 0))]
+    elif start == H:  # held nearly long enough, one unstable step (H → S), stable again (S → H)
+        period = [held(REST)] * (TASK.hover_steps - 2) + [held(REST, (unstable, 0, 0)), held(REST)]
+    elif start == HT:  # the same around the target (HT → MT → HT)
+        period = [held(TARGET)] * (TASK.target_hover_steps - 2) + [held(TARGET, (unstable, 0, 0)), held(TARGET)]
+    else:
+        raise ValueError(start)
+    return (period * (steps // len(period) + 1))[:steps]
+
+
+@dataclass
+class Outcome:
+    value: float
+    steps: int
+    end: str
+    rewards: np.ndarray
+
+
+def run(start: Stage, trajectory: list[State], reward: RewardConfig | None = None) -> Outcome:
+    """The discounted return of ``trajectory`` (after start_state) from ``start``, through the kernels."""
+    t = Task(1, reward=reward or RewardConfig(gamma=GAMMA))
+    hold = 1 if start in (H, HT) else 0  # just entered (and stable), as update_stages leaves it
+    t.set_stage(start, hold=hold, hover_point=REST, completed_mask=(1 << int(start)) - 1)
+    w = world(start_state(start), 0)
+    t.update_potentials(np.ones(1), w.device())
+    rewards = []
+    for i, s in enumerate(trajectory):
+        d = world(s, i + 1).device()
+        t.update_stages(d)
+        t.evaluate_terminations(d)
+        t.compute_rewards(d)
+        rewards.append(float(t.reward.numpy()[0]))
+        if t.done.numpy()[0]:
+            break
+        t.update_potentials(np.zeros(1), d)
+    else:
+        raise AssertionError(f"the trajectory from {start.name} ended after {len(trajectory)} steps without a done")
+    r = np.asarray(rewards)
+    value = float(np.sum(r * GAMMA ** np.arange(len(r))))
+    if t.success.numpy()[0]:
+        end = "success"
+    elif t.time_out.numpy()[0]:
+        end = "time_out"
+        value += GAMMA ** len(r) * r[-1] / (1.0 - GAMMA)  # bootstrapped: the last reward kept forever
+    else:
+        end = Termination(int(t.cause.numpy()[0])).name.lower()
+    return Outcome(value, len(r), end, r)
+
+
+def world(s: State, episode_step: int) -> World:
+    return World(
+        n=1,
+        tray_pos=s.tray_pos[None],
+        tray_vel=s.tray_vel[None],
+        ball_pos=s.ball_pos[None],
+        ball_vel=s.ball_vel[None],
+        target=TARGET[None],
+        v_req=V_REQ[None],
+        vreq_capped=np.ones(1, dtype=np.int32),
+        episode_step=np.array([episode_step], dtype=np.int32),
+    )
+
+
+@pytest.fixture(scope="module")
+def finished() -> dict[Stage, Outcome]:
+    return {stage: run(stage, finish(stage)) for stage in Stage}
+
+
+def test_finishing_reaches_success_from_every_stage(finished):
+    for stage, out in finished.items():
+        assert out.end == "success", (stage.name, out.end, out.steps)
+
+
+def test_ideal_per_step_reward_does_not_fall_from_stage_to_stage():
+    """Property 1, on compute_rewards: every state term of the stage's row at its best, no event."""
+    ideal = {
+        C: held(REST, (0, 0, -0.2)),  # on the rest spot, falling with the level tray: orientation −z·v̂ = 1
+        S: held(REST),
+        H: held(REST),
+        MT: held(TARGET),
+        HT: held(TARGET),
+        TB: held(RELEASE, V_REQ),  # at the release point moving at v_req
+    }
+    per_step = []
+    for stage in Stage:
+        t = Task(1, reward=RewardConfig(gamma=GAMMA))
+        t.set_stage(stage)
+        t.stage_prev.assign(np.array([stage], dtype=np.int32))
+        t.completed.assign(np.array([-1], dtype=np.int32))
+        d = world(ideal[stage], 1).device()
+        t.update_potentials(np.ones(1), d)
+        t.compute_rewards(d)
+        np.testing.assert_allclose(t.phi.numpy()[0], 1.0, atol=1e-4, err_msg=stage.name)  # the stage's best
+        per_step.append(float(t.reward.numpy()[0]))
+    assert all(b >= a - 1e-5 for a, b in zip(per_step, per_step[1:], strict=False)), per_step
+    # and the ball merely at rest at the release point in TB does not pay less than the ideal HT state
+    t = Task(1, reward=RewardConfig(gamma=GAMMA))
+    t.set_stage(TB)
+    t.stage_prev.assign(np.array([TB], dtype=np.int32))
+    t.completed.assign(np.array([-1], dtype=np.int32))
+    d = world(held(RELEASE), 1).device()
+    t.update_potentials(np.ones(1), d)
+    t.compute_rewards(d)
+    assert float(t.reward.numpy()[0]) >= per_step[HT] - 1e-5
+
+
+@pytest.mark.parametrize("stage", [C, S, MT, TB], ids=lambda s: s.name)
+def test_finishing_beats_staying(stage, finished):
+    """Property 2: staying in the stage ends at its budget (a termination), and is worth less than going on."""
+    stay = run(stage, stall(stage))
+    assert stay.end == "stage_timeout", stay.end
+    assert stay.steps == TerminationConfig().stage_budget_steps[stage]
+    assert finished[stage].value > stay.value + 1.0, (finished[stage].value, stay.value)
+
+
+@pytest.mark.parametrize("stage", [S, H, HT], ids=lambda s: s.name)
+def test_finishing_beats_reversion_cycles(stage, finished):
+    """Property 2: dropping back and re-entering pays the reversion penalty each time and no bonus twice."""
+    loop = run(stage, cycle(stage))
+    assert loop.end == "stage_timeout", loop.end
+    assert finished[stage].value > loop.value + 1.0, (finished[stage].value, loop.value)
+
+
+def test_releasing_beats_holding_on():
+    """Property 3: at the release point moving at v_req, letting the ball go (success ends the episode) is worth
+    more than carrying on holding it until TB's budget runs out."""
+    ready = held(RELEASE, V_REQ)
+    go = run(TB, [ready, above(RELEASE, 0.03, V_REQ)])
+    hold_on = run(TB, [ready] + [held(RELEASE)] * 3000)
+    assert go.end == "success" and hold_on.end == "stage_timeout"
+    assert go.value > hold_on.value + 1.0, (go.value, hold_on.value)
+    assert go.rewards[-1] > 0.0  # the success step itself pays: the bonus outweighs the potential it ends
