@@ -3,6 +3,7 @@ each command parses its flags and calls into the package."""
 
 from __future__ import annotations
 
+import functools
 import sys
 
 import typer
@@ -29,7 +30,26 @@ def fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
-@app.command()
+def command(name: str | None = None):
+    """``app.command`` whose body reports any NonprehensileError (bad input, the one error base class of the
+    package) as one line and exit code 2."""
+
+    def register(fn):
+        @functools.wraps(fn)
+        def run(*args, **kwargs):
+            from nonprehensile.config import NonprehensileError
+
+            try:
+                return fn(*args, **kwargs)
+            except NonprehensileError as e:
+                fail(str(e))
+
+        return app.command(name=name)(run)
+
+    return register
+
+
+@command()
 def bench(
     envs: str = typer.Option("1024,4096,16384", help="Comma-separated world counts to time."),
     device: str = typer.Option(None, help="Warp device (default: cuda:0 if present, else cpu)."),
@@ -55,13 +75,10 @@ def bench(
         counts = [int(s) for s in envs.split(",") if s.strip()]
     except ValueError:
         fail(f"--envs must be a comma-separated list of integers, got {envs!r}")
-    try:
-        bench_mod.run(counts, device=device, robot=robot, steps=steps, json_out=json_out, train_worlds=train_envs)
-    except ValueError as e:
-        fail(str(e))
+    bench_mod.run(counts, device=device, robot=robot, steps=steps, json_out=json_out, train_worlds=train_envs)
 
 
-@app.command()
+@command()
 def train(
     ctx: typer.Context,
     envs: int = typer.Option(None, help="Simulated worlds per GPU / process (default: 4096 on a GPU, 16 on the CPU)."),
@@ -112,8 +129,6 @@ def train(
         result = runner.train(**options)
     except distributed.QuietExit as e:  # a rank other than 0: rank 0 prints the error
         raise typer.Exit(code=e.code) from None
-    except (runner.TrainSetupError, runner.CheckpointError) as e:
-        fail(str(e))
     if result.interrupted:
         raise typer.Exit(code=130)
 
@@ -121,7 +136,7 @@ def train(
 _CHECKPOINT_HELP = "Checkpoint file (default: the policy shipped in nonprehensile/assets/policy.pt)."
 
 
-@app.command()
+@command()
 def play(
     checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
     envs: int = typer.Option(None, help="Simulated worlds (default: enough for --worlds)."),
@@ -138,20 +153,17 @@ def play(
 ) -> None:
     """Run a policy (its deterministic mean action) and show selected worlds: robot, tray, ball and its trail,
     launch point, target, release point, the stage and every reward term, in Rerun and/or as a USD stage."""
-    from nonprehensile import evaluate, runner, viz
+    from nonprehensile import viz
 
     try:
         indices = [int(s) for s in worlds.split(",") if s.strip()]
     except ValueError:
         fail(f"--worlds must be a comma-separated list of world indices, got {worlds!r}")
-    try:
-        viz.play(checkpoint=checkpoint, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
-                 episodes=episodes, device=device, seed=seed, max_steps=max_steps)  # fmt: skip
-    except (evaluate.EvalError, runner.CheckpointError, runner.TrainSetupError) as e:
-        fail(str(e))
+    viz.play(checkpoint=checkpoint, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
+             episodes=episodes, device=device, seed=seed, max_steps=max_steps)  # fmt: skip
 
 
-@app.command(name="eval")
+@command(name="eval")
 def eval_(
     checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
     episodes: int = typer.Option(1000, help="Episodes to count."),
@@ -180,24 +192,20 @@ def eval_(
     """Deterministic episodes of a policy: the share of throws reaching each stage and the full sequence with 95%
     Wilson intervals, episode ends by cause, and how close the thrown-back ball comes to its launch point.
     With --deploy-sim: the same for the deployment runner fed only what a robot and a tracker give."""
-    from nonprehensile import deploy, evaluate, runner
-    from nonprehensile.config import ConfigError
+    from nonprehensile import deploy, evaluate
 
-    try:
-        if deploy_sim:
-            sensing = deploy.SensingConfig(tracker_rate_hz=tracker_rate, tracker_noise_m=tracker_noise,
-                                           tracker_latency_s=tracker_latency, encoder_noise_rad=encoder_noise,
-                                           velocity_filter_hz=velocity_filter)  # fmt: skip
-            deploy.evaluate_deploy_sim(checkpoint, episodes=episodes, seed=seed, sensing=sensing, num_envs=envs,
-                                       device=device, json_out=json_out)  # fmt: skip
-        else:
-            evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
-                              json_out=json_out, start_stage=start_stage, noise=noise)  # fmt: skip
-    except (evaluate.EvalError, runner.CheckpointError, runner.TrainSetupError, ConfigError, deploy.DeployError) as e:
-        fail(str(e))
+    if deploy_sim:
+        sensing = deploy.SensingConfig(tracker_rate_hz=tracker_rate, tracker_noise_m=tracker_noise,
+                                       tracker_latency_s=tracker_latency, encoder_noise_rad=encoder_noise,
+                                       velocity_filter_hz=velocity_filter)  # fmt: skip
+        deploy.evaluate_deploy_sim(checkpoint, episodes=episodes, seed=seed, sensing=sensing, num_envs=envs,
+                                   device=device, json_out=json_out)  # fmt: skip
+    else:
+        evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
+                          json_out=json_out, start_stage=start_stage, noise=noise)  # fmt: skip
 
 
-@app.command()
+@command()
 def export(
     checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
     fmt: str = typer.Option(..., "--format", help="onnx or torchscript."),
@@ -205,13 +213,9 @@ def export(
 ) -> None:
     """Export the deterministic policy (Softsign mean action) with its observation layout, action scaling, control
     rate, robot and joint limits as metadata."""
-    from nonprehensile import evaluate, runner
     from nonprehensile import export as export_mod
 
-    try:
-        path = export_mod.export(checkpoint=checkpoint, fmt=fmt, out=out)
-    except (evaluate.EvalError, runner.CheckpointError) as e:
-        fail(str(e))
+    path = export_mod.export(checkpoint=checkpoint, fmt=fmt, out=out)
     typer.echo(f"wrote {path}")
 
 

@@ -19,9 +19,9 @@ import warp as wp
 from rich.console import Console
 from rich.table import Table
 
-from nonprehensile.config import SimConfig
+from nonprehensile.config import NonprehensileError, SimConfig
 from nonprehensile.robots import get_robot
-from nonprehensile.runner import TrainSetupError, create_env
+from nonprehensile.runner import create_env
 from nonprehensile.runner import resolve_device as resolve_cli_device
 from nonprehensile.scene import Scene, resolve_device
 
@@ -133,14 +133,11 @@ def run(
     train_worlds: int | None = 4096,
 ) -> list[dict]:
     if not counts or any(n < 1 for n in counts):
-        raise ValueError(f"--envs needs world counts of at least 1, got {counts}")
+        raise NonprehensileError(f"--envs needs world counts of at least 1, got {counts}")
     if steps < 1:
-        raise ValueError(f"--steps must be at least 1, got {steps}")
+        raise NonprehensileError(f"--steps must be at least 1, got {steps}")
     get_robot(robot)  # an unknown name fails here, before anything is printed
-    try:
-        dev = resolve_device(resolve_cli_device(device))  # the same device rules and messages as train/eval
-    except TrainSetupError as e:
-        raise ValueError(str(e)) from None
+    dev = resolve_device(resolve_cli_device(device))  # the same device rules and messages as train/eval
     console = Console()
     name = wp.get_device(dev).name if dev.is_cuda else "CPU"
     console.print(f"[bold]nonprehensile bench[/] on {dev} ({name}), robot {robot}, {steps} timed control steps each")

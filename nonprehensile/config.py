@@ -12,7 +12,12 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 
-class ConfigError(ValueError):
+class NonprehensileError(ValueError):
+    """Bad input from the user (a flag, a config value, a file): the command line prints the message as one line
+    and exits with code 2. Every error meant for the user derives from it."""
+
+
+class ConfigError(NonprehensileError):
     """An impossible configuration value; the message names the field."""
 
 

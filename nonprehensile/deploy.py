@@ -51,7 +51,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from nonprehensile.config import ConfigError, ControlConfig, SimConfig, TaskConfig
+from nonprehensile.config import ConfigError, ControlConfig, NonprehensileError, SimConfig, TaskConfig
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, STAGE_LABELS, Stage
 from nonprehensile.robots import NUM_JOINTS, RobotSpec, get_robot
 
@@ -60,7 +60,7 @@ TRAY_BODY = "tray"
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 
 
-class DeployError(ValueError):
+class DeployError(NonprehensileError):
     """Bad input to the deployment tools (a file, a flag, a policy without our metadata); one line."""
 
 

@@ -52,6 +52,7 @@ from rich.console import Console
 from rich.table import Table
 
 from nonprehensile import runner
+from nonprehensile.config import NonprehensileError
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
 
@@ -63,7 +64,7 @@ CPU_DEFAULT_ENVS = 16
 GPU_DEFAULT_ENVS = 1024
 
 
-class EvalError(ValueError):
+class EvalError(NonprehensileError):
     """Bad input (a flag, a path); the CLI prints one line."""
 
 

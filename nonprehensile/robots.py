@@ -13,6 +13,8 @@ from importlib import resources
 
 import numpy as np
 
+from nonprehensile.config import ConfigError
+
 NUM_JOINTS = 7
 
 
@@ -77,8 +79,8 @@ ROBOTS: dict[str, RobotSpec] = {r.name: r for r in (IIWA7, IIWA14)}
 
 
 def get_robot(name: str) -> RobotSpec:
-    """The robot called ``name``; a ValueError that lists the known names otherwise."""
+    """The robot called ``name``; a ConfigError that lists the known names otherwise."""
     try:
         return ROBOTS[name]
     except KeyError:
-        raise ValueError(f"unknown robot {name!r}; known robots: {', '.join(ROBOTS)}") from None
+        raise ConfigError(f"unknown robot {name!r}; known robots: {', '.join(ROBOTS)}") from None

@@ -53,7 +53,7 @@ from rich.live import Live
 from rich.table import Table
 
 from nonprehensile import __version__
-from nonprehensile.config import ConfigError, PPOConfig, RunnerConfig
+from nonprehensile.config import ConfigError, NonprehensileError, PPOConfig, RunnerConfig
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit, merge_rank_stats
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.ppo import PPO, ActorCritic, NetworkSpec, StageMLP
@@ -65,11 +65,11 @@ CPU_DEFAULT_ENVS = 16
 GPU_DEFAULT_ENVS = 4096
 
 
-class TrainSetupError(ValueError):
+class TrainSetupError(NonprehensileError):
     """Bad input found before anything is written (a flag, a device, a run name); the CLI prints one line."""
 
 
-class CheckpointError(ValueError):
+class CheckpointError(NonprehensileError):
     """A checkpoint that is missing, unreadable or not ours."""
 
 
@@ -145,8 +145,10 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch.load raises many kinds (pickle, zip, EOF, runtime) for a damaged file
-        first = (str(e).strip().splitlines() or [""])[0][:160]
-        raise CheckpointError(f"{path} is not a readable checkpoint ({type(e).__name__}: {first})") from None
+        # the kind of failure only: PyTorch's messages run to paragraphs (weights-only unpickling advice)
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint (damaged or not ours: {type(e).__name__})"
+        ) from None
     check_compatible(ckpt, source=str(path))
     return ckpt
 

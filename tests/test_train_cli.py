@@ -118,7 +118,14 @@ def test_train_refuses_corrupt_and_foreign_checkpoints(tmp_path, toy_env):
     corrupt = tmp_path / "model_000005.pt"
     corrupt.write_bytes(b"\x00garbage")
     log_dir = tmp_path / "runs"
-    assert_one_line_error(invoke("--log-dir", str(log_dir), "--resume", str(corrupt)), "not a readable checkpoint")
+    result = invoke("--log-dir", str(log_dir), "--resume", str(corrupt))
+    assert_one_line_error(result, "not a readable checkpoint")
+    assert len(result.stderr) < 200  # not PyTorch's paragraph
+    pickled = tmp_path / "pickled.pt"
+    torch.save({"format": "nonprehensile-ppo", "extra": ToyReachEnv}, pickled)  # a class: refused by weights_only
+    result = invoke("--log-dir", str(log_dir), "--resume", str(pickled))
+    assert_one_line_error(result, "not a readable checkpoint")
+    assert len(result.stderr) < 200
     empty_run = log_dir / "empty"
     empty_run.mkdir(parents=True)
     assert_one_line_error(invoke("--log-dir", str(log_dir), "--resume", "empty"), "holds no checkpoint")
@@ -160,3 +167,15 @@ def test_train_curriculum_share_and_env_config_are_recorded(tmp_path, toy_env):
 def test_train_refuses_a_curriculum_share_outside_0_1(tmp_path, toy_env):
     result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--mid-task-share", "1.5")
     assert_one_line_error(result, "mid_task_share")
+
+
+def test_a_config_error_from_the_env_is_one_line(tmp_path, monkeypatch):
+    """A ConfigError raised while the env is built (not by a flag check) still reaches the user as one line."""
+    from nonprehensile.config import ConfigError
+
+    def bad_env(*args, **kwargs):
+        raise ConfigError("task.ball_radius: 0.05 differs from the robot model's 0.04")
+
+    monkeypatch.setattr(runner, "create_env", bad_env)
+    result = invoke("--envs", "8", "--device", "cpu", "--iterations", "1", "--log-dir", str(tmp_path))
+    assert_one_line_error(result, "task.ball_radius")
