@@ -2,9 +2,10 @@
 per-episode bookkeeping. One thread per world; worlds whose ``reset`` flag is 0 are left untouched.
 
 Physics parameters go straight into MuJoCo Warp's per-world model arrays (exact, inside the graph, no
-``notify_model_changed``): geom friction of tray and ball, gravity, and the ball's mass with the
-quantities MuJoCo derives from it (inertia, subtree mass, inverse weight). Restitution, friction and
-ball mass are also kept in the scene's buffers, which the impact law reads.
+``notify_model_changed``): gravity, and the ball's mass with the quantities MuJoCo derives from it
+(inertia, subtree mass, inverse weight). Restitution, friction and ball mass are kept in the scene's
+buffers, which the impact law reads; it also writes MuJoCo's geom friction of ball and tray from the
+scene's friction before every physics step (kernels/contact.py).
 """
 
 import warp as wp
@@ -31,8 +32,6 @@ def apply_world_resets(
     nominal_ball_invweight: wp.vec2,
     layout: WorldLayout,
     mjc_ball_body: int,
-    mjc_ball_geom: int,
-    mjc_tray_geom: int,
     # Out (state, per-world scene buffers, MuJoCo Warp model arrays):
     joint_q_out: wp.array(dtype=wp.float32),
     joint_qd_out: wp.array(dtype=wp.float32),
@@ -46,7 +45,6 @@ def apply_world_resets(
     gravity_out: wp.array(dtype=wp.vec3),
     world_mask_out: wp.array(dtype=wp.bool),
     mjw_gravity: wp.array(dtype=wp.vec3),
-    mjw_geom_friction: wp.array2d(dtype=wp.vec3),
     mjw_body_mass: wp.array2d(dtype=wp.float32),
     mjw_body_subtreemass: wp.array2d(dtype=wp.float32),
     mjw_body_inertia: wp.array2d(dtype=wp.vec3),
@@ -82,11 +80,7 @@ def apply_world_resets(
     ball_mass_out[w] = nominal_ball_mass * s
     gravity_out[w] = g
     mjw_gravity[w] = g
-    # MuJoCo takes the max of the pair: both geoms get the drawn value, so the contact uses exactly it
-    fb = mjw_geom_friction[w, mjc_ball_geom]
-    ft = mjw_geom_friction[w, mjc_tray_geom]
-    mjw_geom_friction[w, mjc_ball_geom] = wp.vec3(mu, fb[1], fb[2])
-    mjw_geom_friction[w, mjc_tray_geom] = wp.vec3(mu, ft[1], ft[2])
+    # (MuJoCo's geom friction of ball and tray follows friction_out: the impact kernel writes it every step)
     # a free body: scaling its mass scales its inertia and inverse weights exactly
     mjw_body_mass[w, mjc_ball_body] = nominal_ball_mass * s
     mjw_body_subtreemass[w, mjc_ball_body] = nominal_ball_mass * s

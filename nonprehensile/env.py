@@ -208,15 +208,9 @@ class Env:
         self.throw_count = zeros_i(1)
         self.last_throw_miss = wp.full(n, -1.0, dtype=wp.float32)
 
-        # MuJoCo Warp indices of the ball and tray (same in every world) and the ball's nominal constants
-        solver = sc.solver
-        self.mjw = solver.mjw_model
-        body_map = solver.mjc_body_to_newton.numpy()[0]
-        geom_map = solver.mjc_geom_to_newton_shape.numpy()[0]
-        labels = [s.rsplit("/", 1)[-1] for s in sc.model.shape_label]
-        self.mjc_ball_body = int(np.where(body_map == sc.ball_body)[0][0])
-        self.mjc_ball_geom = int(np.where(geom_map == labels.index("ball"))[0][0])
-        self.mjc_tray_geom = int(np.where(geom_map == labels.index("tray"))[0][0])
+        # the ball's nominal MuJoCo constants (the reset scales them with the drawn mass)
+        self.mjw = sc.solver.mjw_model
+        self.mjc_ball_body = sc.mjc_ball_body
         self.ball_inertia0 = wp.vec3(*self.mjw.body_inertia.numpy()[0, self.mjc_ball_body])
         self.ball_invweight0 = wp.vec2(*self.mjw.body_invweight0.numpy()[0, self.mjc_ball_body])
         self.ball_mass0 = float(sc.model.body_mass.numpy()[sc.ball_body])
@@ -253,10 +247,10 @@ class Env:
             dim=n,
             inputs=[flags, d.joint_q0, d.ball_pos, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
                     d.gravity, self.ball_mass0, self.ball_inertia0, self.ball_invweight0, sc.layout,
-                    self.mjc_ball_body, self.mjc_ball_geom, self.mjc_tray_geom],
+                    self.mjc_ball_body],
             outputs=[s.joint_q, s.joint_qd, sc.joint_target, sc.action, self.prev_action, self.episode_step,
                      sc.restitution, sc.friction, sc.ball_mass, sc.gravity, self.world_mask, mjw.opt.gravity,
-                     mjw.geom_friction, mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
+                     mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
         )  # fmt: skip
         newton.eval_fk(sc.model, s.joint_q, s.joint_qd, s)
         wp.launch(

@@ -97,6 +97,7 @@ class Scene:
         shapes = [label.rsplit("/", 1)[-1] for label in robot.shape_label]
         self.ball_radius = float(robot.shape_scale[shapes.index("ball")][0])
         self.tray_radius = float(robot.shape_scale[shapes.index("tray")][0])
+        self.tray_thickness = 2.0 * float(robot.shape_scale[shapes.index("tray")][1])
         robot.joint_q[:7] = list(self.robot.home)
         self._arm_params_np = _chain_from_builder(robot, labels, self.tray_body)
 
@@ -115,8 +116,16 @@ class Scene:
             self.solver = newton.solvers.SolverMuJoCo(
                 self.model, njmax=self.sim_cfg.njmax, nconmax=self.sim_cfg.nconmax, integrator="implicitfast"
             )
+            # MuJoCo Warp's indices of the ball and the tray (the same in every world)
+            body_map = self.solver.mjc_body_to_newton.numpy()[0]
+            geom_map = self.solver.mjc_geom_to_newton_shape.numpy()[0]
+            labels = [s.rsplit("/", 1)[-1] for s in self.model.shape_label]
+            self.mjc_ball_body = int(np.where(body_map == self.ball_body)[0][0])
+            self.mjc_ball_geom = int(np.where(geom_map == labels.index("ball"))[0][0])
+            self.mjc_tray_geom = int(np.where(geom_map == labels.index("tray"))[0][0])
         else:
             self.solver = newton.solvers.SolverFeatherstone(self.model)
+            self.mjc_ball_body = self.mjc_ball_geom = self.mjc_tray_geom = -1
         self.state_0 = self.model.state()
         self.state_1 = self.model.state()
         self.control = self.model.control()
@@ -176,9 +185,12 @@ class Scene:
         ip = contact_k.ImpactParams()
         ip.ball_radius = self.ball_radius
         ip.tray_radius = self.tray_radius
+        ip.tray_thickness = self.tray_thickness
         ip.min_impact_speed = MIN_IMPACT_SPEED
         ip.penetration_tolerance = 0.005
         ip.dt = self.sim_cfg.physics_dt
+        ip.mjc_ball_geom = self.mjc_ball_geom
+        ip.mjc_tray_geom = self.mjc_tray_geom
         self.impact_params = ip
         self.read_state()
 
@@ -208,8 +220,8 @@ class Scene:
                 contact_k.apply_ball_tray_impacts,
                 dim=self.num_worlds,
                 inputs=[self.impact_params, self.layout, s.body_q, s.body_qd, m.body_com, self.restitution,
-                        self.friction, self.ball_mass, s.joint_q, s.joint_qd],
-                outputs=[s.body_f],
+                        self.friction, self.ball_mass, self.gravity, s.joint_q, s.joint_qd],
+                outputs=[s.body_f, self.solver.mjw_model.geom_friction],
             )  # fmt: skip
         if with_control:
             wp.launch(
