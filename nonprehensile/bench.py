@@ -4,10 +4,10 @@
   no state read-out) — the baseline every other number is divided by;
 - ``world``: + ball–tray impact law + computed-torque impedance law + state read-out (issue 2);
 - ``env``: the full task step (``Env.step``: + action noise/clip, stage machine, terminations, rewards,
-  reset of finished worlds, observations), one CUDA graph, driven from PyTorch with zero actions;
+  reset of finished worlds, observations), one graph, driven from PyTorch with zero actions;
 - ``train``: one PPO iteration (24 steps of policy + env per world, then the update) at the given world
   count; reported as env steps per second end to end and the share of the iteration spent in the update.
-Each row is a CUDA graph replayed ``steps`` times after a warm-up (on CPU: plain launches).
+Each row is a graph (CUDA, or Warp's CPU graph on the CPU) replayed ``steps`` times after a warm-up.
 """
 
 from __future__ import annotations

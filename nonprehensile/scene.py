@@ -253,9 +253,8 @@ class Scene:
             self.read_state()
 
     def capture(self, with_control: bool = True) -> None:
-        """Record one control step as a CUDA graph (no-op on CPU). Run one step first so modules load."""
-        if not self.device.is_cuda:
-            return
+        """Record one control step as a graph (CUDA, or Warp's CPU graph on the CPU); the capture itself does not
+        run it. Run one step first so modules load."""
         with wp.ScopedDevice(self.device):
             self.simulate(with_control)
             with wp.ScopedCapture() as cap:

@@ -16,7 +16,7 @@ from nonprehensile.config import (
     TaskConfig,
     TerminationConfig,
 )
-from nonprehensile.env import EnvConfig, make_env
+from nonprehensile.env import EnvConfig, make_env, training_config
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, Stage
 from nonprehensile.scene import Scene
@@ -175,3 +175,24 @@ def test_training_config_turns_the_noise_on_and_eval_keeps_it_off():
     assert env_config("iiwa7").observation.noise_scale == 0.0 and env_config("iiwa7").action_noise_std == 0.0
     noisy_eval = env_config("iiwa7", noise=True)
     assert noisy_eval.observation == train.observation and noisy_eval.action_noise_std == train.action_noise_std
+
+
+def test_captured_step_replays_the_eager_step():
+    """Env.capture records ``_simulate`` as a graph on any device (Warp's CPU graph here) that replays exactly what the
+    eager launches do: same observations, rewards and ends over 120 steps of random actions with resets."""
+    cfg = training_config("iiwa7", mid_task_share=0.5)
+    captured = make_env(8, seed=5, config=cfg)
+    eager = make_env(8, seed=5, config=cfg)
+    torch.testing.assert_close(captured.reset(), eager.reset(), rtol=0, atol=0)
+    eager.graph = None  # reset() captured it too: a capture runs nothing, so both start alike
+    assert captured.graph is not None
+    g = torch.Generator().manual_seed(0)
+    ends = 0
+    for _ in range(120):
+        actions = (torch.rand(8, 7, generator=g) * 2 - 1).to(captured.device)
+        a = [x.clone() for x in captured.step(actions)[:4]]
+        b = eager.step(actions)[:4]
+        for x, y in zip(a, b, strict=True):
+            torch.testing.assert_close(x, y, rtol=0, atol=0)
+        ends += int(a[2].sum())
+    assert ends > 0  # resets happened inside the replayed step
