@@ -1,12 +1,15 @@
 """``nonprehensile bench``: steps per second, measured as ratios inside one run on one device.
 
+Every physics and env row starts from the same state (``rest_state``: arm at home, ball at rest on the tray).
+
 - ``physics``: the bare solver step (2 physics steps per control step, no impacts, no control law,
   no state read-out) — the baseline every other number is divided by;
 - ``world``: + ball–tray impact law + computed-torque impedance law + state read-out (issue 2);
 - ``env``: the full task step (``Env.step``: + action noise/clip, stage machine, terminations, rewards,
   reset of finished worlds, observations), one graph, driven from PyTorch with zero actions;
-- ``train``: one PPO iteration (24 steps of policy + env per world, then the update) at the given world
-  count; reported as env steps per second end to end and the share of the iteration spent in the update.
+- ``train``: one PPO iteration as ``train`` runs it (24 steps of policy + env + episode statistics per world,
+  then the update) at the given world count, from throws and curriculum starts; reported as env steps per
+  second end to end and the share of the iteration spent in the update.
 Each row is a graph (CUDA, or Warp's CPU graph on the CPU) replayed ``steps`` times after a warm-up.
 """
 
@@ -15,20 +18,40 @@ from __future__ import annotations
 import json
 import time
 
+import numpy as np
 import warp as wp
 from rich.console import Console
 from rich.table import Table
 
 from nonprehensile.config import NonprehensileError, SimConfig
+from nonprehensile.layout import Stage
 from nonprehensile.robots import get_robot
 from nonprehensile.runner import create_env
 from nonprehensile.runner import resolve_device as resolve_cli_device
 from nonprehensile.scene import Scene, resolve_device
 
 
-def _time_scene(scene: Scene, with_control: bool, steps: int) -> float:
-    """Control steps per second (all worlds together) of ``scene`` with or without the control law."""
+def rest_state(scene: Scene) -> None:
+    """The state every row is timed from: the arm at home, the ball at rest on the tray's centre in every world,
+    and joint torques that hold the pose (the bare physics row keeps them, as it runs no control law)."""
+    n = scene.num_worlds
+    home = np.tile(np.asarray(scene.robot.home, np.float64), (n, 1))
+    scene.set_joint_state(home, np.zeros((n, 3)), np.zeros((n, 3)))
+    tray = scene.views.tray_pos.cpu().numpy().astype(np.float64)
+    q = scene.views.tray_quat.cpu().numpy().astype(np.float64)  # (x, y, z, w)
+    u, w = q[:, :3], q[:, 3:]
+    t = 2.0 * np.cross(u, np.array([0.0, 0.0, 1.0]))
+    normal = np.array([0.0, 0.0, 1.0]) + w * t + np.cross(u, t)
+    scene.set_joint_state(home, tray + (scene.ball_radius + 1e-4) * normal, np.zeros((n, 3)))
+    scene.views.action.zero_()
     scene.graph = None
+    scene.simulate(with_control=True)
+
+
+def _time_scene(scene: Scene, with_control: bool, steps: int) -> float:
+    """Control steps per second (all worlds together) of ``scene`` with or without the control law, from
+    ``rest_state``."""
+    rest_state(scene)
     scene.capture(with_control=with_control)
     dev = scene.device
 
@@ -51,9 +74,17 @@ def _time_scene(scene: Scene, with_control: bool, steps: int) -> float:
 
 
 def _time_env(n: int, dev, robot: str, steps: int) -> float:
+    """Env steps per second from the rows' state: every world starts in S with the ball at rest on the tray (as the
+    curriculum starts them), under the training config (noise on)."""
+    import dataclasses
+
     import torch
 
-    env = create_env(n, str(dev), 0, robot)
+    from nonprehensile.env import make_env, training_config
+
+    cfg = training_config(robot)
+    cfg = dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE),))
+    env = make_env(n, str(dev), 0, cfg)
     env.reset()
     actions = torch.zeros((n, 7), device=env.device)
     for _ in range(10):
@@ -74,28 +105,36 @@ def _sync(device) -> None:
 
 
 def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dict:
-    """Env steps per second of whole PPO iterations (rollout + update) and the update's share of the time."""
+    """Env steps per second of whole PPO iterations as ``train`` runs them (training env with its curriculum;
+    rollout with the runner's per-step episode statistics, then the update and the per-iteration read-out) and the
+    update's share of the time."""
     import torch
 
-    from nonprehensile.config import PPOConfig
+    from nonprehensile.config import PPOConfig, RunnerConfig
     from nonprehensile.ppo import PPO
+    from nonprehensile.runner import EnvCounters, EpisodeStats
 
-    env = create_env(n, str(dev), 0, robot)
+    env = create_env(n, str(dev), 0, robot, mid_task_share=RunnerConfig().mid_task_share)
     cfg = PPOConfig()
     algo = PPO(cfg, n, env.device)
+    episode = EpisodeStats(n, env.device, getattr(env, "info_vector_names", None))
+    counters = EnvCounters(env)
     obs = env.reset()
     rollout_s = update_s = 0.0
     for it in range(iterations + 1):  # the first iteration warms up (graph capture, kernel loads)
         t0 = time.perf_counter()
         with torch.inference_mode():
-            for _ in range(cfg.steps_per_env):
+            for step in range(cfg.steps_per_env):
                 actions = algo.act(obs)
                 obs, reward, done, time_out, info = env.step(actions)
                 algo.record(reward, done, time_out)
+                episode.step(algo.storage.rewards[step], done, info)
             algo.compute_returns(obs)
         _sync(env.device)
         t1 = time.perf_counter()
         algo.update(it)
+        episode.read()
+        counters.read()
         _sync(env.device)
         t2 = time.perf_counter()
         if it > 0:
