@@ -13,7 +13,7 @@ resolved here, as the rigid-body impact law, before each physics step:
   also spins the ball;
 - the ball's velocity and position are set so that the solver's integration over the step (gravity
   included) lands it where, and as fast as, the event-driven bounce would be at the end of the step;
-- MuJoCo's friction between ball and tray is off in that step (the geoms' friction is this world's
+- MuJoCo's friction between ball and tray is nearly off in that step (the geoms' friction is this world's
   value in every other step, written here from ``friction``, the one place it is set), so that
   MuJoCo's contact, which still keeps the ball out of the tray, cannot add to the bounce;
 - the reaction goes to the tray as a force over the step (Newton ``body_f`` → MuJoCo xfrc_applied),
@@ -30,9 +30,11 @@ from .world import WorldLayout, ball_state, tray_frame
 
 CONTACT_ITERATIONS = wp.constant(4)
 """Fixed-point steps that find where (and when) the ball meets the disc within a physics step."""
-NO_FRICTION = wp.constant(1.0e-3)
-"""MuJoCo's friction of ball and tray in a step the impact law resolves: nearly none (an exact 0 makes MuJoCo's
-pyramidal friction cone degenerate, and a resting contact turned non-finite)."""
+IMPACT_STEP_FRICTION = wp.constant(0.05)
+"""MuJoCo's friction of ball and tray in a step the impact law resolves: a tenth of the lowest drawn value, so that
+MuJoCo's contact adds next to nothing to the bounce (at full friction a ball at 85° came back with 0.69 of its
+normal speed for e = 0.3; now 0.31). Not less: at 1e-3 MuJoCo's pyramidal friction cone is nearly degenerate and
+a ball resting or rolling on a moving tray turned non-finite in 22 of 128 worlds over 6 s (none at 0.01 or 0.05)."""
 
 
 @wp.struct
@@ -105,10 +107,9 @@ def apply_ball_tray_impacts(
     tb = w * layout.bodies_per_world + layout.tray_body
     body_f_out[tb] = wp.spatial_vector(wp.vec3(0.0), wp.vec3(0.0))
     mu = friction[w]
-    # MuJoCo's friction of the pair is the max of the two geoms; both get this world's value, or 0 in a step
-    # that the impact law resolves (below): MuJoCo's own contact then only keeps the ball out of the tray,
-    # while its friction, acting on the sliding ball, would push it along the normal too (a glancing ball
-    # at 85° came back with 0.69 of its normal speed for e = 0.3).
+    # MuJoCo's friction of the pair is the max of the two geoms; both get this world's value, or nearly none in
+    # a step that the impact law resolves (below): MuJoCo's own contact then only keeps the ball out of the
+    # tray, while its friction, acting on the sliding ball, would push it along the normal too.
     mu_solver = mu
 
     x_tray, com, v_com, omega_tray = tray_frame(layout, body_q, body_qd, body_com, w)
@@ -145,7 +146,7 @@ def apply_ball_tray_impacts(
     hit = hit and t_hit >= 0.0 and t_hit <= p.dt
 
     if hit:
-        mu_solver = NO_FRICTION
+        mu_solver = IMPACT_STEP_FRICTION
         m = ball_mass[w]
         e = restitution[w]
         # the state at the moment of impact: gravity has acted for t_hit

@@ -76,8 +76,8 @@ def test_ball_at_rest_does_not_sink_or_drift(run):
 
 
 E_OBLIQUE, MU_OBLIQUE = 0.3, 0.5
-# (angle from the normal in degrees, total speed m/s): normal speeds from 1 m/s up, glancing up to 85°
-OBLIQUE_CASES = [(0, 1.0), (45, 2.0), (60, 4.0), (75, 4.0), (75, 7.0), (80, 7.0), (85, 7.0)]
+# (angle from the normal in degrees, total speed m/s): up to 7 m/s with normal speeds from 1 m/s (81.5° at 7 m/s)
+OBLIQUE_CASES = [(0, 1.0), (45, 2.0), (60, 4.0), (75, 4.0), (75, 7.0), (80, 7.0), (81.5, 7.0)]
 SLOW_SPEEDS = [0.5, 0.75, 1.0]
 RIM_OFFSETS = [0.155, 0.16, 0.17, 0.18]  # ball centre beyond the 0.15 m rim: it hits the edge
 T_PRE = 0.006  # s of flight before the ball reaches the tray

@@ -179,7 +179,7 @@ def test_training_config_turns_the_noise_on_and_eval_keeps_it_off():
 
 def test_captured_step_replays_the_eager_step():
     """Env.capture records ``_simulate`` as a graph on any device (Warp's CPU graph here) that replays exactly what the
-    eager launches do: same observations, rewards and ends over 120 steps of random actions with resets."""
+    eager launches do: same observations, rewards and ends over 300 steps of random actions with resets."""
     cfg = training_config("iiwa7", mid_task_share=0.5)
     captured = make_env(8, seed=5, config=cfg)
     eager = make_env(8, seed=5, config=cfg)
@@ -188,7 +188,7 @@ def test_captured_step_replays_the_eager_step():
     assert captured.graph is not None
     g = torch.Generator().manual_seed(0)
     ends = 0
-    for _ in range(120):
+    for _ in range(300):
         actions = (torch.rand(8, 7, generator=g) * 2 - 1).to(captured.device)
         a = [x.clone() for x in captured.step(actions)[:4]]
         b = eager.step(actions)[:4]
@@ -196,3 +196,21 @@ def test_captured_step_replays_the_eager_step():
             torch.testing.assert_close(x, y, rtol=0, atol=0)
         ends += int(a[2].sum())
     assert ends > 0  # resets happened inside the replayed step
+
+
+def test_no_world_goes_non_finite_under_random_actions():
+    """Balls resting, rolling and hopping on a tray moved at random (S starts) and thrown balls (the curriculum mix):
+    no world's state turns non-finite (MuJoCo's near-zero friction in impact steps once made 22 of 128 worlds do so
+    within 6 s)."""
+    import dataclasses
+
+    cfg = dataclasses.replace(training_config("iiwa7"), mid_task_share=0.7)
+    env = make_env(64, seed=1, config=cfg)
+    env.reset()
+    g = torch.Generator().manual_seed(0)
+    for _ in range(1000):
+        env.step((torch.randn(64, 7, generator=g) * 0.6).clamp(-1, 1).to(env.device))
+    ends = env.episode_counters()["end_count"].cpu()
+    labels = env.end_count_labels
+    assert int(ends[labels.index("episodes")]) > 64  # episodes did end and restart
+    assert int(ends[labels.index("non_finite")]) == 0
