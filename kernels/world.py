@@ -63,3 +63,19 @@ def set_ball_state(
         joint_q[qo + i] = p[i]
         joint_qd[do + i] = v[i]
         joint_qd[do + 3 + i] = 0.0
+
+
+@wp.kernel(enable_backward=False)
+def track_solver_pools(
+    # In:
+    nacon: wp.array(dtype=wp.int32),
+    nefc: wp.array(dtype=wp.int32),
+    # In/Out:
+    peak: wp.array(dtype=wp.int32),
+):
+    """One thread per world, after the solver: the most contacts MuJoCo Warp held at once (all worlds share one
+    pool; a full pool drops contacts) and the most constraint rows of any world, since the buffer was zeroed."""
+    w = wp.tid()
+    if w == 0:
+        wp.atomic_max(peak, 0, nacon[0])
+    wp.atomic_max(peak, 1, nefc[w])

@@ -55,8 +55,15 @@ class SimConfig:
     njmax: int = 48
     """Constraint rows per world reserved in MuJoCo Warp (ball–tray contact, ball–arm contacts,
     joint limits)."""
-    nconmax: int = 16
-    """Contacts per world reserved in MuJoCo Warp."""
+    nconmax: int = 8
+    """Contacts per world reserved in MuJoCo Warp (one pool for all worlds). Measured with a 0.02 m contact gap,
+    128 CPU worlds, random actions: 2 per world at most with every ball on its tray, 0.2 with throws; the env
+    logs the peak share of the pool (``perf/contact_pool_peak``; 1.0 = full, contacts dropped)."""
+    contact_gap: float = 0.02
+    """Distance at which MuJoCo Warp starts to track a pair of shapes as a (not yet active) contact, m. Newton's
+    default, 0.1 m, kept ten contacts per world at the home pose, nine of them 2–16 cm apart (links 0–2, 4–7,
+    4–tray, 5–tray, the ball and the wrist); 0.02 m keeps two and is still more than a ball at 8 m/s moves in a
+    physics step (16 mm)."""
 
     @property
     def control_dt(self) -> float:
@@ -74,6 +81,7 @@ class SimConfig:
             raise ConfigError(f"sim.solver: must be 'mujoco' or 'featherstone', got {self.solver!r}")
         if self.njmax < 1 or self.nconmax < 1:
             raise ConfigError("sim.njmax / sim.nconmax: must be >= 1")
+        _check_nonnegative("sim.contact_gap", self.contact_gap)
 
 
 @dataclass(frozen=True, kw_only=True)

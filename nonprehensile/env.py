@@ -45,6 +45,7 @@ from nonprehensile.kernels import rewards as reward_k
 from nonprehensile.kernels import stages as stage_k
 from nonprehensile.kernels import task_math
 from nonprehensile.kernels import terminations as term_k
+from nonprehensile.kernels import world as world_k
 from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS, Stage
 from nonprehensile.scene import Scene
 
@@ -207,6 +208,10 @@ class Env:
         self.throw_miss_sum = wp.zeros(1, dtype=wp.float32)
         self.throw_count = zeros_i(1)
         self.last_throw_miss = wp.full(n, -1.0, dtype=wp.float32)
+        self.solver_peak = zeros_i(2)
+        mjd = sc.solver.mjw_data
+        self.solver_pools = (int(mjd.naconmax), int(mjd.njmax))
+        """(contacts of all worlds, constraint rows per world) that MuJoCo Warp has room for."""
 
         # the ball's nominal MuJoCo constants (the reset scales them with the drawn mass)
         self.mjw = sc.solver.mjw_model
@@ -303,6 +308,8 @@ class Env:
         if self.cfg.action_noise_std > 0.0:
             wp.launch(obs_k.advance_noise_counter, dim=1, inputs=[self.action_noise_counter])
         sc.simulate()
+        mjd = sc.solver.mjw_data
+        wp.launch(world_k.track_solver_pools, dim=n, inputs=[mjd.nacon, mjd.nefc], outputs=[self.solver_peak])
         wp.launch(
             stage_k.update_stages,
             dim=n,
@@ -378,13 +385,15 @@ class Env:
     def episode_counters(self) -> dict[str, torch.Tensor]:
         """Cumulative device counters since construction: episode ends by cause (``end_count``, labels in
         ``end_count_labels``), episodes that reached each stage (``reached``, C…TB), and the throw-back
-        closest-approach sum and count."""
+        closest-approach sum and count, and the peak use of MuJoCo Warp's pools (``solver_peak``: the most contacts of
+        all worlds at once, the most constraint rows of a world; their room is ``solver_pools``)."""
         t = wp.to_torch
         return {
             "end_count": t(self.end_count),
             "reached": t(self.reached_count),
             "throw_miss_sum": t(self.throw_miss_sum),
             "throw_count": t(self.throw_count),
+            "solver_peak": t(self.solver_peak),
         }
 
     @property

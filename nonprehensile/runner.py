@@ -357,6 +357,12 @@ class EnvCounters:
                 out[f"stage_reached/{label}"] = count / episodes
         if delta["throw_count"][0] > 0:
             out["throw/closest_approach_m"] = delta["throw_miss_sum"][0] / delta["throw_count"][0]
+        pools = getattr(self.env, "solver_pools", None)
+        if "solver_peak" in now and pools:
+            # peaks since the start, as shares of the room: 1.0 means MuJoCo Warp dropped contacts or rows
+            contacts, rows = now["solver_peak"].double().cpu().tolist()
+            out["perf/contact_pool_peak"] = contacts / pools[0]
+            out["perf/constraint_rows_peak"] = rows / pools[1]
         return out
 
 

@@ -88,6 +88,7 @@ class Scene:
     def _build_model(self, requires_grad: bool) -> None:
         robot = newton.ModelBuilder()
         newton.solvers.SolverMuJoCo.register_custom_attributes(robot)
+        robot.rigid_gap = self.sim_cfg.contact_gap
         robot.add_mjcf(self.robot.mjcf_path, collapse_fixed_joints=False, enable_self_collisions=True)
         labels = [label.rsplit("/", 1)[-1] for label in robot.body_label]
         self.tray_body = labels.index("tray")

@@ -214,3 +214,18 @@ def test_no_world_goes_non_finite_under_random_actions():
     labels = env.end_count_labels
     assert int(ends[labels.index("episodes")]) > 64  # episodes did end and restart
     assert int(ends[labels.index("non_finite")]) == 0
+
+
+def test_solver_pool_use_is_tracked():
+    """The env keeps the peak use of MuJoCo Warp's contact pool and constraint rows: with every ball at rest on its
+    tray each world holds at least the ball–tray contact, well inside the room reserved."""
+    import dataclasses
+
+    cfg = dataclasses.replace(EnvConfig(), mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE),))
+    env = make_env(4, seed=2, config=cfg)
+    env.reset()
+    for _ in range(10):
+        env.step(torch.zeros(4, 7, device=env.device))
+    contacts, rows = env.episode_counters()["solver_peak"].cpu().tolist()
+    pool, max_rows = env.solver_pools
+    assert 4 <= contacts < pool and 4 <= rows < max_rows  # a condim-3 contact is 4 pyramid rows
