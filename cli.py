@@ -103,6 +103,12 @@ def train(
         help="Curriculum: share of episodes that start mid-task (S, MT, HT or TB, the ball at rest on the tray) "
         "instead of with a throw (default: 0.3, or a resumed run's).",
     ),
+    set_: list[str] = typer.Option(  # noqa: B008 (typer reads the default; nothing mutates it)
+        None,
+        "--set",
+        help="Override a config field, repeatable: section.field=value with section ppo, runner or env (nested "
+        "with dots), e.g. --set ppo.init_std=0.3 --set env.reward.potential_scale=5; recorded in config.json.",
+    ),
     gpus: int = typer.Option(
         None,
         help="Train on this many GPUs of this machine: starts torchrun with one process per GPU (--envs is per "
@@ -117,7 +123,7 @@ def train(
 
     options = dict(envs=envs, device=device, iterations=iterations, seed=seed, run_name=run_name, resume=resume,
                    robot=robot, log_root=log_dir, save_interval=save_interval,
-                   mid_task_share=mid_task_share)  # fmt: skip
+                   mid_task_share=mid_task_share, overrides=tuple(set_ or ()))  # fmt: skip
     if gpus is not None:
         try:
             distributed.check_launch(gpus, device)

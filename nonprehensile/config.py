@@ -612,6 +612,67 @@ class RunnerConfig:
 # (LEARNING-CONFIG-END)
 
 
+def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, list[tuple[str, str]]]:
+    """``section.field=value`` strings (e.g. ``ppo.init_std=0.3``, ``env.reward.potential_scale=5``) by section, in
+    order; ConfigError for one without a section, a field or a value."""
+    out: dict[str, list[tuple[str, str]]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, path = key.strip().partition(".")
+        if not sep or not dot or not path or not value.strip():
+            raise ConfigError(f"--set {item!r}: use section.field=value, e.g. ppo.init_std=0.3")
+        out.setdefault(section, []).append((path, value.strip()))
+    return out
+
+
+def _coerce(name: str, text: str, current):
+    """``text`` as a value of the type of ``current`` (bool, int, float, str, or a tuple of those)."""
+    try:
+        if isinstance(current, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return text.lower() in ("true", "1")
+        if isinstance(current, int):
+            return int(text)
+        if isinstance(current, float):
+            return float(text)
+        if isinstance(current, str):
+            return text
+        if isinstance(current, tuple):
+            parts = [p.strip() for p in text.strip("()[] ").split(",") if p.strip()]
+            kind = type(current[0]) if current else float
+            return tuple(kind(p) for p in parts)
+    except ValueError:
+        pass
+    raise ConfigError(f"--set {name}={text}: not a valid {type(current).__name__} (now {current!r})")
+
+
+def apply_overrides(cfg, section: str, overrides: list[tuple[str, str]]):
+    """``cfg`` (a config dataclass) with each ``(field path, value text)`` replaced, nested dataclasses by dotted
+    paths, then validated; ConfigError naming ``section.path`` for an unknown field or a bad value."""
+    for path, text in overrides:
+        cfg = _replace_path(cfg, section, path.split("."), text)
+    cfg.validate()
+    return cfg
+
+
+def _replace_path(cfg, prefix: str, parts: list[str], text: str):
+    from dataclasses import is_dataclass, replace
+
+    name = f"{prefix}.{parts[0]}"
+    known = [f.name for f in fields(cfg)]
+    if parts[0] not in known:
+        raise ConfigError(f"--set {name}: unknown field; {prefix} has {', '.join(known)}")
+    current = getattr(cfg, parts[0])
+    if len(parts) > 1:
+        if not is_dataclass(current):
+            raise ConfigError(f"--set {name}.{'.'.join(parts[1:])}: {name} has no fields")
+        return replace(cfg, **{parts[0]: _replace_path(current, name, parts[1:], text)})
+    if is_dataclass(current):
+        raise ConfigError(f"--set {name}: a section; set one of its fields, e.g. {name}.{fields(current)[0].name}")
+    return replace(cfg, **{parts[0]: _coerce(name, text, current)})
+
+
 def validate_all(*configs) -> None:
     """Run ``validate()`` of each config (and of nested configs) so that a bad value fails at start."""
     for cfg in configs:

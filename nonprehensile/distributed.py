@@ -224,6 +224,10 @@ def forwarded_options(ctx, drop: Sequence[str] = ("gpus",)) -> list[str]:
         if isinstance(value, bool):  # --flag / --no-flag
             args += [param.opts[0]] if value else param.secondary_opts[:1]
             continue
+        if isinstance(value, list | tuple):  # a repeatable option: once per value
+            for item in value:
+                args += [param.opts[0], str(item)]
+            continue
         args += [param.opts[0], str(value)]
     return args
 

@@ -53,7 +53,14 @@ from rich.live import Live
 from rich.table import Table
 
 from nonprehensile import __version__
-from nonprehensile.config import ConfigError, NonprehensileError, PPOConfig, RunnerConfig
+from nonprehensile.config import (
+    ConfigError,
+    NonprehensileError,
+    PPOConfig,
+    RunnerConfig,
+    apply_overrides,
+    parse_overrides,
+)
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit, merge_rank_stats
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.ppo import PPO, ActorCritic, NetworkSpec, StageMLP
@@ -720,12 +727,21 @@ def resolve_device(device: str | None, local_rank: int = 0) -> str:
     return f"cuda:{index}"
 
 
-def create_env(num_envs: int, device: str, seed: int, robot: str, mid_task_share: float = 0.0, gamma: float = 0.995):
+def create_env(
+    num_envs: int,
+    device: str,
+    seed: int,
+    robot: str,
+    mid_task_share: float = 0.0,
+    gamma: float = 0.995,
+    env_overrides: tuple[tuple[str, str], ...] = (),
+):
     """The task env for ``robot`` as training runs it (``env.training_config``: noise on, the curriculum, the
-    shaping discount ``gamma`` = the learner's); tests replace this function."""
+    shaping discount ``gamma`` = the learner's), with ``--set env.…`` overrides; tests replace this function."""
     from nonprehensile.env import make_env, training_config
 
     cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)
+    cfg = apply_overrides(cfg, "env", list(env_overrides))
     return make_env(num_envs, device, seed, cfg)
 
 
@@ -746,6 +762,7 @@ class _RunPlan:
     target: int | None
     ckpt: dict | None
     ckpt_path: Path | None
+    env_overrides: tuple[tuple[str, str], ...] = ()
 
 
 def train(
@@ -760,6 +777,7 @@ def train(
     log_root: str | Path = "runs",
     save_interval: int | None = None,
     mid_task_share: float | None = None,
+    overrides: tuple[str, ...] = (),
     ppo_cfg: PPOConfig | None = None,
     console: Console | None = None,
     err_console: Console | None = None,
@@ -786,8 +804,9 @@ def train(
             device = resolve_device(device, dist.local_rank)
             dist.init_process_group(device)
         plan = dist.run_on_main(
-            lambda: _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share)
-        )
+            lambda: _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share,
+                              overrides)
+        )  # fmt: skip
         device = resolve_device(device, dist.local_rank)  # after the checks that need no Warp (it prints a banner)
 
         if envs is None:
@@ -803,8 +822,9 @@ def train(
         rank_seed = plan.seed + RANK_SEED_STRIDE * dist.rank
         seed_everything(rank_seed + plan.done_iterations)  # rank 0 of a resumed run then restores its RNG state
         make_env = env_factory or create_env
+        extra = {"env_overrides": plan.env_overrides} if plan.env_overrides else {}
         env = make_env(envs, device, rank_seed + plan.done_iterations, robot,
-                       mid_task_share=plan.runner_cfg.mid_task_share, gamma=plan.ppo_cfg.gamma)  # fmt: skip
+                       mid_task_share=plan.runner_cfg.mid_task_share, gamma=plan.ppo_cfg.gamma, **extra)  # fmt: skip
         try:
             run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
                         "robot": robot, "ranks": dist.world_size}  # fmt: skip
@@ -844,12 +864,13 @@ def check_train(
     log_root: str | Path = "runs",
     save_interval: int | None = None,
     mid_task_share: float | None = None,
+    overrides: tuple[str, ...] = (),
     ppo_cfg: PPOConfig | None = None,
 ) -> None:
     """The checks of ``train`` that need neither Warp nor the other ranks, writing nothing: ``--gpus`` runs them
     before it starts torchrun, so that a bad flag is one line rather than a failure report of every process."""
     _check_flags(envs, iterations, save_interval, robot, device, run_name, Distributed())
-    _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share)
+    _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share, overrides)
 
 
 def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist: Distributed) -> None:
@@ -875,9 +896,12 @@ def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist:
         _check_run_name(run_name)
 
 
-def _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share=None) -> _RunPlan:
+def _plan_run(
+    iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share=None, overrides=()
+) -> _RunPlan:
     """The run folder, the checkpoint to resume and the configs; raises before anything is written. A resumed run
-    keeps its curriculum share unless given."""
+    keeps its curriculum share unless given. ``overrides``: ``--set section.field=value`` strings for the sections
+    ``ppo``, ``runner`` and ``env`` (the env's, applied by the env factory), applied last."""
     log_root = Path(log_root)
     ckpt, ckpt_path = None, None
     if resume is not None:
@@ -910,6 +934,17 @@ def _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_c
         )
         runner_cfg.validate()
         ppo_cfg.validate()
+        sets = parse_overrides(overrides)
+        unknown = sorted(set(sets) - {"ppo", "runner", "env"})
+        if unknown:
+            raise ConfigError(f"--set {unknown[0]}.…: unknown section; use ppo, runner or env")
+        ppo_cfg = apply_overrides(ppo_cfg, "ppo", sets.get("ppo", []))
+        runner_cfg = apply_overrides(runner_cfg, "runner", sets.get("runner", []))
+        env_overrides = tuple(sets.get("env", []))
+        if env_overrides:  # checked now against the training config, so that a typo fails before anything runs
+            from nonprehensile.env import training_config
+
+            apply_overrides(training_config(), "env", list(env_overrides))
     except ConfigError as e:
         raise TrainSetupError(str(e)) from None
 
@@ -930,6 +965,7 @@ def _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_c
         target=target,
         ckpt=ckpt,
         ckpt_path=ckpt_path,
+        env_overrides=env_overrides,
     )
 
 

@@ -275,6 +275,12 @@ def test_gpus_launches_torchrun_with_the_same_flags(fake_launch, tmp_path):
     assert env["NCCL_NVLS_ENABLE"] == "0" and env["TORCH_SYMM_MEM_DISABLE_MULTICAST"] == "1"
     assert not tmp_path.exists() or not any(tmp_path.iterdir())  # the launcher itself writes nothing
 
+    sets = ["--set", "ppo.init_std=0.3", "--set", "runner.save_interval=7"]
+    assert CliRunner().invoke(app, ["train", "--gpus", "2", *sets, "--log-dir", str(tmp_path)]).exit_code == 0
+    cmd = fake_launch.calls[-1][0]
+    start = cmd.index("--set")
+    assert cmd[start : start + len(sets)] == sets  # a repeatable option goes on once per value, in order
+
     fake_launch.returncode = 130  # the ranks' exit code comes back (Ctrl-C)
     assert CliRunner().invoke(app, ["train", "--gpus", "2", "--device", "cuda"]).exit_code == 130
     assert "--device" in fake_launch.calls[-1][0] and "--gpus" not in fake_launch.calls[-1][0]

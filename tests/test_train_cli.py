@@ -22,8 +22,9 @@ def toy_env(monkeypatch):
     """Replace the task env with the toy env; record what the command asked for."""
     made.clear()
 
-    def create_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995, **kw):
+    def create_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995, env_overrides=(), **kw):
         env = ToyReachEnv(num_envs, device=device, seed=seed, **kw)
+        env.env_overrides = env_overrides
         env.robot, env.seed, env.mid_task_share, env.gamma = robot, seed, mid_task_share, gamma
         env.cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)  # what config.json records
         made.append(env)
@@ -179,3 +180,23 @@ def test_a_config_error_from_the_env_is_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "create_env", bad_env)
     result = invoke("--envs", "8", "--device", "cpu", "--iterations", "1", "--log-dir", str(tmp_path))
     assert_one_line_error(result, "task.ball_radius")
+
+
+def test_train_set_overrides_configs_and_records_them(tmp_path, toy_env):
+    common = ("--envs", "8", "--device", "cpu", "--iterations", "1", "--log-dir", str(tmp_path))
+    sets = ("--set", "ppo.init_std=0.3", "--set", "ppo.std_bounds=0.05,0.4", "--set", "env.reward.potential_scale=5")
+    result = invoke(*common, "--run-name", "s", *sets)
+    assert result.exit_code == 0, result.output
+    config = json.loads((tmp_path / "s" / "config.json").read_text())
+    assert config["ppo"]["init_std"] == 0.3 and config["ppo"]["std_bounds"] == [0.05, 0.4]
+    assert made[0].env_overrides == (("reward.potential_scale", "5"),)
+    for bad, words in (
+        ("ppo.init_stdd=0.3", "unknown field"),
+        ("ppo.init_std=abc", "not a valid float"),
+        ("ppo.init_std=2.0", "std_bounds"),  # validated after the change
+        ("env.reward=1", "a section"),
+        ("env.reward.nope=1", "unknown field"),
+        ("robot.x=1", "unknown section"),
+        ("init_std=0.3", "section.field=value"),
+    ):
+        assert_one_line_error(invoke(*common, "--set", bad), words)
