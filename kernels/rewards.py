@@ -74,8 +74,11 @@ from .terminations import CAUSE_NON_FINITE
 # - TB keeps the holding terms that a throw does not fight (ball near the rest spot, moving with the
 #   tray) beside the throw terms, so entering TB costs little potential;
 # - S has a completion bonus (10): stabilizing no longer pays per step, and the H bonus is 250 steps away;
-# - the success bonus is 50 (from 30): the throw is the hardest step and the furthest discounted; a failed
-#   throw costs TB's termination penalty, the same as running out TB's budget, so trying never costs more.
+# - the success bonus is 50 (from 30): the throw is the hardest step and the furthest discounted;
+# - the termination penalty is 10 in every stage, not the spec's 10·(1 + 0.5·stage): with it, a learner that
+#   cannot yet do the next stage lost by completing this one (S, H, MT: the bonus is smaller than the next
+#   stage's extra penalty, 10 − 20, 15 − 25, 25 − 30), so waiting out the budget paid more than progress
+#   (docs/results.md). Failing a throw costs no more than running out TB's budget.
 # - the smoothness costs are a tenth of session 2's (which were already below the spec's 1 per joint for the
 #   sign change): with no reward paid per step, a cost paid every step is worth up to 200× itself, and a
 #   policy that ends the episode escapes it. Under the initial policy (std 0.5, training noise, 64 worlds,
@@ -96,7 +99,7 @@ REWARD_TABLE: tuple[tuple[str, tuple[float, float, float, float, float, float]],
     ("reward_throw_orientation",  (0.0,   0.0,   0.0,   0.0,   0.0,   0.2)),   # cos∠(v_req, v_b)
     # step terms, paid by the row of the stage the step started in
     ("reward_completion",         (5.0,  10.0,  15.0,  25.0,  35.0,  50.0)),  # 1 when the row's stage is completed
-    ("cost_termination",        (-10.0, -15.0, -20.0, -25.0, -30.0, -35.0)),  # 1 on termination; 10·(1+0.5·stage)
+    ("cost_termination",        (-10.0, -10.0, -10.0, -10.0, -10.0, -10.0)),  # 1 on termination
     ("cost_reversion",           (-0.4,  -0.4,  -0.4,  -0.4,  -0.4,  -0.4)),  # 1 on a drop back one stage
     ("cost_joint_pos_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of position limit
     ("cost_joint_vel_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of velocity limit

@@ -536,15 +536,15 @@ class PPOConfig:
     """Gradients are clipped to this global norm."""
     normalize_advantages: bool = True
     """Normalize the advantages over the whole rollout (zero mean, unit std)."""
-    init_std: float = 0.5
-    """Initial action standard deviation (actions span [-1, 1]). Measured on 256 CPU worlds, same seed, at
-    iteration 750 (4.6 M steps): with 0.5 (and std ≤ 1.0) the policy caught 48% of 256 throws, with rsl_rl's
-    1.0 (std ≤ 1.5) 6%, no better than untrained; the std grew to 1.28 there, where most sampled actions
-    are clipped (docs/results.md)."""
-    std_bounds: tuple[float, float] = (0.05, 1.0)
-    """The action std is clamped to this range (its log-std parameter too), so it can neither collapse nor
-    explode. The surrogate widens the std early on (0.5 → 0.9 in 750 iterations); 1.0 keeps sampled actions
-    mostly inside the clip to [-1, 1]."""
+    init_std: float = 0.3
+    """Initial action standard deviation (actions span [-1, 1]; an action a moves the joint target by
+    a·k_a·Δt = 0.072 a rad per control step). rsl_rl's 1.0 taught no catch on the CPU (docs/results.md); 0.5
+    did, but let the std grow to its bound."""
+    std_bounds: tuple[float, float] = (0.05, 0.4)
+    """The action std is clamped to this range (its log-std parameter too). The surrogate and the entropy bonus
+    widen the std early on, to 0.9 and more under a bound of 1.0, where no ball resting on the tray is kept
+    still: from HT starts a policy trained so never reached TB (docs/results.md). Zero-mean noise of 0.4 still
+    lets a held ball complete HT (64 of 64 worlds), and catching was learned as well as at 1.0."""
     entropy_coef_min: float = 0.001
     """c_min of the dynamic entropy coefficient (paper IV-G): its value at a large std."""
     entropy_coef_max: float = 0.01

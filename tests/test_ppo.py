@@ -173,7 +173,8 @@ def test_ppo_improves_the_toy_task():
     # clipping, the best mean lies beyond the target.
     torch.manual_seed(0)
     env = ToyReachEnv(32, seed=0)
-    algo = PPO(PPOConfig(steps_per_env=16), env.num_envs, "cpu")
+    # the std the numbers above were measured with: the task's default (0.3) starts the toy close to its best
+    algo = PPO(PPOConfig(steps_per_env=16, init_std=0.5, std_bounds=(0.05, 1.0)), env.num_envs, "cpu")
     obs, rewards = env.reset(), []
     for it in range(20):
         obs = collect(algo, env, obs)

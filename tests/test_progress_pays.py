@@ -11,6 +11,8 @@ the last reward kept forever). The ball is "held" when it rests on the level tra
    than staying in the stage (the best state that does not complete it, until the episode ends) and more than
    reverting and re-entering it over and over.
 3. Releasing a good throw (success ends the episode) is worth more than holding on instead.
+And for a learner: completing a stage and then failing at once in the next is still worth more than staying
+(a penalty that grows with the stage would make waiting out the budget pay more than progress).
 """
 
 from dataclasses import dataclass
@@ -81,6 +83,22 @@ def finish(start: Stage) -> list[State]:
     s += [held(wind_up + R * UP + V_REQ * CONTROL_DT * i, V_REQ) for i in range(1, 26)]
     s += [above(RELEASE, 0.03, V_REQ)]
     return s
+
+
+def complete(start: Stage) -> list[State]:
+    """Only the completion of ``start``, in its nominal time (the first part of ``finish``)."""
+    return {
+        C: [above(REST, 0.03, (0, 0, -0.2)), held(REST, (0, 0, -0.2))],
+        S: [held(REST)],
+        H: [held(REST)] * (TASK.hover_steps - 1),
+        MT: move(REST, TARGET, 250),
+        HT: [held(TARGET)] * TASK.target_hover_steps,
+    }[start]
+
+
+def dropped(s: State) -> State:
+    """The ball fallen off the tray's edge to 0.15 m below it (an episode past the catch ends as ball_dropped)."""
+    return State(s.tray_pos, s.tray_vel, s.tray_pos + np.array([0.3, 0.0, -0.15]), np.array([0.0, 0.0, -1.0]))
 
 
 def start_state(start: Stage) -> State:
@@ -236,3 +254,24 @@ def test_releasing_beats_holding_on():
     assert go.end == "success" and hold_on.end == "stage_timeout"
     assert go.value > hold_on.value + 1.0, (go.value, hold_on.value)
     assert go.rewards[-1] > 0.0  # the success step itself pays: the bonus outweighs the potential it ends
+
+
+@pytest.mark.parametrize("stage", [S, H, MT, HT], ids=lambda s: s.name)
+def test_completing_then_failing_next_beats_staying(stage):
+    """A learner that cannot yet do the next stage still gains by completing this one: completing it and dropping the
+    ball at once in the next is worth more than staying (the best non-completing state, or the reversion cycle, until
+    the budget ends it)."""
+    steps = complete(stage)
+    fail_next = run(stage, steps + [dropped(steps[-1])])
+    assert fail_next.end == "ball_dropped", fail_next.end
+    stay = run(stage, stall(stage) if stage in (S, MT) else cycle(stage))
+    assert fail_next.value > stay.value, (fail_next.value, stay.value)
+
+
+def test_catching_then_dropping_beats_missing():
+    steps = complete(C)
+    catch_then_drop = run(C, steps + [dropped(steps[-1])])
+    miss = run(C, [above(REST, 0.05, (0, 0, -0.2)), dropped(held(REST))])
+    # the dropped ball sends S back to C in the same step, so both end as missed; only one was caught first
+    assert catch_then_drop.end == miss.end == "ball_missed", (catch_then_drop.end, miss.end)
+    assert catch_then_drop.value > miss.value, (catch_then_drop.value, miss.value)

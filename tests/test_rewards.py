@@ -60,7 +60,7 @@ def test_table_matches_the_spec():
     table = rewards.reward_weight_table()
     assert table.shape == (NUM_STAGES, rewards.NUM_TERMS) and table.dtype == np.float32
     np.testing.assert_allclose(table[:, _col("reward_completion")], [5, 10, 15, 25, 35, 50])
-    np.testing.assert_allclose(table[:, _col("cost_termination")], [-10 * (1 + 0.5 * s) for s in range(NUM_STAGES)])
+    np.testing.assert_allclose(table[:, _col("cost_termination")], -10.0)  # the same in every stage (rewards.py)
     np.testing.assert_allclose(table[:, _col("cost_reversion")], -0.4)
     # Φ ≤ 1 in every stage, with 1 in the stage's ideal state: the state weights of each stage sum to 1
     n_state = len(rewards.STATE_TERM_NAMES)
@@ -214,7 +214,8 @@ def test_non_finite_world_gets_only_the_termination_penalty():
     stages_ = list(range(NUM_STAGES))
     nf = int(Termination.NON_FINITE)
     t = _run(w, (stages_, [-1] * 6, [0] * 6, [1] * 6, [1] * 6, [nf] * 6))
-    np.testing.assert_allclose(t.reward.numpy(), [-10 * (1 + 0.5 * s) for s in stages_], rtol=1e-6)  # Φ(s) = 0
+    penalty = rewards.reward_weight_table()[:, _col("cost_termination")]
+    np.testing.assert_allclose(t.reward.numpy(), penalty[stages_], rtol=1e-6)  # and Φ(s) = 0
     assert np.all(t.phi_next.numpy() == 0.0)
     terms = t.reward_terms.numpy()
     assert np.all(np.isfinite(terms)) and np.all(np.isfinite(t.qdd.numpy()))

@@ -184,11 +184,11 @@ def test_a_config_error_from_the_env_is_one_line(tmp_path, monkeypatch):
 
 def test_train_set_overrides_configs_and_records_them(tmp_path, toy_env):
     common = ("--envs", "8", "--device", "cpu", "--iterations", "1", "--log-dir", str(tmp_path))
-    sets = ("--set", "ppo.init_std=0.3", "--set", "ppo.std_bounds=0.05,0.4", "--set", "env.reward.potential_scale=5")
+    sets = ("--set", "ppo.init_std=0.2", "--set", "ppo.std_bounds=0.05,0.3", "--set", "env.reward.potential_scale=5")
     result = invoke(*common, "--run-name", "s", *sets)
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "s" / "config.json").read_text())
-    assert config["ppo"]["init_std"] == 0.3 and config["ppo"]["std_bounds"] == [0.05, 0.4]
+    assert config["ppo"]["init_std"] == 0.2 and config["ppo"]["std_bounds"] == [0.05, 0.3]
     assert made[0].env_overrides == (("reward.potential_scale", "5"),)
     for bad, words in (
         ("ppo.init_stdd=0.3", "unknown field"),
