@@ -148,6 +148,23 @@ def test_mid_task_starts_put_the_ball_on_the_tray_in_the_drawn_stage():
     assert torch.all(plain.scene.views.ball_pos[:, 0] > 2.0)
 
 
+def test_mid_task_targets_are_away_from_where_the_ball_starts():
+    """S and MT starts get a target at least ThrowConfig.target_min_distance from the ball's actual start, so MT
+    always asks for a move (the draw keeps it away from the catch point, which is not where these balls start);
+    HT starts hover where they are."""
+    from nonprehensile.config import ThrowConfig
+
+    far = ThrowConfig().target_min_distance
+    cfg = EnvConfig(mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE), int(Stage.MOVE_TO_TARGET)))
+    env = make_env(64, seed=9, config=cfg)
+    env.reset()
+    gap = (env.target_t - env.scene.views.ball_pos).norm(dim=1)
+    assert float(gap.min()) >= far - 1e-5
+    ht = make_env(4, seed=9, config=EnvConfig(mid_task_share=1.0, mid_task_stages=(int(Stage.HOVER_AT_TARGET),)))
+    ht.reset()
+    assert float((ht.target_t - ht.scene.views.ball_pos).norm(dim=1).max()) < 1e-5
+
+
 def test_observation_noise_reaches_the_env_observations():
     """ObservationConfig.noise_scale: the env's observations are the clean ones plus noise of the configured
     physical stds on the measured parts (same seed, same throws), and the stage one-hot stays exact."""
