@@ -3,10 +3,11 @@
     python examples/plot_learning_curves.py runs/<run-name> --out docs/learning_curves.png
 
 Needs matplotlib (``pip install -e .[plots]``). The panels: mean episode return and mean step reward, the share
-of finished episodes that reached each stage (C…TB) and the full sequence, the dynamic entropy coefficient, the
-mean action std, and env steps per second. During training a share of episodes starts mid-task
+of finished episodes that reached each stage (C…TB) and the full sequence, episode ends by cause, the dynamic
+entropy coefficient, the mean action std, the learning rate and env steps per second; against env steps (default),
+iterations or wall-clock minutes (``--x``). During training a share of episodes starts mid-task
 (``RunnerConfig.mid_task_share``), so the training reach rates are not the evaluation's: ``nonprehensile eval``
-measures those on episodes that start with a throw.
+measures those on episodes that start with a throw (or, with ``--start-stage``, in one stage).
 """
 
 from __future__ import annotations
@@ -19,18 +20,24 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from nonprehensile.layout import STAGE_LABELS
 
 PANELS = (
-    ("Return", ("episode/return",), "per episode"),
-    ("Step reward", ("train/mean_step_reward",), "per control step"),
-    ("Stages reached (training episodes)", (*(f"stage_reached/{s}" for s in STAGE_LABELS), "success"), "share"),
-    ("Entropy coefficient", ("policy/entropy_coef",), ""),
-    ("Mean action std", ("policy/mean_std",), ""),
-    ("Throughput", ("perf/steps_per_s",), "env steps / s"),
-)
+    ("Return", ("episode/return",), "per episode", False),
+    ("Step reward", ("train/mean_step_reward",), "per control step", False),
+    ("Stages reached (training episodes)", (*(f"stage_reached/{s}" for s in STAGE_LABELS), "success"), "share", False),
+    ("Episode ends", ("termination/ball_missed", "termination/ball_dropped", "termination/stage_timeout",
+                      "termination/throw_failed", "termination/tray_too_low", "termination/joint_pos_limit"),
+     "per iteration", False),
+    ("Entropy coefficient", ("policy/entropy_coef",), "", False),
+    ("Mean action std", ("policy/mean_std",), "", False),
+    ("Learning rate", ("policy/learning_rate",), "", True),
+    ("Throughput", ("perf/steps_per_s",), "env steps / s", False),
+)  # fmt: skip
+X_AXES = {"iteration": "iteration", "env_steps": "env steps", "minutes": "wall-clock minutes"}
 
 
-def load_scalars(run_dir: Path) -> dict[str, tuple[list[int], list[float]]]:
-    """Every scalar of every event file under ``run_dir``, merged by step (a resumed run adds files)."""
-    series: dict[str, dict[int, float]] = {}
+def load_scalars(run_dir: Path) -> dict[str, dict[int, tuple[float, float]]]:
+    """Every scalar of every event file under ``run_dir`` as {tag: {iteration: (value, wall time)}}, merged by step
+    (a resumed run adds files)."""
+    series: dict[str, dict[int, tuple[float, float]]] = {}
     files = sorted(run_dir.rglob("events.out.tfevents.*"))
     if not files:
         raise SystemExit(f"error: no TensorBoard event files under {run_dir}")
@@ -39,8 +46,25 @@ def load_scalars(run_dir: Path) -> dict[str, tuple[list[int], list[float]]]:
         acc.Reload()
         for tag in acc.Tags()["scalars"]:
             for ev in acc.Scalars(tag):
-                series.setdefault(tag, {})[ev.step] = ev.value
-    return {tag: (sorted(v), [v[s] for s in sorted(v)]) for tag, v in series.items()}
+                series.setdefault(tag, {})[ev.step] = (ev.value, ev.wall_time)
+    return series
+
+
+def x_values(scalars: dict, axis: str) -> dict[int, float]:
+    """The x of each iteration: itself, the env steps done by then, or the training minutes (wall time less the
+    pauses between resumed segments longer than a minute)."""
+    steps = sorted(scalars["perf/env_steps"]) if "perf/env_steps" in scalars else []
+    if axis == "iteration" or not steps:
+        return {}
+    if axis == "env_steps":
+        return {it: scalars["perf/env_steps"][it][0] for it in steps}
+    out, t, last = {}, 0.0, None
+    for it in steps:
+        wall = scalars["perf/env_steps"][it][1]
+        if last is not None:
+            t += min(wall - last, 60.0)
+        out[it], last = t / 60.0, wall
+    return out
 
 
 def smooth(values: list[float], window: int) -> list[float]:
@@ -59,6 +83,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("learning_curves.png"), help="PNG to write")
     parser.add_argument("--smooth", type=int, default=10, help="moving-average window, iterations")
     parser.add_argument("--title", default=None, help="figure title (default: the run folder's name)")
+    parser.add_argument("--x", choices=sorted(X_AXES), default="env_steps", help="x axis (default: env steps)")
     args = parser.parse_args()
 
     import matplotlib
@@ -67,16 +92,20 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     scalars = load_scalars(args.run_dir)
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8), constrained_layout=True)
-    for ax, (title, tags, ylabel) in zip(axes.flat, PANELS, strict=True):
+    xs = x_values(scalars, args.x)
+    fig, axes = plt.subplots(2, 4, figsize=(19, 8), constrained_layout=True)
+    for ax, (title, tags, ylabel, log) in zip(axes.flat, PANELS, strict=True):
         for tag in tags:
             if tag not in scalars:
                 continue
-            steps, values = scalars[tag]
-            ax.plot(steps, smooth(values, args.smooth), label=tag.rsplit("/", 1)[-1], lw=1.2)
+            its = sorted(scalars[tag])
+            x = [xs.get(it, it) for it in its]
+            ax.plot(x, smooth([scalars[tag][it][0] for it in its], args.smooth), label=tag.rsplit("/", 1)[-1], lw=1.2)
         ax.set_title(title)
-        ax.set_xlabel("iteration")
+        ax.set_xlabel(X_AXES[args.x] if xs or args.x == "iteration" else "iteration")
         ax.set_ylabel(ylabel)
+        if log:
+            ax.set_yscale("log")
         ax.grid(alpha=0.3)
         if len(tags) > 1 and ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8, ncol=2)

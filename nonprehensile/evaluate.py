@@ -49,6 +49,7 @@ import numpy as np
 import torch
 import warp as wp
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
 from nonprehensile import runner
@@ -223,9 +224,12 @@ class EpisodeRecords:
     length: np.ndarray
 
 
-def run_episodes(env, actor, episodes: int, max_steps: int | None = None) -> tuple[EpisodeRecords, int]:
+def run_episodes(
+    env, actor, episodes: int, max_steps: int | None = None, progress: Console | None = None
+) -> tuple[EpisodeRecords, int]:
     """Deterministic episodes (the actor's mean action) until every world has played its quota; returns the
-    records and the control steps simulated."""
+    records and the control steps simulated. ``progress``: a console to show a progress bar of the episodes
+    counted on (a terminal only; it is updated at the host sync every 32 steps)."""
     n, dev = env.num_envs, env.device
     quota = torch.full((n,), episodes // n, dtype=torch.int64, device=dev)
     quota[: episodes % n] += 1
@@ -246,6 +250,12 @@ def run_episodes(env, actor, episodes: int, max_steps: int | None = None) -> tup
     tracker = EpisodeTracker(env)
     obs = env.reset()
     steps = 0
+    bar = None
+    if progress is not None and progress.is_terminal:
+        bar = Progress(TextColumn("episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                       TimeRemainingColumn(), console=progress, transient=True)  # fmt: skip
+        task = bar.add_task("episodes", total=episodes)
+        bar.start()
     with torch.inference_mode():
         while steps < max_steps:
             obs, _, done, time_out, _ = env.step(actor(obs))
@@ -256,8 +266,13 @@ def run_episodes(env, actor, episodes: int, max_steps: int | None = None) -> tup
             for k in keys:
                 store[k][rows, col] = torch.where(keep, ended[k].to(store[k].dtype), store[k][rows, col])
             count += keep.long()
-            if steps % 32 == 0 and bool((count >= quota).all()):  # one host sync every 32 steps
-                break
+            if steps % 32 == 0:  # one host sync every 32 steps
+                if bar is not None:
+                    bar.update(task, completed=int(count.sum()))
+                if bool((count >= quota).all()):
+                    break
+    if bar is not None:
+        bar.stop()
     counted = count.cpu().numpy()
     if (counted < quota.cpu().numpy()).any():
         raise EvalError(f"the episodes did not end within {max_steps} control steps ({int(counted.sum())} counted)")
@@ -338,7 +353,7 @@ def evaluate(
     env_seed = seed + EVAL_SEED_OFFSET
     env = make_env(num_envs, device, env_seed, cfg)
     t0 = time.perf_counter()
-    records, steps = run_episodes(env, actor, episodes)
+    records, steps = run_episodes(env, actor, episodes, progress=console)
     wall = time.perf_counter() - t0
     result = {
         "checkpoint": str(path),

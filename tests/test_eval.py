@@ -162,3 +162,20 @@ def test_start_stage_config_and_bad_stages():
 def test_eval_refuses_an_unknown_start_stage(checkpoint):
     result = invoke("eval", "--checkpoint", str(checkpoint), "--device", "cpu", "--start-stage", "Q")
     assert_one_line_error(result, "--start-stage", "TB")
+
+
+def test_run_episodes_shows_progress_on_a_terminal():
+    import io
+
+    from rich.console import Console
+
+    env = make_env(2, "cpu", 3, short_config(40))
+    buf = io.StringIO()
+    console = Console(file=buf, force_terminal=True, width=100)
+    records, _ = evaluate.run_episodes(env, lambda obs: torch.zeros(obs.shape[0], 7), 4, progress=console)
+    assert records.length.shape == (4,)
+    assert "episodes" in buf.getvalue() and "/4" in buf.getvalue()
+    quiet = io.StringIO()  # not a terminal (a log file): no bar
+    evaluate.run_episodes(make_env(2, "cpu", 3, short_config(40)), lambda obs: torch.zeros(obs.shape[0], 7), 2,
+                          progress=Console(file=quiet))  # fmt: skip
+    assert quiet.getvalue() == ""
