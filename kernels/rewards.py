@@ -6,13 +6,17 @@ in kernels/stages.py).
 
 Two kinds of term, both weighted by the table row of a stage:
 
-- **State terms** (``reward_distance`` … ``reward_throw_orientation``, the first ``NUM_STATE_TERMS``
+- **State terms** (``reward_distance`` … ``reward_target_progress``, the first ``NUM_STATE_TERMS``
   rows) are not paid per step. They make a potential Φ(s) = Σ_k w[stage(s), k] · term_k(s), with the row
   of the stage the state is in, and the step pays the potential-based shaping
   ``potential_scale · (γ Φ(s′) − Φ(s))`` (Ng, Harada & Russell 1999), with Φ = 0 after a termination or a
-  success and γ the learner's discount. Every row's state weights sum to 1 and every term is at most 1, so
-  Φ ≤ 1 with equality in a stage's ideal state. Shaping of this form sums along any path to
-  γ^T Φ(s_T) − Φ(s_0): it guides every step, yet cannot make staying anywhere worth more than moving on.
+  success and γ the learner's discount. The quality terms (all but the last two) weigh 1 in sum in every row
+  and are each at most 1, so their part of Φ is ≤ 1 with equality in a stage's ideal state. The two progress
+  terms (``PROGRESS_TERM_NAMES``) measure how far the holds of H and HT have come (0 before the stage, held
+  steps / steps needed in it, 1 after it) and weigh the same in every stage, so Φ does not jump at a
+  transition; they make every held step pay and a broken hold take its earnings back. Shaping of this form
+  sums along any path to γ^T Φ(s_T) − Φ(s_0): it guides every step, yet cannot make staying anywhere worth
+  more than moving on.
 - **Step terms** (completion bonuses, termination and reversion penalties, joint-limit, sign-change,
   acceleration and jerk costs) are paid in the step they happen, by the row of ``stage_prev``, the stage
   the world was in when the policy chose the action (a completion is paid by the row of the stage it
@@ -24,7 +28,8 @@ held still in S…HT outbid every completion bonus and the throw (which ends the
 With the shaping above and the stage budgets (TerminationConfig.stage_budget_steps), every policy's
 return is −Φ(s_0) plus its discounted bonuses minus its penalties and costs: progress is what pays.
 
-Raw terms do not depend on the stage; all stage dependence is the table. ``reward_*`` terms have
+Raw terms do not depend on the stage, except the progress terms (which stage's hold they count); all other
+stage dependence is the table. ``reward_*`` terms have
 weights ≥ 0, ``cost_*`` terms are ≥ 0 and have weights ≤ 0 (a test checks). p_rest is where a resting
 ball's centre is (the tray's top-face centre plus one ball radius along the normal), v_ee and z_ee the
 tray's linear velocity and normal; Z = +z (world up).
@@ -39,6 +44,7 @@ tray's linear velocity and normal; Z = +z (world up).
     action, prev_action (N, 7) float32 the action applied this step (clipped) and the one before
     tray_pos, tray_quat, tray_vel, ball_pos, ball_vel, target, v_req (N,)   as for update_stages
     stage (N,) int32                   the stage after this step's update (the row of Φ(s′))
+    hold_steps (N,) int32              the stage machine's hold count after this step's update
     stage_prev, completed, first_completion, reverted (N,) int32   update_stages' event outputs
     terminated, success, cause (N,) int32   evaluate_terminations' outputs
     phi (N,) float32                   Φ(s) of the state the step started from (update_potentials)
@@ -62,6 +68,7 @@ import warp as wp
 from nonprehensile.config import ConfigError, RewardConfig
 from nonprehensile.layout import NUM_STAGES
 
+from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET
 from .task_math import TaskParams, tray_normal
 from .terminations import CAUSE_NON_FINITE
 
@@ -79,6 +86,8 @@ from .terminations import CAUSE_NON_FINITE
 #   cannot yet do the next stage lost by completing this one (S, H, MT: the bonus is smaller than the next
 #   stage's extra penalty, 10 − 20, 15 − 25, 25 − 30), so waiting out the budget paid more than progress
 #   (docs/results.md). Failing a throw costs no more than running out TB's budget.
+# - the progress terms (session 4): without them a ball held still earned nothing until H's 250th held step,
+#   and no CPU run learned H; TB's throw position and velocity look at the release point (release_sharpness);
 # - the smoothness costs are a tenth of session 2's (which were already below the spec's 1 per joint for the
 #   sign change): with no reward paid per step, a cost paid every step is worth up to 200× itself, and a
 #   policy that ends the episode escapes it. Under the initial policy (std 0.5, training noise, 64 worlds,
@@ -94,9 +103,13 @@ REWARD_TABLE: tuple[tuple[str, tuple[float, float, float, float, float, float]],
     ("reward_stability",          (0.0,   0.25,  0.25,  0.15,  0.15,  0.0)),   # 1/(1+|v_b|)
     ("reward_gravity",            (0.0,   0.25,  0.25,  0.15,  0.15,  0.0)),   # z_ee · Z
     ("reward_target",             (0.0,   0.0,   0.0,   0.4,   0.4,   0.0)),   # 1/(1+k|p_target-p_b|²)
-    ("reward_throw_velocity",     (0.0,   0.0,   0.0,   0.0,   0.0,   0.3)),   # 1/(1+|v_ee-v_req|²)
-    ("reward_throw_position",     (0.0,   0.0,   0.0,   0.0,   0.0,   0.2)),   # 1/(1+|p_rest-p_release|²)
+    ("reward_throw_velocity",     (0.0,   0.0,   0.0,   0.0,   0.0,   0.3)),   # e^-k|p_rest-p_rel|²/(1+|v_ee-v_req|²)
+    ("reward_throw_position",     (0.0,   0.0,   0.0,   0.0,   0.0,   0.2)),   # 1/(1+k|p_rest-p_release|²)
     ("reward_throw_orientation",  (0.0,   0.0,   0.0,   0.0,   0.0,   0.2)),   # cos∠(v_req, v_b)
+    # progress terms (part of Φ, the same weight in every stage, outside the sum to 1): how far the holds of
+    # H and HT have come, 0 before the stage, held steps / steps needed in it, 1 after it
+    ("reward_hover_progress",     (1.0,   1.0,   1.0,   1.0,   1.0,   1.0)),   # H's hold
+    ("reward_target_progress",    (0.5,   0.5,   0.5,   0.5,   0.5,   0.5)),   # HT's hold
     # step terms, paid by the row of the stage the step started in
     ("reward_completion",         (5.0,  10.0,  15.0,  25.0,  35.0,  50.0)),  # 1 when the row's stage is completed
     ("cost_termination",        (-10.0, -10.0, -10.0, -10.0, -10.0, -10.0)),  # 1 on termination
@@ -112,6 +125,9 @@ TERM_NAMES: tuple[str, ...] = tuple(name for name, _ in REWARD_TABLE)
 NUM_TERMS = len(TERM_NAMES)
 STATE_TERM_NAMES: tuple[str, ...] = TERM_NAMES[: TERM_NAMES.index("reward_completion")]
 """The terms that make the potential Φ (the first rows of the table)."""
+PROGRESS_TERM_NAMES: tuple[str, ...] = ("reward_hover_progress", "reward_target_progress")
+"""The state terms that measure progress through the task rather than the quality of a state: their weight is
+the same in every stage (Φ does not jump at a transition) and outside the rows' sum to 1."""
 NUM_STATE_TERMS = wp.constant(len(STATE_TERM_NAMES))
 
 T_DISTANCE = wp.constant(TERM_NAMES.index("reward_distance"))
@@ -123,6 +139,8 @@ T_TARGET = wp.constant(TERM_NAMES.index("reward_target"))
 T_THROW_VELOCITY = wp.constant(TERM_NAMES.index("reward_throw_velocity"))
 T_THROW_POSITION = wp.constant(TERM_NAMES.index("reward_throw_position"))
 T_THROW_ORIENTATION = wp.constant(TERM_NAMES.index("reward_throw_orientation"))
+T_HOVER_PROGRESS = wp.constant(TERM_NAMES.index("reward_hover_progress"))
+T_TARGET_PROGRESS = wp.constant(TERM_NAMES.index("reward_target_progress"))
 T_COMPLETION = wp.constant(TERM_NAMES.index("reward_completion"))
 T_TERMINATION = wp.constant(TERM_NAMES.index("cost_termination"))
 T_REVERSION = wp.constant(TERM_NAMES.index("cost_reversion"))
@@ -131,7 +149,7 @@ T_JOINT_VEL_LIMIT = wp.constant(TERM_NAMES.index("cost_joint_vel_limit"))
 T_ACTION_SIGN_CHANGE = wp.constant(TERM_NAMES.index("cost_action_sign_change"))
 T_JOINT_ACC = wp.constant(TERM_NAMES.index("cost_joint_acc"))
 T_JOINT_JERK = wp.constant(TERM_NAMES.index("cost_joint_jerk"))
-assert T_THROW_ORIENTATION == NUM_STATE_TERMS - 1  # the state terms come first, in _state_terms' order
+assert STATE_TERM_NAMES[-len(PROGRESS_TERM_NAMES) :] == PROGRESS_TERM_NAMES  # state terms first, progress last
 
 JOINTS = wp.constant(7)
 state_terms_vec = wp.types.vector(length=len(STATE_TERM_NAMES), dtype=wp.float32)
@@ -139,7 +157,8 @@ state_terms_vec = wp.types.vector(length=len(STATE_TERM_NAMES), dtype=wp.float32
 
 def reward_weight_table(cfg: RewardConfig | None = None) -> np.ndarray:
     """The (NUM_STAGES, NUM_TERMS) float32 weights: REWARD_TABLE with cfg.weight_overrides applied. The state
-    weights of every stage must sum to 1 (Φ ≤ 1, with 1 in each stage's ideal state)."""
+    weights of every stage other than the progress terms' must sum to 1 (their part of Φ is ≤ 1, with 1 in
+    each stage's ideal state); a progress term must weigh the same in every stage."""
     rows = dict(REWARD_TABLE)
     for name, weights in (cfg or RewardConfig()).weight_overrides:
         if name not in rows:
@@ -148,11 +167,19 @@ def reward_weight_table(cfg: RewardConfig | None = None) -> np.ndarray:
             raise ConfigError(f"rewards.weight_overrides[{name!r}]: need {NUM_STAGES} weights, got {len(weights)}")
         rows[name] = tuple(weights)
     table = np.asarray([rows[name] for name in TERM_NAMES], dtype=np.float64).T
-    sums = table[:, : len(STATE_TERM_NAMES)].sum(axis=1)
+    n_quality = len(STATE_TERM_NAMES) - len(PROGRESS_TERM_NAMES)
+    sums = table[:, :n_quality].sum(axis=1)
     if not np.allclose(sums, 1.0, atol=1e-6):
         raise ConfigError(
             f"rewards.weight_overrides: the state-term weights of each stage must sum to 1, got {np.round(sums, 4)}"
         )
+    for name in PROGRESS_TERM_NAMES:
+        column = table[:, TERM_NAMES.index(name)]
+        if not np.all(column == column[0]) or column[0] < 0.0:
+            raise ConfigError(
+                f"rewards.weight_overrides[{name!r}]: a progress term needs one weight >= 0 in every "
+                f"stage (else Φ jumps at a transition), got {column.tolist()}"
+            )
     return table.astype(np.float32)
 
 
@@ -171,11 +198,14 @@ def _state_terms(
     v_b: wp.vec3,
     target: wp.vec3,
     vr: wp.vec3,
+    stage: int,
+    hold: int,
 ) -> state_terms_vec:
-    """The raw state terms of one world, in the table's order."""
+    """The raw state terms of one world, in the table's order (``stage``, ``hold``: the stage machine's)."""
     z_ee = tray_normal(tray_quat)
     p_rest = tray_pos + params.ball_radius * z_ee
     d2 = wp.length_sq(p_rest - p_b)
+    d2_release = wp.length_sq(p_rest - params.release_point)
     out = state_terms_vec()
     out[T_DISTANCE] = 1.0 / (1.0 + d2)
     out[T_ORIENTATION] = -wp.dot(z_ee, wp.normalize(v_b))
@@ -183,10 +213,26 @@ def _state_terms(
     out[T_STABILITY] = 1.0 / (1.0 + wp.length(v_b))
     out[T_GRAVITY] = z_ee[2]
     out[T_TARGET] = 1.0 / (1.0 + params.target_sharpness * wp.length_sq(target - p_b))
-    out[T_THROW_VELOCITY] = 1.0 / (1.0 + wp.length_sq(v_ee - vr))
-    out[T_THROW_POSITION] = 1.0 / (1.0 + wp.length_sq(p_rest - params.release_point))
+    # The throw speed pays near the release point only: paid anywhere, it made the tray fling the ball off
+    # where TB began (docs/results.md).
+    out[T_THROW_VELOCITY] = wp.exp(-params.release_sharpness * d2_release) / (1.0 + wp.length_sq(v_ee - vr))
+    out[T_THROW_POSITION] = 1.0 / (1.0 + params.release_sharpness * d2_release)
     out[T_THROW_ORIENTATION] = wp.dot(wp.normalize(vr), wp.normalize(v_b))
+    out[T_HOVER_PROGRESS] = _hold_progress(stage, STAGE_HOVER, hold, params.hover_steps)
+    out[T_TARGET_PROGRESS] = _hold_progress(stage, STAGE_HOVER_AT_TARGET, hold, params.target_hover_steps)
     return out
+
+
+@wp.func
+def _hold_progress(stage: int, hold_stage: int, hold: int, needed: int) -> float:
+    """0 before ``hold_stage``, the share of its hold done while in it, 1 after it. Paid through Φ, every held
+    step pays c·w/needed and a broken hold takes back what it had earned: holding still is worth something
+    at every step, not only 250 steps later, and stalling still pays nothing."""
+    if stage < hold_stage:
+        return 0.0
+    if stage > hold_stage:
+        return 1.0
+    return wp.min(float(hold) / float(needed), 1.0)
 
 
 @wp.func
@@ -247,6 +293,7 @@ def compute_rewards(
     target: wp.array(dtype=wp.vec3),
     v_req: wp.array(dtype=wp.vec3),
     stage: wp.array(dtype=wp.int32),
+    hold_steps: wp.array(dtype=wp.int32),
     stage_prev: wp.array(dtype=wp.int32),
     completed: wp.array(dtype=wp.int32),
     first_completion: wp.array(dtype=wp.int32),
@@ -289,7 +336,8 @@ def compute_rewards(
     terms = reward_terms_out
     # The potential of the state the step ends in, with the row of the stage it ends in.
     state = _state_terms(params, tray_pos[worldid], tray_quat[worldid], tray_vel[worldid], ball_pos[worldid],
-                         ball_vel[worldid], target[worldid], v_req[worldid])  # fmt: skip
+                         ball_vel[worldid], target[worldid], v_req[worldid], stage[worldid],
+                         hold_steps[worldid])  # fmt: skip
     for k in range(NUM_STATE_TERMS):
         terms[worldid, k] = wp.where(bad, 0.0, state[k])
     phi_next = wp.where(bad, 0.0, _potential(weights, stage[worldid], state))
@@ -324,6 +372,7 @@ def update_potentials(
     target: wp.array(dtype=wp.vec3),
     v_req: wp.array(dtype=wp.vec3),
     stage: wp.array(dtype=wp.int32),
+    hold_steps: wp.array(dtype=wp.int32),
     # Out:
     phi_out: wp.array(dtype=wp.float32),
 ):
@@ -335,7 +384,8 @@ def update_potentials(
         phi_out[worldid] = phi_next[worldid]
         return
     state = _state_terms(params, tray_pos[worldid], tray_quat[worldid], tray_vel[worldid], ball_pos[worldid],
-                         ball_vel[worldid], target[worldid], v_req[worldid])  # fmt: skip
+                         ball_vel[worldid], target[worldid], v_req[worldid], stage[worldid],
+                         hold_steps[worldid])  # fmt: skip
     phi_out[worldid] = _potential(weights, stage[worldid], state)
 
 

@@ -43,7 +43,7 @@ out (events of this step, overwritten every step):
 
 Transitions, at most one per world and step (on = ball_on_tray, stable = ball_stable, task_math.py):
     C:  on → S (completes C, "caught").
-    S:  not on → C (reversion). stable → H; hover point = ball position, hold = 1 (completes S, no bonus).
+    S:  not on → C (reversion). stable → H; hover point = ball position, hold = 1 (completes S).
     H:  not on, or farther than hover_radius from the hover point, or unstable after having been stable
         (hold > 0) → S (reversion, hold = 0). Otherwise stable → hold += 1; hold ≥ hover_steps → MT
         (completes H). On the tray, near, not yet stable (only after MT→H): wait.

@@ -49,6 +49,7 @@ class TaskParams:
     penalty_joint_vel_fraction: float
     softshrink: float
     target_sharpness: float
+    release_sharpness: float
     bonus_once: int
     potential_scale: float
     shaping_gamma: float
@@ -96,6 +97,7 @@ def make_task_params(
     p.penalty_joint_vel_fraction = rewards.joint_vel_fraction
     p.softshrink = rewards.softshrink
     p.target_sharpness = rewards.target_sharpness
+    p.release_sharpness = rewards.release_sharpness
     p.bonus_once = int(rewards.bonus_once)
     p.potential_scale = rewards.potential_scale
     p.shaping_gamma = rewards.gamma

@@ -254,13 +254,17 @@ class RewardConfig:
     """λ of SoftShrink for the action sign-change penalty; smaller actions count as zero."""
     target_sharpness: float = 5.0
     """k in r_target = 1 / (1 + k |p_target - p_ball|²), 1/m²."""
+    release_sharpness: float = 5.0
+    """k in TB's r_throw_position = 1 / (1 + k d²) and the gate e^(-k d²) of r_throw_velocity, with d the
+    distance of the ball's rest spot from the release point, 1/m² (the paper's k = 1 paid a throw from 0.9 m
+    away almost as well as one from the release point)."""
     bonus_once: bool = True
     """Pay each task-completion bonus at most once per episode, so that a reversion followed by the same
     completion (e.g. bounce off and re-catch) cannot farm bonuses."""
     potential_scale: float = 10.0
-    """c in the shaping c·(γΦ(s′) − Φ(s)) of the state terms (Φ ≤ 1; kernels/rewards.py): the most the
-    shaping can pay or take back over a whole episode. 10 keeps it below the completion bonuses it guides
-    the policy to (5 … 50), so these decide what is worth doing."""
+    """c in the shaping c·(γΦ(s′) − Φ(s)) of the state terms (Φ ≤ 2.5: 1 for the quality terms, 1.5 for the
+    progress of the holds; kernels/rewards.py): the most the shaping can pay or take back over a whole episode.
+    10 keeps the quality part below the completion bonuses it guides the policy to (5 … 50)."""
     gamma: float = 0.995
     """γ of the shaping: it must be the learner's discount (PPOConfig.gamma; the trainer sets it) for the
     shaping to leave the best policy unchanged."""
@@ -272,6 +276,7 @@ class RewardConfig:
                 raise ConfigError(f"rewards.{name}: must lie in (0, 1], got {value}")
         _check_nonnegative("rewards.softshrink", self.softshrink)
         _check_nonnegative("rewards.target_sharpness", self.target_sharpness)
+        _check_nonnegative("rewards.release_sharpness", self.release_sharpness)
         _check_nonnegative("rewards.potential_scale", self.potential_scale)
         if not 0.0 < self.gamma <= 1.0:
             raise ConfigError(f"rewards.gamma: must lie in (0, 1], got {self.gamma}")

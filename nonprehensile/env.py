@@ -285,7 +285,7 @@ class Env:
                   outputs=[self.qd_prev, self.qdd_prev])  # fmt: skip
         wp.launch(reward_k.update_potentials, dim=n,
                   inputs=[self.params, self.weights, reset_flags, self.phi_next, *self._task_inputs(),
-                          self.draws.target, self.draws.v_req, self.stage],
+                          self.draws.target, self.draws.v_req, self.stage, self.hold_steps],
                   outputs=[self.phi])  # fmt: skip
         wp.launch(
             obs_k.compute_observations,
@@ -332,7 +332,7 @@ class Env:
             dim=n,
             inputs=[self.params, self.weights, sc.joint_pos, sc.joint_vel, self.qd_prev, self.qdd_prev,
                     self.q_limit, self.qd_limit, sc.action, self.prev_action, *self._task_inputs(),
-                    self.draws.target, self.draws.v_req, self.stage, self.stage_prev, self.completed,
+                    self.draws.target, self.draws.v_req, self.stage, self.hold_steps, self.stage_prev, self.completed,
                     self.first_completion, self.reverted, self.terminated, self.success, self.cause, self.phi],
             outputs=[self.reward_terms, self.reward, self.phi_next, self.qdd],
         )  # fmt: skip

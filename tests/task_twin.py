@@ -151,13 +151,20 @@ def reward_twin(
     stage: np.ndarray | None = None,
     phi: np.ndarray | None = None,
     success: np.ndarray | None = None,
+    hold: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(reward_terms (N, NUM_TERMS), reward (N,), qdd (N, 7), phi_next (N,)) as compute_rewards defines them.
     ``stage``: the stage after the update (Φ(s′)'s row; default stage_prev), ``phi``: Φ(s) (default 0),
-    ``success``: evaluate_terminations' success flags (default none)."""
+    ``success``: evaluate_terminations' success flags (default none), ``hold``: the hold count after the update
+    (default 0)."""
     cfg = cfg or RewardConfig()
     task = task or TaskConfig()
     stage = stage_prev if stage is None else stage
+    hold = np.zeros(w.n) if hold is None else np.asarray(hold, dtype=np.float64)
+
+    def progress(hold_stage: int, needed: int) -> np.ndarray:
+        return np.where(stage < hold_stage, 0.0, np.where(stage > hold_stage, 1.0, np.minimum(hold / needed, 1.0)))
+
     phi = np.zeros(w.n) if phi is None else phi
     success = np.zeros(w.n, dtype=np.int32) if success is None else success
     names = rewards.TERM_NAMES
@@ -166,6 +173,7 @@ def reward_twin(
     p_rest = w.tray_pos + task.ball_radius * z
     d2 = np.sum((p_rest - w.ball_pos) ** 2, axis=-1)
     dv2 = np.sum((w.tray_vel - w.ball_vel) ** 2, axis=-1)
+    d2_release = np.sum((p_rest - np.array(task.release_point)) ** 2, axis=-1)
     qdd = (w.joint_qd - w.qd_prev) / control_dt
     qddd = (qdd - w.qdd_prev) / control_dt
     flips = _softshrink(w.action, cfg.softshrink) * _softshrink(w.prev_action, cfg.softshrink) < 0.0
@@ -177,9 +185,12 @@ def reward_twin(
         "reward_stability": 1.0 / (1.0 + np.linalg.norm(w.ball_vel, axis=-1)),
         "reward_gravity": z[:, 2],
         "reward_target": 1.0 / (1.0 + cfg.target_sharpness * np.sum((w.target - w.ball_pos) ** 2, axis=-1)),
-        "reward_throw_velocity": 1.0 / (1.0 + np.sum((w.tray_vel - w.v_req) ** 2, axis=-1)),
-        "reward_throw_position": 1.0 / (1.0 + np.sum((p_rest - np.array(task.release_point)) ** 2, axis=-1)),
+        "reward_throw_velocity": np.exp(-cfg.release_sharpness * d2_release)
+        / (1.0 + np.sum((w.tray_vel - w.v_req) ** 2, axis=-1)),
+        "reward_throw_position": 1.0 / (1.0 + cfg.release_sharpness * d2_release),
         "reward_throw_orientation": np.sum(_unit(w.v_req) * _unit(w.ball_vel), axis=-1),
+        "reward_hover_progress": progress(int(Stage.HOVER), task.hover_steps),
+        "reward_target_progress": progress(int(Stage.HOVER_AT_TARGET), task.target_hover_steps),
         "reward_completion": paid.astype(np.float64),
         "cost_termination": (terminated != 0).astype(np.float64),
         "cost_reversion": (reverted != 0).astype(np.float64),
@@ -398,6 +409,7 @@ class Task:
                 d["target"],
                 d["v_req"],
                 self.stage,
+                self.hold_steps,
                 self.stage_prev,
                 self.completed,
                 self.first_completion,
@@ -427,6 +439,7 @@ class Task:
                 d["target"],
                 d["v_req"],
                 self.stage,
+                self.hold_steps,
             ],
             outputs=[self.phi],
         )

@@ -22,6 +22,7 @@ import pytest
 from task_twin import TRAY_POS, Task, World
 
 from nonprehensile.config import PPOConfig, RewardConfig, SimConfig, TaskConfig, TerminationConfig
+from nonprehensile.kernels import rewards
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import Stage
 
@@ -140,8 +141,9 @@ class Outcome:
     rewards: np.ndarray
 
 
-def run(start: Stage, trajectory: list[State], reward: RewardConfig | None = None) -> Outcome:
-    """The discounted return of ``trajectory`` (after start_state) from ``start``, through the kernels."""
+def run(start: Stage, trajectory: list[State], reward: RewardConfig | None = None, until_end: bool = True) -> Outcome:
+    """The discounted return of ``trajectory`` (after start_state) from ``start``, through the kernels
+    (``until_end``: the trajectory must end the episode; else its end is "open", not bootstrapped)."""
     t = Task(1, reward=reward or RewardConfig(gamma=GAMMA))
     hold = 1 if start in (H, HT) else 0  # just entered (and stable), as update_stages leaves it
     t.set_stage(start, hold=hold, hover_point=REST, completed_mask=(1 << int(start)) - 1)
@@ -158,10 +160,13 @@ def run(start: Stage, trajectory: list[State], reward: RewardConfig | None = Non
             break
         t.update_potentials(np.zeros(1), d)
     else:
-        raise AssertionError(f"the trajectory from {start.name} ended after {len(trajectory)} steps without a done")
+        if until_end:
+            raise AssertionError(f"the trajectory from {start.name} ended after {len(trajectory)} steps without a done")
     r = np.asarray(rewards)
     value = float(np.sum(r * GAMMA ** np.arange(len(r))))
-    if t.success.numpy()[0]:
+    if not t.done.numpy()[0]:
+        end = "open"
+    elif t.success.numpy()[0]:
         end = "success"
     elif t.time_out.numpy()[0]:
         end = "time_out"
@@ -195,8 +200,21 @@ def test_finishing_reaches_success_from_every_stage(finished):
         assert out.end == "success", (stage.name, out.end, out.steps)
 
 
+def _progress_part(t: Task) -> float:
+    """The progress terms' share of Φ of t's one world (kernels/rewards.py, PROGRESS_TERM_NAMES)."""
+    table = rewards.reward_weight_table()
+    cols = [rewards.TERM_NAMES.index(name) for name in rewards.PROGRESS_TERM_NAMES]
+    stage = int(t.stage.numpy()[0])
+    return float(np.sum(table[stage, cols] * t.reward_terms.numpy()[0, cols]))
+
+
 def test_ideal_per_step_reward_does_not_fall_from_stage_to_stage():
-    """Property 1, on compute_rewards: every state term of the stage's row at its best, no event."""
+    """Property 1, on compute_rewards: every state term of the stage's row at its best, no event.
+
+    The progress terms (how far the holds of H and HT have come) make Φ of a later stage's ideal state higher,
+    and the shaping's discount takes c(1 − γ) of Φ per step: the per-step reward falls by exactly c(1 − γ) times
+    the progress gained, which the shaping paid in full while it was gained (property 2 measures the whole).
+    Net of that, the per-step reward does not fall; the test checks both."""
     ideal = {
         C: held(REST, (0, 0, -0.2)),  # on the rest spot, falling with the level tray: orientation −z·v̂ = 1
         S: held(REST),
@@ -206,16 +224,22 @@ def test_ideal_per_step_reward_does_not_fall_from_stage_to_stage():
         TB: held(RELEASE, V_REQ),  # at the release point moving at v_req
     }
     per_step = []
+    reward_cfg = RewardConfig(gamma=GAMMA)
     for stage in Stage:
-        t = Task(1, reward=RewardConfig(gamma=GAMMA))
+        t = Task(1, reward=reward_cfg)
         t.set_stage(stage)
         t.stage_prev.assign(np.array([stage], dtype=np.int32))
         t.completed.assign(np.array([-1], dtype=np.int32))
         d = world(ideal[stage], 1).device()
         t.update_potentials(np.ones(1), d)
         t.compute_rewards(d)
-        np.testing.assert_allclose(t.phi.numpy()[0], 1.0, atol=1e-4, err_msg=stage.name)  # the stage's best
-        per_step.append(float(t.reward.numpy()[0]))
+        progress = _progress_part(t)
+        # the quality part of Φ at its best (1), plus the progress of the stages before this one
+        np.testing.assert_allclose(t.phi.numpy()[0] - progress, 1.0, atol=1e-4, err_msg=stage.name)
+        drain = reward_cfg.potential_scale * (1.0 - GAMMA) * progress
+        np.testing.assert_allclose(t.reward.numpy()[0], -reward_cfg.potential_scale * (1.0 - GAMMA) * t.phi.numpy()[0],
+                                   atol=1e-5, err_msg=stage.name)  # fmt: skip
+        per_step.append(float(t.reward.numpy()[0]) + drain)
     assert all(b >= a - 1e-5 for a, b in zip(per_step, per_step[1:], strict=False)), per_step
     # and the ball merely at rest at the release point in TB does not pay less than the ideal HT state
     t = Task(1, reward=RewardConfig(gamma=GAMMA))
@@ -225,7 +249,8 @@ def test_ideal_per_step_reward_does_not_fall_from_stage_to_stage():
     d = world(held(RELEASE), 1).device()
     t.update_potentials(np.ones(1), d)
     t.compute_rewards(d)
-    assert float(t.reward.numpy()[0]) >= per_step[HT] - 1e-5
+    drain = reward_cfg.potential_scale * (1.0 - GAMMA) * _progress_part(t)
+    assert float(t.reward.numpy()[0]) + drain >= per_step[HT] - 1e-5
 
 
 @pytest.mark.parametrize("stage", [C, S, MT, TB], ids=lambda s: s.name)
@@ -275,3 +300,29 @@ def test_catching_then_dropping_beats_missing():
     # the dropped ball sends S back to C in the same step, so both end as missed; only one was caught first
     assert catch_then_drop.end == miss.end == "ball_missed", (catch_then_drop.end, miss.end)
     assert catch_then_drop.value > miss.value, (catch_then_drop.value, miss.value)
+
+
+@pytest.mark.parametrize("stage", [H, HT], ids=lambda s: s.name)
+def test_a_held_step_pays_and_a_broken_hold_takes_it_back(stage):
+    """The progress terms: each stable step of H's (HT's) hold raises Φ by w/needed, and the step that breaks
+    the hold (H → S, HT → MT) takes back what the hold had earned."""
+    cfg = RewardConfig(gamma=GAMMA)
+    table = rewards.reward_weight_table(cfg)
+    w = {n: float(table[0, rewards.TERM_NAMES.index(n)]) for n in rewards.PROGRESS_TERM_NAMES}
+    if stage == H:
+        point, needed, w_hold, before = REST, TASK.hover_steps, w["reward_hover_progress"], 0.0
+    else:  # H is done in HT: its progress term is at 1
+        point, needed = TARGET, TASK.target_hover_steps
+        w_hold, before = w["reward_target_progress"], w["reward_hover_progress"]
+    held_steps = needed // 2
+    out = run(stage, [held(point)] * held_steps + [held(point, (TASK.stable_speed + 0.01, 0, 0))], until_end=False)
+    c = cfg.potential_scale
+
+    def phi(hold: int) -> float:  # the ball at rest at the stage's point: the quality part is 1
+        return 1.0 + before + w_hold * hold / needed
+
+    mid = held_steps // 2  # the step from hold mid + 1 (the entry step counts) to mid + 2
+    np.testing.assert_allclose(out.rewards[mid], c * (GAMMA * phi(mid + 2) - phi(mid + 1)), atol=2e-4)
+    assert out.rewards[mid] > c * (GAMMA - 1.0) * phi(mid + 1)  # more than keeping Φ where it is
+    earned = c * w_hold * held_steps / needed
+    assert out.rewards[held_steps] < -0.9 * earned, (out.rewards[held_steps], earned)

@@ -62,13 +62,18 @@ def test_table_matches_the_spec():
     np.testing.assert_allclose(table[:, _col("reward_completion")], [5, 10, 15, 25, 35, 50])
     np.testing.assert_allclose(table[:, _col("cost_termination")], -10.0)  # the same in every stage (rewards.py)
     np.testing.assert_allclose(table[:, _col("cost_reversion")], -0.4)
-    # Φ ≤ 1 in every stage, with 1 in the stage's ideal state: the state weights of each stage sum to 1
+    # The quality part of Φ is ≤ 1 in every stage, with 1 in the stage's ideal state: those state weights of each
+    # stage sum to 1; the progress terms weigh the same in every stage and come last
     n_state = len(rewards.STATE_TERM_NAMES)
-    np.testing.assert_allclose(table[:, :n_state].sum(axis=1), 1.0, rtol=1e-6)
+    n_quality = n_state - len(rewards.PROGRESS_TERM_NAMES)
+    np.testing.assert_allclose(table[:, :n_quality].sum(axis=1), 1.0, rtol=1e-6)
     assert rewards.STATE_TERM_NAMES == NAMES[:n_state] and "reward_completion" not in rewards.STATE_TERM_NAMES
+    assert rewards.STATE_TERM_NAMES[n_quality:] == rewards.PROGRESS_TERM_NAMES
+    for name in rewards.PROGRESS_TERM_NAMES:
+        assert np.all(table[:, _col(name)] == table[0, _col(name)]) and table[0, _col(name)] > 0, name
     # SPEC's table: which term is on in which stage (orientation only while catching, target from MT, the
     # throw terms in TB only, stability and gravity on while holding but not during the throw)
-    on = {name: (table[:, _col(name)] != 0).tolist() for name in rewards.STATE_TERM_NAMES}
+    on = {name: (table[:, _col(name)] != 0).tolist() for name in rewards.STATE_TERM_NAMES[:n_quality]}
     assert on["reward_orientation"] == [True] + [False] * 5
     assert on["reward_target"] == [False] * 3 + [True, True, False]
     for name in ("reward_throw_velocity", "reward_throw_position", "reward_throw_orientation"):
@@ -84,6 +89,9 @@ def test_state_weights_must_sum_to_one():
     bad = RewardConfig(weight_overrides=(("reward_distance", (1.0,) * 6),))
     with pytest.raises(ConfigError, match="sum to 1"):
         rewards.reward_weight_table(bad)
+    uneven = RewardConfig(weight_overrides=(("reward_hover_progress", (0.0, 0.0, 1.0, 0.0, 0.0, 0.0)),))
+    with pytest.raises(ConfigError, match="same|one weight"):
+        rewards.reward_weight_table(uneven)
 
 
 def test_weight_signs_are_in_the_names():
@@ -159,7 +167,8 @@ def test_shaping_uses_the_new_stage_row_and_zero_after_the_end():
     step = np.sum(table[stage_prev, n_state:] * terms[:, n_state:], axis=1)
     shaping = cfg.potential_scale * (cfg.gamma * np.where(ends, 0.0, expected_phi) - phi)
     np.testing.assert_allclose(t.reward.numpy(), shaping + step, rtol=1e-4, atol=1e-3)
-    assert np.all(phi_next <= 1.0 + 1e-6)
+    progress_max = sum(table[0, _col(name)] for name in rewards.PROGRESS_TERM_NAMES)
+    assert np.all(phi_next <= 1.0 + progress_max + 1e-6)
 
 
 def test_update_potentials_keeps_phi_next_and_recomputes_reset_worlds():
@@ -258,6 +267,7 @@ def test_gradient_wrt_ball_and_tray_position_matches_finite_differences():
             d["target"],
             d["v_req"],
             t.stage,
+            t.hold_steps,
             t.stage_prev,
             t.completed,
             t.first_completion,
