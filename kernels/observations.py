@@ -11,10 +11,13 @@ it, then ``advance_noise_counter`` (one thread) moves the noise stream on.
     joint_q, joint_qd (N, 7) float32
     q_limit (7,) float32       symmetric position limits: joint_pos part = q / q_limit
     tray_pos, tray_quat, tray_vel, ball_pos, ball_vel, target, v_req (N,)   as for update_stages
+    hover_point (N,) vec3      the stage machine's H reference (where S ended)
     stage (N,) int32           the stage after this step's update (or C after a reset)
 out:
     obs_out (N, 52) float32
-target_minus_ball is zero before MT, release_minus_ball and vreq_minus_ball_vel are zero before TB.
+target_minus_ball is the point the stage holds the ball at, minus the ball: the hover point in H, the target from
+MT on, zero in C and S (the paper zeroes it in H too, which hid H's 5 cm radius from the policy; docs/results.md).
+release_minus_ball and vreq_minus_ball_vel are zero before TB.
 The tray quaternion is passed as given (no sign canonicalization: it is continuous in time as
 integrated). Non-finite values are written as 0 (such a world is terminated and reset anyway).
 ``add_observation_noise``: world w's draws of step t come from wp.rand_init(step_noise_key(noise_seed, t), w).
@@ -28,7 +31,7 @@ import warp as wp
 from nonprehensile.config import ObservationConfig
 from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
 
-from .stages import NUM_STAGES, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK
+from .stages import NUM_STAGES, STAGE_HOVER, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK
 from .task_math import TaskParams
 
 O_PREV_ACTION = wp.constant(OBS["prev_action"].start)
@@ -91,6 +94,7 @@ def compute_observations(
     ball_vel: wp.array(dtype=wp.vec3),
     target: wp.array(dtype=wp.vec3),
     v_req: wp.array(dtype=wp.vec3),
+    hover_point: wp.array(dtype=wp.vec3),
     stage: wp.array(dtype=wp.int32),
     # Out:
     obs_out: wp.array2d(dtype=wp.float32),
@@ -113,9 +117,9 @@ def compute_observations(
         obs_out[worldid, O_TRAY_QUAT + i] = _finite_or_zero(q[i] * S_TRAY_QUAT)
 
     zero = wp.vec3(0.0)
-    target_active = s >= STAGE_MOVE_TO_TARGET
+    goal = wp.where(s >= STAGE_MOVE_TO_TARGET, target[worldid], hover_point[worldid])
     throw_active = s >= STAGE_THROW_BACK
-    _put3(obs_out, worldid, O_TARGET, wp.where(target_active, target[worldid] - pb, zero), S_TARGET)
+    _put3(obs_out, worldid, O_TARGET, wp.where(s >= STAGE_HOVER, goal - pb, zero), S_TARGET)
     _put3(obs_out, worldid, O_RELEASE, wp.where(throw_active, params.release_point - pb, zero), S_RELEASE)
     _put3(obs_out, worldid, O_VREQ, wp.where(throw_active, v_req[worldid] - vb, zero), S_VREQ)
     for k in range(NUM_STAGES):
@@ -153,7 +157,7 @@ def add_observation_noise(
     unchanged."""
     worldid = wp.tid()
     s = stage[worldid]
-    target_active = s >= STAGE_MOVE_TO_TARGET
+    target_active = s >= STAGE_HOVER
     throw_active = s >= STAGE_THROW_BACK
     rng = wp.rand_init(step_noise_key(params.noise_seed, noise_counter[0]), worldid)
     for i in range(O_JOINT_POS, O_NOISE_END):

@@ -657,10 +657,12 @@ def build_observation(
     release_point,
     v_req,
     stage: int,
+    hover_point=None,
 ) -> np.ndarray:
     """The 52 values of ``kernels/observations.py`` compute_observations (without its training noise), float32:
-    each part times its scale, joint positions over the limits, target / release / v_req parts zero before MT /
-    TB, non-finite values as 0."""
+    each part times its scale, joint positions over the limits, the target part the hover point in H and the
+    target from MT on (zero in C and S), release / v_req parts zero before TB, non-finite values as 0.
+    ``hover_point`` is needed in H."""
     obs = np.zeros(OBS_DIM, dtype=np.float64)
     pb, vb = np.asarray(ball_pos, dtype=np.float64), np.asarray(ball_vel, dtype=np.float64)
     obs[OBS["prev_action"]] = np.asarray(prev_action) * OBS_SCALE["prev_action"]
@@ -671,9 +673,12 @@ def build_observation(
     obs[OBS["ball_vel"]] = vb * OBS_SCALE["ball_vel"]
     obs[OBS["tray_vel"]] = np.asarray(tray_vel) * OBS_SCALE["tray_vel"]
     obs[OBS["tray_quat"]] = np.asarray(tray_quat) * OBS_SCALE["tray_quat"]
-    target_active = stage >= Stage.MOVE_TO_TARGET
     throw_active = stage >= Stage.THROW_BACK
-    obs[OBS["target_minus_ball"]] = (np.asarray(target) - pb) * OBS_SCALE["target_minus_ball"] if target_active else 0
+    if stage >= Stage.HOVER:
+        goal = target if stage >= Stage.MOVE_TO_TARGET else hover_point
+        if goal is None:
+            raise ValueError("build_observation: stage H needs the hover point")
+        obs[OBS["target_minus_ball"]] = (np.asarray(goal) - pb) * OBS_SCALE["target_minus_ball"]
     obs[OBS["release_minus_ball"]] = (
         (np.asarray(release_point) - pb) * OBS_SCALE["release_minus_ball"] if throw_active else 0.0
     )
@@ -839,7 +844,7 @@ class PolicyRunner:
             prev_action=self.prev_action, joint_pos=self.q, joint_vel=est.joint_vel, q_limit=self.q_limit,
             ball_pos=est.ball_pos, tray_pos=est.tray_pos, ball_vel=est.ball_vel, tray_vel=est.tray_vel,
             tray_quat=est.tray_quat, target=self.target, release_point=self.release_point, v_req=self.v_req,
-            stage=self.stages.stage,
+            stage=self.stages.stage, hover_point=self.stages.hover_point,
         )  # fmt: skip
 
     def act(self, obs: np.ndarray) -> np.ndarray:

@@ -291,7 +291,7 @@ class Env:
             obs_k.compute_observations,
             dim=n,
             inputs=[self.params, sc.action, sc.joint_pos, sc.joint_vel, self.q_limit, *self._task_inputs(),
-                    self.draws.target, self.draws.v_req, self.stage],
+                    self.draws.target, self.draws.v_req, self.hover_point, self.stage],
             outputs=[self.obs],
         )  # fmt: skip
         if self.obs_noise_on:

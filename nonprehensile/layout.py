@@ -38,7 +38,7 @@ OBS_PARTS: tuple[tuple[str, int, float], ...] = (
     ("ball_vel", 3, 0.15),
     ("tray_vel", 3, 0.15),
     ("tray_quat", 4, 1.0),
-    ("target_minus_ball", 3, 1.0),  # zero before MT
+    ("target_minus_ball", 3, 1.0),  # H: hover point, MT on: target, minus the ball; zero in C and S
     ("release_minus_ball", 3, 0.5),  # zero before TB
     ("vreq_minus_ball_vel", 3, 0.15),  # zero before TB
     ("stage_onehot", NUM_STAGES, 1.0),
@@ -59,5 +59,6 @@ OBS_SCALE: dict[str, float] = {name: scale for name, _, scale in OBS_PARTS}
 OBS_DIM = sum(size for _, size, _ in OBS_PARTS)
 assert OBS_DIM == 52
 
-LAYOUT_VERSION = "v1-52"
-"""Stored in checkpoints and exports; a checkpoint with another layout is refused."""
+LAYOUT_VERSION = "v2-52"
+"""Stored in checkpoints and exports; a checkpoint with another layout is refused. v2: target_minus_ball shows
+the hover point in H (v1, the paper's, zeroed it before MT)."""

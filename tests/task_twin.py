@@ -213,9 +213,13 @@ def reward_twin(
     return terms, reward, qdd, phi_next
 
 
-def observation_twin(w: World, stage: np.ndarray, task: TaskConfig | None = None) -> np.ndarray:
-    """obs (N, 52) as compute_observations defines it, without noise."""
+def observation_twin(
+    w: World, stage: np.ndarray, task: TaskConfig | None = None, hover_point: np.ndarray | None = None
+) -> np.ndarray:
+    """obs (N, 52) as compute_observations defines it, without noise (``hover_point`` (N, 3): default 0)."""
     task = task or TaskConfig()
+    hover_point = np.zeros((w.n, 3)) if hover_point is None else np.asarray(hover_point, dtype=np.float64)
+    goal = np.where((stage >= Stage.MOVE_TO_TARGET)[:, None], w.target, hover_point)
     obs = np.zeros((w.n, OBS_DIM))
 
     def put(name, value, active=True):
@@ -229,7 +233,7 @@ def observation_twin(w: World, stage: np.ndarray, task: TaskConfig | None = None
     put("ball_vel", w.ball_vel)
     put("tray_vel", w.tray_vel)
     put("tray_quat", w.tray_quat)
-    put("target_minus_ball", w.target - w.ball_pos, stage >= Stage.MOVE_TO_TARGET)
+    put("target_minus_ball", goal - w.ball_pos, stage >= Stage.HOVER)
     put("release_minus_ball", np.array(task.release_point) - w.ball_pos, stage >= Stage.THROW_BACK)
     put("vreq_minus_ball_vel", w.v_req - w.ball_vel, stage >= Stage.THROW_BACK)
     put("stage_onehot", np.eye(NUM_STAGES)[stage])
@@ -461,6 +465,7 @@ class Task:
                 d["ball_vel"],
                 d["target"],
                 d["v_req"],
+                self.hover_point,
                 self.stage,
             ],
             outputs=[self.obs],

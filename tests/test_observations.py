@@ -12,9 +12,12 @@ PER_STAGE = 64
 MASKED = ("target_minus_ball", "release_minus_ball", "vreq_minus_ball_vel")
 
 
-def _observe(w: World, stage, obs_cfg=None, counter=0):
+HOVER_POINT = np.array([0.55, -0.05, 0.95])
+
+
+def _observe(w: World, stage, obs_cfg=None, counter=0, hover_point=HOVER_POINT):
     t = Task(w.n, obs=obs_cfg)
-    t.set_stage(stage)
+    t.set_stage(stage, hover_point=hover_point)
     t.noise_counter.assign(np.array([counter], dtype=np.int32))
     t.compute_observations(w.device())
     return t.obs.numpy().copy()
@@ -39,7 +42,20 @@ def test_kernel_matches_twin_in_every_stage():
     w = random_world(n, rng)
     stage = _stages(n)
     got = _observe(w, stage)
-    np.testing.assert_allclose(got, observation_twin(w, stage), rtol=1e-5, atol=1e-6)
+    hover = np.broadcast_to(HOVER_POINT, (n, 3))
+    np.testing.assert_allclose(got, observation_twin(w, stage, hover_point=hover), rtol=1e-5, atol=1e-6)
+
+
+def test_target_part_shows_the_hover_point_in_h_and_the_target_from_mt():
+    """H's condition is a 5 cm radius around the hover point: the policy sees it in the target part (layout v2)."""
+    w = World(n=3)
+    w.ball_pos[:] = [0.5, 0.0, 1.0]
+    w.target[:] = [0.3, 0.2, 0.9]
+    got = _observe(w, np.array([Stage.STABILIZE, Stage.HOVER, Stage.MOVE_TO_TARGET], dtype=np.int32))
+    scale = OBS_SCALE["target_minus_ball"]
+    np.testing.assert_allclose(got[0, OBS["target_minus_ball"]], 0.0)
+    np.testing.assert_allclose(got[1, OBS["target_minus_ball"]], (HOVER_POINT - w.ball_pos[1]) * scale, atol=1e-6)
+    np.testing.assert_allclose(got[2, OBS["target_minus_ball"]], (w.target[2] - w.ball_pos[2]) * scale, atol=1e-6)
 
 
 def test_parts_zeroed_by_stage_and_one_hot():
@@ -51,7 +67,7 @@ def test_parts_zeroed_by_stage_and_one_hot():
     target_on = np.any(got[:, OBS["target_minus_ball"]] != 0, axis=1)
     throw_on = np.any(got[:, OBS["release_minus_ball"]] != 0, axis=1)
     vreq_on = np.any(got[:, OBS["vreq_minus_ball_vel"]] != 0, axis=1)
-    assert target_on.tolist() == (stage >= Stage.MOVE_TO_TARGET).tolist()
+    assert target_on.tolist() == (stage >= Stage.HOVER).tolist()
     assert throw_on.tolist() == vreq_on.tolist() == (stage == Stage.THROW_BACK).tolist()
     np.testing.assert_array_equal(got[:, OBS["stage_onehot"]], np.eye(NUM_STAGES)[stage])
 
@@ -90,7 +106,7 @@ def test_noise_is_seeded_per_world_and_step_and_spares_fixed_parts():
     n = PER_STAGE * NUM_STAGES
     w = random_world(n, rng)
     stage = _stages(n)
-    clean = observation_twin(w, stage)
+    clean = observation_twin(w, stage, hover_point=np.broadcast_to(HOVER_POINT, (n, 3)))
     a = _observe(w, stage, NOISY, counter=4)
     b = _observe(w, stage, NOISY, counter=4)
     c = _observe(w, stage, NOISY, counter=5)
@@ -109,7 +125,7 @@ def test_noise_is_seeded_per_world_and_step_and_spares_fixed_parts():
     np.testing.assert_allclose(unit.std(), 1.0, rtol=0.05)
     assert abs(unit.mean()) < 0.05
     assert not np.allclose(noise[0, measured], noise[1, measured])
-    active = stage >= Stage.MOVE_TO_TARGET
+    active = stage >= Stage.HOVER
     target = noise[active][:, OBS["target_minus_ball"]] / std[OBS["target_minus_ball"]]
     np.testing.assert_allclose(target.std(), 1.0, rtol=0.15)
 

@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from nonprehensile import runner
 from nonprehensile.cli import app
 from nonprehensile.env import training_config
+from nonprehensile.layout import LAYOUT_VERSION
 
 made: list[ToyReachEnv] = []
 
@@ -57,7 +58,7 @@ def test_train_smoke_writes_checkpoints_config_and_events(tmp_path, toy_env):
     assert config["run"]["num_envs"] == 8 and config["ppo"]["gamma"] == 0.995
     assert made[0].num_envs == 8 and made[0].robot == "iiwa7" and made[0].closed
     ckpt = runner.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
-    assert ckpt["iteration"] == 2 and ckpt["layout_version"] == "v1-52"
+    assert ckpt["iteration"] == 2 and ckpt["layout_version"] == LAYOUT_VERSION
 
 
 def test_train_defaults_to_few_worlds_on_the_cpu_with_a_warning(tmp_path, toy_env):
