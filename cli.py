@@ -145,6 +145,11 @@ _CHECKPOINT_HELP = "Checkpoint file (default: the policy shipped in nonprehensil
 @command()
 def play(
     checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
+    policy: str = typer.Option(
+        "checkpoint",
+        help="checkpoint (the trained policy of --checkpoint) or scripted (the scripted catcher of "
+        "examples/scripted_catch.py on the iiwa 7: something to watch before any training).",
+    ),
     envs: int = typer.Option(None, help="Simulated worlds (default: enough for --worlds)."),
     worlds: str = typer.Option("0", help="Comma-separated indices of the worlds to show."),
     log_rerun: bool = typer.Option(
@@ -152,21 +157,34 @@ def play(
     ),
     rrd: str = typer.Option(None, help="Write the Rerun recording to this .rrd file."),
     usd: str = typer.Option(None, help="Write the shown worlds as a USD stage (.usd, .usda or .usdc)."),
+    video: str = typer.Option(
+        None,
+        help="Render the shown worlds side by side into this .mp4 or .gif (offscreen, no display needed: MuJoCo's "
+        "renderer on EGL unless MUJOCO_GL names another backend, e.g. osmesa; extra video).",
+    ),
+    fps: float = typer.Option(
+        None, help="--video: frames per second, real time (default: 50; at most 250, the control rate)."
+    ),
+    video_size: str = typer.Option("480x360", help="--video: WIDTHxHEIGHT of each world's tile, pixels (even)."),
     episodes: int = typer.Option(1, help="Stop when every shown world has finished this many episodes."),
     max_steps: int = typer.Option(None, help="Stop after this many control steps (default: episodes x time-out)."),
     device: str = typer.Option(None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)."),
     seed: int = typer.Option(0, help="Seed of the throws (offset from the training seeds)."),
 ) -> None:
-    """Run a policy (its deterministic mean action) and show selected worlds: robot, tray, ball and its trail,
-    launch point, target, release point, the stage and every reward term, in Rerun and/or as a USD stage."""
+    """Run a policy (its deterministic mean action, or the scripted catcher) and show selected worlds: robot, tray,
+    ball and its trail, launch point, target, release point, the stage and every reward term, in Rerun and/or as a
+    USD stage, or as a video file rendered offscreen (the stage as a caption)."""
+    from nonprehensile import video as video_mod
     from nonprehensile import viz
 
     try:
         indices = [int(s) for s in worlds.split(",") if s.strip()]
     except ValueError:
         fail(f"--worlds must be a comma-separated list of world indices, got {worlds!r}")
-    viz.play(checkpoint=checkpoint, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
-             episodes=episodes, device=device, seed=seed, max_steps=max_steps)  # fmt: skip
+    size = video_mod.parse_size(video_size)
+    viz.play(checkpoint=checkpoint, policy=policy, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
+             video=video, fps=fps, video_size=size, episodes=episodes, device=device, seed=seed,
+             max_steps=max_steps)  # fmt: skip
 
 
 @command(name="eval")

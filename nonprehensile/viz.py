@@ -1,5 +1,6 @@
-"""``nonprehensile play``: a policy's deterministic episodes, shown in Rerun (a spawned viewer or an ``.rrd`` file)
-and/or written as a USD stage with time samples.
+"""``nonprehensile play``: a policy's deterministic episodes (or the scripted catcher's, ``scripted.py``), shown in
+Rerun (a spawned viewer or an ``.rrd`` file), written as a USD stage with time samples, and/or rendered offscreen
+into an MP4 or GIF (``video.py``: the worlds side by side, no display needed).
 
 Only the selected worlds are copied to the host, once per control step (one gathered tensor): this is a viewer
 path, not the training loop. Worlds share the origin in the simulation; here the j-th selected world is shifted
@@ -140,6 +141,7 @@ class Frame:
 
     step: int
     body_q: np.ndarray  # (W, B, 7) world-frame body poses (x, y, z, qx, qy, qz, qw)
+    joint_q: np.ndarray  # (W, 14) joint coordinates: 7 arm angles, ball position, ball quaternion (x, y, z, w)
     ball_pos: np.ndarray  # (W, 3)
     tray_pos: np.ndarray  # (W, 3)
     stage: np.ndarray  # (W,) int
@@ -161,6 +163,7 @@ class FrameGrabber:
         self.worlds = torch.tensor(worlds, dtype=torch.int64, device=dev)
         self.bodies = (self.worlds[:, None] * nb + torch.arange(nb, device=dev)[None, :]).reshape(-1)
         self.nb = nb
+        self.nq = env.scene.coords_per_world
         self.terms = len(env.term_names)
         self._reward_terms = wp.to_torch(env.reward_terms)
         self._reward = wp.to_torch(env.reward)
@@ -169,9 +172,11 @@ class FrameGrabber:
         env, w = self.env, self.worlds
         v = env.scene.views
         body_q = wp.to_torch(env.scene.state_0.body_q)  # the current state object (Newton swaps states)
+        joint_q = wp.to_torch(env.scene.state_0.joint_q).reshape(env.num_envs, self.nq)
         new = torch.ones(len(w), device=env.device) if done is None else done[w].float()
         parts = [
             body_q[self.bodies].reshape(len(w), -1),
+            joint_q[w],
             v.ball_pos[w],
             v.tray_pos[w],
             env.stage_t[w, None].float(),
@@ -186,7 +191,7 @@ class FrameGrabber:
         nw, nbq = len(w), self.nb * 7
         o = nbq
         cut = {}
-        for name, size in (("ball_pos", 3), ("tray_pos", 3), ("stage", 1), ("reward", 1),
+        for name, size in (("joint_q", self.nq), ("ball_pos", 3), ("tray_pos", 3), ("stage", 1), ("reward", 1),
                            ("reward_terms", self.terms), ("new", 1), ("target", 3),
                            ("launch_point", 3), ("v_req", 3)):  # fmt: skip
             cut[name] = a[:, o : o + size]
@@ -194,6 +199,7 @@ class FrameGrabber:
         return Frame(
             step=step,
             body_q=a[:, :nbq].reshape(nw, self.nb, 7),
+            joint_q=cut["joint_q"],
             ball_pos=cut["ball_pos"],
             tray_pos=cut["tray_pos"],
             stage=cut["stage"][:, 0].round().astype(int),
@@ -452,6 +458,9 @@ class PlayResult:
     usd: Path | None
     spawned: bool
     """Whether a Rerun viewer was spawned."""
+    video: Path | None = None
+    frames: int = 0
+    """Video frames written."""
 
 
 def _end_text(ended: dict[str, torch.Tensor], w: int, control_dt: float) -> tuple[str, bool]:
@@ -470,14 +479,33 @@ def _end_text(ended: dict[str, torch.Tensor], w: int, control_dt: float) -> tupl
     return text, success
 
 
+def _end_caption(ended: dict[str, np.ndarray], w: int) -> str:
+    """How an episode ended, short enough for a video caption."""
+    if bool(ended["success"][w]):
+        how = "success"
+    elif bool(ended["time_out"][w]):
+        how = "time-out"
+    else:
+        how = Termination(int(ended["cause"][w])).name.lower().replace("_", " ")
+    return f"{how}, reached {STAGE_LABELS[int(ended['reached'][w])]}"
+
+
+POLICIES = ("checkpoint", "scripted")
+"""``--policy``: the checkpoint's deterministic actor, or the scripted catcher (``nonprehensile.scripted``)."""
+
+
 def play(
     *,
     checkpoint: str | Path | None = None,
+    policy: str = "checkpoint",
     envs: int | None = None,
     worlds: list[int] | tuple[int, ...] = (0,),
     log_rerun: bool = False,
     rrd: str | Path | None = None,
     usd: str | Path | None = None,
+    video: str | Path | None = None,
+    fps: float | None = None,
+    video_size: tuple[int, int] | None = None,
     episodes: int = 1,
     device: str | None = None,
     seed: int = 0,
@@ -485,12 +513,19 @@ def play(
     config=None,
     console: Console | None = None,
 ) -> PlayResult:
-    """``nonprehensile play``: check the inputs (PlayError / CheckpointError / TrainSetupError, nothing written yet),
-    then run the deterministic policy until each selected world has finished ``episodes`` episodes (or
-    ``max_steps`` control steps), logging them to Rerun and/or USD. Throws come from ``seed`` + EVAL_SEED_OFFSET
-    (never seen in training)."""
+    """``nonprehensile play``: check the inputs (PlayError / VideoError / CheckpointError / TrainSetupError, nothing
+    written yet), then run the policy (a checkpoint's deterministic actor, or with ``policy="scripted"`` the scripted
+    catcher on the iiwa 7) until each selected world has finished ``episodes`` episodes (or ``max_steps`` control
+    steps), logging them to Rerun, USD and/or a video file. Throws come from ``seed`` + EVAL_SEED_OFFSET (never seen
+    in training)."""
+    from nonprehensile import video as video_mod
+
     console = console or Console()
     worlds = list(dict.fromkeys(int(w) for w in worlds))
+    if policy not in POLICIES:
+        raise PlayError(f"--policy {policy!r}: use {' or '.join(POLICIES)}")
+    if policy == "scripted" and checkpoint is not None:
+        raise PlayError("--policy scripted takes no --checkpoint (it plans each throw itself)")
     if not worlds:
         raise PlayError("--worlds needs at least one world index")
     if episodes < 1:
@@ -520,16 +555,39 @@ def play(
         if usd_path.suffix.lower() not in USD_SUFFIXES:
             raise PlayError(f"--usd {usd_path}: the file name must end in {', '.join(USD_SUFFIXES)}")
         check_writable(usd_path, "--usd")
-    path = evaluate.resolve_checkpoint(checkpoint)
-    ckpt = runner.read_checkpoint(path)
-    robot = evaluate.checkpoint_robot(ckpt)
-    device = runner.resolve_device(device)
-    actor = runner.load_policy(path, device)
+    if policy == "checkpoint":
+        path = evaluate.resolve_checkpoint(checkpoint)
+        ckpt = runner.read_checkpoint(path)
+        robot = evaluate.checkpoint_robot(ckpt)
+    else:
+        path, robot = None, "iiwa7"
     cfg = config if config is not None else evaluate.env_config(robot)
+    video_path = None
+    fps = video_mod.DEFAULT_FPS if fps is None else float(fps)
+    if video is not None:
+        video_path = video_mod.check_video(video, fps, cfg.sim.control_dt)
+    device = runner.resolve_device(device)
+    actor = runner.load_policy(path, device) if path is not None else None
 
     from nonprehensile.env import make_env
+    from nonprehensile.robots import get_robot
 
-    env = make_env(num_envs, device, seed + evaluate.EVAL_SEED_OFFSET, cfg)
+    # the renderer first: no OpenGL here is one line before the simulation is built
+    filmer = None
+    if video_path is not None:
+        filmer = video_mod.VideoRecorder(video_path, worlds, get_robot(cfg.sim.robot).mjcf_path, cfg.sim.control_dt,
+                                         cfg.task.release_point, fps=fps,
+                                         size=video_size or video_mod.DEFAULT_SIZE)  # fmt: skip
+    try:
+        env = make_env(num_envs, device, seed + evaluate.EVAL_SEED_OFFSET, cfg)
+    except BaseException:
+        if filmer is not None:
+            filmer.close()
+        raise
+    if actor is None:
+        from nonprehensile.scripted import ScriptedCatcher
+
+        actor = ScriptedCatcher(env)
     bodies = world_bodies(env.scene)
     release = cfg.task.release_point
     if max_steps is None:
@@ -546,11 +604,13 @@ def play(
     if logger is None and rrd_path is not None:
         logger = RerunLogger(worlds, bodies, env.term_names, env.control_dt, release, rrd=rrd_path, spawn=False)
     recorder = UsdRecorder(usd_path, worlds, bodies, env.control_dt, release) if usd_path is not None else None
-    if logger is None and recorder is None:
+    if logger is None and recorder is None and filmer is None:
         console.print(
-            "showing nothing: pass --log-rerun, --rrd FILE or --usd FILE to see the episodes", highlight=False
+            "showing nothing: pass --log-rerun, --rrd FILE, --usd FILE or --video FILE to see the episodes",
+            highlight=False,
         )
-    grabber = FrameGrabber(env, worlds) if logger is not None or recorder is not None else None
+    showing = logger is not None or recorder is not None or filmer is not None
+    grabber = FrameGrabber(env, worlds) if showing else None
 
     def show(step: int, done: torch.Tensor | None) -> None:
         if grabber is None:
@@ -560,11 +620,14 @@ def play(
             logger.log(frame)
         if recorder is not None:
             recorder.add(frame)
+        if filmer is not None:
+            filmer.add(frame)
 
     tracker = evaluate.EpisodeTracker(env)
     finished = dict.fromkeys(worlds, 0)
     sel = torch.tensor(worlds, device=env.device)
     step = 0
+    bar = _progress(console, max_steps) if showing else None
     try:
         obs = env.reset()
         show(0, None)
@@ -583,15 +646,50 @@ def play(
                         console.print(f"world {k} episode {finished[k]}: {text}", highlight=False, soft_wrap=True)
                         if logger is not None:
                             logger.episode_end(j, step, text, success)
+                        if filmer is not None:
+                            filmer.episode_end(j, step, _end_caption(host, j))
                 show(step, done)
+                if bar is not None:
+                    bar.update(step, filmer.frames if filmer is not None else None)
     finally:
+        if bar is not None:
+            bar.stop()
         if logger is not None:
             logger.close()
         if recorder is not None:
             recorder.close()
+        if filmer is not None:
+            filmer.close()
     if min(finished.values()) < episodes:
         console.print(f"stopped at the step cap ({max_steps} control steps)", highlight=False)
     for what, p in (("Rerun recording", rrd_path), ("USD stage", usd_path)):
         if p is not None:
             console.print(f"{what}: {p}", highlight=False, soft_wrap=True)
-    return PlayResult(steps=step, episodes=finished, rrd=rrd_path, usd=usd_path, spawned=spawn)
+    if filmer is not None:
+        console.print(f"video: {video_path} ({filmer.frames} frames at {fps:g} fps)", highlight=False, soft_wrap=True)
+    return PlayResult(steps=step, episodes=finished, rrd=rrd_path, usd=usd_path, spawned=spawn, video=video_path,
+                      frames=filmer.frames if filmer is not None else 0)  # fmt: skip
+
+
+class _PlayProgress:
+    """The control steps simulated against the step cap (where the episodes end first, the bar stops short of it)
+    and the frames written: a terminal only, redrawn by rich a few times a second."""
+
+    def __init__(self, console: Console, total: int):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.bar = Progress(TextColumn("control steps"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("{task.fields[frames]}"), TimeElapsedColumn(), console=console,
+                            transient=True)  # fmt: skip
+        self.task = self.bar.add_task("play", total=total, frames="")
+        self.bar.start()
+
+    def update(self, step: int, frames: int | None) -> None:
+        self.bar.update(self.task, completed=step, frames="" if frames is None else f"{frames} frames")
+
+    def stop(self) -> None:
+        self.bar.stop()
+
+
+def _progress(console: Console, total: int) -> _PlayProgress | None:
+    return _PlayProgress(console, total) if console.is_terminal else None
