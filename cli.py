@@ -139,6 +139,10 @@ def train(
         raise typer.Exit(code=130)
 
 
+_SET_ENV_HELP = (
+    "Override an env config field, repeatable: env.field=value (nested with dots), e.g. --set env.task.hover_steps=100"
+    " --set env.termination.time_out_steps=5000; recorded in the JSON."
+)
 _CHECKPOINT_HELP = "Checkpoint file (default: the policy shipped in nonprehensile/assets/policy.pt)."
 
 
@@ -170,6 +174,9 @@ def play(
     max_steps: int = typer.Option(None, help="Stop after this many control steps (default: episodes x time-out)."),
     device: str = typer.Option(None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu)."),
     seed: int = typer.Option(0, help="Seed of the throws (offset from the training seeds)."),
+    set_: list[str] = typer.Option(  # noqa: B008 (typer reads the default; nothing mutates it)
+        None, "--set", help=_SET_ENV_HELP
+    ),
 ) -> None:
     """Run a policy (its deterministic mean action, or the scripted catcher) and show selected worlds: robot, tray,
     ball and its trail, launch point, target, release point, the stage and every reward term, in Rerun and/or as a
@@ -184,7 +191,7 @@ def play(
     size = video_mod.parse_size(video_size)
     viz.play(checkpoint=checkpoint, policy=policy, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
              video=video, fps=fps, video_size=size, episodes=episodes, device=device, seed=seed,
-             max_steps=max_steps)  # fmt: skip
+             max_steps=max_steps, overrides=tuple(set_ or ()))  # fmt: skip
 
 
 @command(name="eval")
@@ -212,6 +219,9 @@ def eval_(
     tracker_latency: float = typer.Option(0.010, help="--deploy-sim: tracker latency, s."),
     encoder_noise: float = typer.Option(0.0, help="--deploy-sim: joint encoder noise (std), rad."),
     velocity_filter: float = typer.Option(50.0, help="--deploy-sim: joint velocity low-pass cutoff, Hz."),
+    set_: list[str] = typer.Option(  # noqa: B008 (typer reads the default; nothing mutates it)
+        None, "--set", help=_SET_ENV_HELP
+    ),
 ) -> None:
     """Deterministic episodes of a policy: the share of throws reaching each stage and the full sequence with 95%
     Wilson intervals, episode ends by cause, and how close the thrown-back ball comes to its launch point.
@@ -219,6 +229,8 @@ def eval_(
     from nonprehensile import deploy, evaluate
 
     if deploy_sim:
+        if set_:
+            fail("--set is not taken with --deploy-sim (it runs the deployment runner's own env)")
         sensing = deploy.SensingConfig(tracker_rate_hz=tracker_rate, tracker_noise_m=tracker_noise,
                                        tracker_latency_s=tracker_latency, encoder_noise_rad=encoder_noise,
                                        velocity_filter_hz=velocity_filter)  # fmt: skip
@@ -226,7 +238,8 @@ def eval_(
                                    device=device, json_out=json_out)  # fmt: skip
     else:
         evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
-                          json_out=json_out, start_stage=start_stage, noise=noise)  # fmt: skip
+                          json_out=json_out, start_stage=start_stage, noise=noise,
+                          overrides=tuple(set_ or ()))  # fmt: skip
 
 
 @command()

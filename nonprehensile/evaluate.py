@@ -316,6 +316,20 @@ def summarize(records: EpisodeRecords, control_dt: float) -> dict:
     }
 
 
+def with_env_overrides(cfg, overrides: tuple[str, ...] | list[str] = ()):
+    """``cfg`` (an EnvConfig) with ``--set env.…=value`` overrides applied and checked (ConfigError, one line);
+    eval and play run an env, so ``env`` is the only section they take."""
+    from nonprehensile.config import ConfigError, apply_overrides, parse_overrides
+
+    sets = parse_overrides(list(overrides))
+    other = sorted(set(sets) - {"env"})
+    if other:
+        raise ConfigError(f"--set {other[0]}.…: eval and play take only env.… overrides (the env they run)")
+    if any(path == "sim.robot" for path, _ in sets.get("env", [])):
+        raise ConfigError("--set env.sim.robot: the robot is the checkpoint's (a policy runs on the robot it learned)")
+    return apply_overrides(cfg, "env", sets.get("env", [])) if sets else cfg
+
+
 def evaluate(
     *,
     checkpoint: str | Path | None = None,
@@ -326,12 +340,14 @@ def evaluate(
     json_out: str | Path | None = None,
     start_stage: str = "C",
     noise: bool = False,
+    overrides: tuple[str, ...] = (),
     config=None,
     console: Console | None = None,
 ) -> dict:
-    """``nonprehensile eval``: check the inputs (EvalError / CheckpointError / TrainSetupError, nothing run yet),
-    run ``episodes`` deterministic episodes from ``start_stage`` (C: a throw), print a table, write ``json_out``;
-    returns the JSON's dict."""
+    """``nonprehensile eval``: check the inputs (EvalError / CheckpointError / TrainSetupError / ConfigError, nothing
+    run yet), run ``episodes`` deterministic episodes from ``start_stage`` (C: a throw) in the env config with
+    ``overrides`` (``env.field=value`` strings) applied, print a table, write ``json_out``; returns the JSON's
+    dict."""
     console = console or Console()
     stage = parse_stage(start_stage)
     if episodes < 1:
@@ -346,7 +362,7 @@ def evaluate(
     device = runner.resolve_device(device)
     actor = runner.load_policy(path, device)
     num_envs = min(envs or default_envs(device), episodes)
-    cfg = config if config is not None else env_config(robot, stage, noise)
+    cfg = with_env_overrides(config if config is not None else env_config(robot, stage, noise), overrides)
 
     from nonprehensile.env import make_env
 
@@ -366,6 +382,7 @@ def evaluate(
         "device": device,
         "start_stage": STAGE_LABELS[stage],
         "noise": noise,
+        "overrides": list(overrides),
         "control_steps": steps,
         "wall_time_s": wall,
         **summarize(records, env.control_dt),

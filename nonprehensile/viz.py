@@ -510,6 +510,7 @@ def play(
     device: str | None = None,
     seed: int = 0,
     max_steps: int | None = None,
+    overrides: tuple[str, ...] = (),
     config=None,
     console: Console | None = None,
 ) -> PlayResult:
@@ -561,7 +562,7 @@ def play(
         robot = evaluate.checkpoint_robot(ckpt)
     else:
         path, robot = None, "iiwa7"
-    cfg = config if config is not None else evaluate.env_config(robot)
+    cfg = evaluate.with_env_overrides(config if config is not None else evaluate.env_config(robot), overrides)
     video_path = None
     fps = video_mod.DEFAULT_FPS if fps is None else float(fps)
     if video is not None:

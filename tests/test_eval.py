@@ -13,6 +13,7 @@ from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoin
 from test_viz import short_config
 
 from nonprehensile import evaluate
+from nonprehensile.config import ConfigError
 from nonprehensile.env import make_env
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
@@ -148,6 +149,33 @@ def test_eval_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--device", "tpu"), "tpu")
     monkeypatch.setattr(evaluate, "shipped_policy", lambda: None)
     assert_one_line_error(invoke("eval"), "pass --checkpoint")
+
+
+def test_env_overrides_are_applied_and_checked():
+    cfg = evaluate.with_env_overrides(evaluate.env_config("iiwa7"), ("env.task.hover_steps=100",))
+    assert cfg.task.hover_steps == 100
+    assert evaluate.with_env_overrides(cfg, ()) is cfg
+    refused = {
+        "env.task.nope=1": "unknown field",
+        "ppo.init_std=0.3": "only env",
+        "env.sim.robot=iiwa14": "checkpoint's",
+        "env.task.hover_steps=0": "hover_steps",
+    }
+    for bad, words in refused.items():
+        with pytest.raises(ConfigError, match=words):
+            evaluate.with_env_overrides(cfg, (bad,))
+
+
+def test_eval_set_changes_the_env_and_is_recorded(checkpoint, tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluate, "env_config", lambda robot, *_: short_config(30))
+    out = tmp_path / "eval.json"
+    args = ("--checkpoint", str(checkpoint), "--episodes", "2", "--envs", "2", "--device", "cpu", "--json", str(out))
+    result = invoke("eval", *args, "--set", "env.termination.time_out_steps=20")
+    assert result.exit_code == 0, result.output
+    r = json.loads(out.read_text())
+    assert r["overrides"] == ["env.termination.time_out_steps=20"]
+    assert r["episode_length_s"]["mean"] == pytest.approx(20 * 0.004)  # not the config's 30
+    assert_one_line_error(invoke("eval", *args, "--set", "env.task.nope=1"), "env.task.nope")
 
 
 def test_start_stage_config_and_bad_stages():
