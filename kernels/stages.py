@@ -233,8 +233,10 @@ def reset_stages(
 ):
     """Start the stage machine of every world with ``reset[w] != 0`` in ``start_stage[w]`` (C for a throw;
     a later stage for a curriculum start with the ball already on the tray). The hover point is the
-    ball's current position (a placeholder until S ends). No stage counts as completed: an episode
-    reaches what it completes itself. The event outputs of ``update_stages`` are not touched; they are
+    ball's current position (a placeholder until S ends). The stages before the start stage count as
+    completed: a curriculum start stands for having done them, and their bonuses must not be paid after a
+    drop back into them (with none counted, a policy started in S learned to toss the ball up and catch it
+    again for C's bonus; docs/results.md). The event outputs of ``update_stages`` are not touched; they are
     rewritten by the next update."""
     worldid = wp.tid()
     if reset[worldid] == 0:
@@ -242,7 +244,7 @@ def reset_stages(
     stage_out[worldid] = start_stage[worldid]
     hold_steps_out[worldid] = 0
     hover_point_out[worldid] = ball_pos[worldid]
-    completed_mask_out[worldid] = 0
+    completed_mask_out[worldid] = (1 << start_stage[worldid]) - 1
     frontier_out[worldid] = start_stage[worldid]
     frontier_steps_out[worldid] = 0
     throw_miss_out[worldid] = -1.0

@@ -345,14 +345,15 @@ class Task:
             ],
         )
 
-    def reset_stages(self, reset: np.ndarray, d: dict[str, wp.array]):
+    def reset_stages(self, reset: np.ndarray, d: dict[str, wp.array], start_stage=0):
+        start = np.broadcast_to(np.asarray(start_stage, dtype=np.int32), (self.n,)).copy()
         wp.launch(
             stages.reset_stages,
             dim=self.n,
             inputs=[
                 wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32),
                 d["ball_pos"],
-                wp.zeros(self.n, dtype=wp.int32),
+                wp.array(start, dtype=wp.int32),
             ],
             outputs=[
                 self.stage,

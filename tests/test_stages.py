@@ -305,6 +305,18 @@ def test_reset_starts_selected_worlds_in_catch():
     np.testing.assert_allclose(t.hover_point.numpy()[0], REST, atol=1e-6)
 
 
+def test_a_curriculum_start_counts_the_stages_before_it_as_completed():
+    """An episode started in S (MT, HT, TB) has done C (C…H, …): a drop back and a re-catch pays no catch bonus."""
+    w = World(n=4)
+    t = Task(4)
+    t.reset_stages(np.ones(4), w.device(), start_stage=[S, MT, HT, TB])
+    assert t.stage.numpy().tolist() == [S, MT, HT, TB]
+    assert t.completed_mask.numpy().tolist() == [0b1, 0b111, 0b1111, 0b11111]
+    assert t.frontier.numpy().tolist() == [S, MT, HT, TB]
+    out = _step(C, completed_mask=0b1, ball_pos=REST)  # the S start's ball, dropped and caught again
+    assert out["completed"] == C and out["first"] == 0
+
+
 def test_stage_update_is_per_world():
     """Worlds in different stages and states, in one launch, each follow their own case."""
     n = len(CASES)
