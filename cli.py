@@ -141,7 +141,7 @@ def train(
 
 _SET_ENV_HELP = (
     "Override an env config field, repeatable: env.field=value (nested with dots), e.g. --set env.task.hover_steps=100"
-    " --set env.termination.time_out_steps=5000; recorded in the JSON."
+    " --set env.termination.time_out_steps=5000; eval records them in its JSON."
 )
 _CHECKPOINT_HELP = "Checkpoint file (default: the policy shipped in nonprehensile/assets/policy.pt)."
 
