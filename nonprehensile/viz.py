@@ -463,31 +463,28 @@ class PlayResult:
     """Video frames written."""
 
 
-def _end_text(ended: dict[str, torch.Tensor], w: int, control_dt: float) -> tuple[str, bool]:
-    success = bool(ended["success"][w])
-    if success:
-        how = "success"
-    elif bool(ended["time_out"][w]):
-        how = "time-out"
-    else:
-        how = Termination(int(ended["cause"][w])).name.lower()
+def _end_cause(ended: dict[str, np.ndarray], w: int) -> str:
+    """How world w's episode ended: success, time-out or the termination's name."""
+    if bool(ended["success"][w]):
+        return "success"
+    if bool(ended["time_out"][w]):
+        return "time-out"
+    return Termination(int(ended["cause"][w])).name.lower()
+
+
+def _end_text(ended: dict[str, np.ndarray], w: int, control_dt: float) -> tuple[str, bool]:
     steps = int(ended["length"][w])
-    text = f"{how} after {steps} steps ({steps * control_dt:.2f} s), reached {STAGE_LABELS[int(ended['reached'][w])]}"
+    reached = STAGE_LABELS[int(ended["reached"][w])]
+    text = f"{_end_cause(ended, w)} after {steps} steps ({steps * control_dt:.2f} s), reached {reached}"
     miss = float(ended["throw_miss"][w])
     if miss >= 0.0:
         text += f", throw passed {miss:.2f} m from the launch point"
-    return text, success
+    return text, bool(ended["success"][w])
 
 
 def _end_caption(ended: dict[str, np.ndarray], w: int) -> str:
     """How an episode ended, short enough for a video caption."""
-    if bool(ended["success"][w]):
-        how = "success"
-    elif bool(ended["time_out"][w]):
-        how = "time-out"
-    else:
-        how = Termination(int(ended["cause"][w])).name.lower().replace("_", " ")
-    return f"{how}, reached {STAGE_LABELS[int(ended['reached'][w])]}"
+    return f"{_end_cause(ended, w).replace('_', ' ')}, reached {STAGE_LABELS[int(ended['reached'][w])]}"
 
 
 POLICIES = ("checkpoint", "scripted")
