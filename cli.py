@@ -119,7 +119,8 @@ def train(
     of the per-stage progress, Ctrl-C (or SIGTERM) to stop with a checkpoint, --resume to go on. Under torchrun
     (`torchrun --nproc-per-node K -m nonprehensile.cli train ...`) each process trains on its own GPU and worlds
     with gradients averaged; rank 0 logs and writes."""
-    from nonprehensile import distributed, runner
+    from nonprehensile import distributed
+    from nonprehensile.train import launch
 
     options = dict(envs=envs, device=device, iterations=iterations, seed=seed, run_name=run_name, resume=resume,
                    robot=robot, log_root=log_dir, save_interval=save_interval,
@@ -127,12 +128,12 @@ def train(
     if gpus is not None:
         try:
             distributed.check_launch(gpus, device)
-            runner.check_train(**options)
+            launch.check_train(**options)
         except ValueError as e:
             fail(str(e))
         raise typer.Exit(code=distributed.launch(gpus, ["train", *distributed.forwarded_options(ctx)]))
     try:
-        result = runner.train(**options)
+        result = launch.train(**options)
     except distributed.QuietExit as e:  # a rank other than 0: rank 0 prints the error
         raise typer.Exit(code=e.code) from None
     if result.interrupted:
@@ -226,16 +227,18 @@ def eval_(
     """Deterministic episodes of a policy: the share of throws reaching each stage and the full sequence with 95%
     Wilson intervals, episode ends by cause, and how close the thrown-back ball comes to its launch point.
     With --deploy-sim: the same for the deployment runner fed only what a robot and a tracker give."""
-    from nonprehensile import deploy, evaluate
+    from nonprehensile import deploy_sim as deploy_sim_mod
+    from nonprehensile import evaluate
+    from nonprehensile.config import SensingConfig
 
     if deploy_sim:
         if set_:
             fail("--set is not taken with --deploy-sim (it runs the deployment runner's own env)")
-        sensing = deploy.SensingConfig(tracker_rate_hz=tracker_rate, tracker_noise_m=tracker_noise,
-                                       tracker_latency_s=tracker_latency, encoder_noise_rad=encoder_noise,
-                                       velocity_filter_hz=velocity_filter)  # fmt: skip
-        deploy.evaluate_deploy_sim(checkpoint, episodes=episodes, seed=seed, sensing=sensing, num_envs=envs,
-                                   device=device, json_out=json_out)  # fmt: skip
+        sensing = SensingConfig(tracker_rate_hz=tracker_rate, tracker_noise_m=tracker_noise,
+                                tracker_latency_s=tracker_latency, encoder_noise_rad=encoder_noise,
+                                velocity_filter_hz=velocity_filter)  # fmt: skip
+        deploy_sim_mod.evaluate_deploy_sim(checkpoint, episodes=episodes, seed=seed, sensing=sensing, num_envs=envs,
+                                           device=device, json_out=json_out)  # fmt: skip
     else:
         evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
                           json_out=json_out, start_stage=start_stage, noise=noise,

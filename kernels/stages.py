@@ -59,32 +59,25 @@ A ball that leaves the tray in MT drops one stage per step (MT → H → S → C
 
 from __future__ import annotations
 
-from enum import IntEnum
-
 import warp as wp
+
+from nonprehensile.layout import Stage, ThrowResult
 
 from .task_math import TaskParams, ball_on_tray, ball_stable, flight_closest_approach, tray_normal, world_gravity
 
-STAGE_CATCH = wp.constant(0)
-STAGE_STABILIZE = wp.constant(1)
-STAGE_HOVER = wp.constant(2)
-STAGE_MOVE_TO_TARGET = wp.constant(3)
-STAGE_HOVER_AT_TARGET = wp.constant(4)
-STAGE_THROW_BACK = wp.constant(5)
-NUM_STAGES = wp.constant(6)
+# the ids of layout.Stage and layout.ThrowResult, as constants a kernel can read
+STAGE_CATCH = wp.constant(int(Stage.CATCH))
+STAGE_STABILIZE = wp.constant(int(Stage.STABILIZE))
+STAGE_HOVER = wp.constant(int(Stage.HOVER))
+STAGE_MOVE_TO_TARGET = wp.constant(int(Stage.MOVE_TO_TARGET))
+STAGE_HOVER_AT_TARGET = wp.constant(int(Stage.HOVER_AT_TARGET))
+STAGE_THROW_BACK = wp.constant(int(Stage.THROW_BACK))
+NUM_STAGES = wp.constant(len(Stage))
 
 
-class ThrowResult(IntEnum):
-    """Host mirror of the ``THROW_*`` constants (``throw_result_out``)."""
-
-    NONE = 0
-    SUCCESS = 1
-    FAILED = 2
-
-
-THROW_NONE = wp.constant(0)
-THROW_SUCCESS = wp.constant(1)
-THROW_FAILED = wp.constant(2)
+THROW_NONE = wp.constant(int(ThrowResult.NONE))
+THROW_SUCCESS = wp.constant(int(ThrowResult.SUCCESS))
+THROW_FAILED = wp.constant(int(ThrowResult.FAILED))
 
 
 @wp.kernel(enable_backward=False)

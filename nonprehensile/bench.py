@@ -26,9 +26,9 @@ from rich.table import Table
 from nonprehensile.config import NonprehensileError, SimConfig
 from nonprehensile.layout import Stage
 from nonprehensile.robots import get_robot
-from nonprehensile.runner import create_env
-from nonprehensile.runner import resolve_device as resolve_cli_device
 from nonprehensile.scene import Scene, resolve_device
+from nonprehensile.train.launch import create_env
+from nonprehensile.train.launch import resolve_device as resolve_cli_device
 
 
 def rest_state(scene: Scene) -> None:
@@ -112,7 +112,7 @@ def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dic
 
     from nonprehensile.config import PPOConfig, RunnerConfig
     from nonprehensile.ppo import PPO
-    from nonprehensile.runner import EnvCounters, EpisodeStats
+    from nonprehensile.train.logger import EnvCounters, EpisodeStats
 
     env = create_env(n, str(dev), 0, robot, mid_task_share=RunnerConfig().mid_task_share)
     cfg = PPOConfig()

@@ -52,10 +52,11 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from nonprehensile import runner
 from nonprehensile.config import NonprehensileError
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
+from nonprehensile.train.checkpoint import load_policy, read_checkpoint
+from nonprehensile.train.launch import resolve_device
 
 EVAL_SEED_OFFSET = 10**6
 """Added to ``--seed`` for the env: training seeds are small (the run's seed plus its iterations)."""
@@ -357,10 +358,10 @@ def evaluate(
     if json_out is not None:
         check_writable(json_out, "--json")
     path = resolve_checkpoint(checkpoint)
-    ckpt = runner.read_checkpoint(path)
+    ckpt = read_checkpoint(path)
     robot = checkpoint_robot(ckpt)
-    device = runner.resolve_device(device)
-    actor = runner.load_policy(path, device)
+    device = resolve_device(device)
+    actor = load_policy(path, device)
     num_envs = min(envs or default_envs(device), episodes)
     cfg = with_env_overrides(config if config is not None else env_config(robot, stage, noise), overrides)
 

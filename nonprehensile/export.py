@@ -27,10 +27,11 @@ from pathlib import Path
 
 import torch
 
-from nonprehensile import __version__, evaluate, runner
+from nonprehensile import __version__, evaluate
 from nonprehensile.config import ControlConfig, SimConfig
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, OBS_PARTS, STAGE_LABELS
 from nonprehensile.robots import get_robot
+from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 
 FORMATS = ("onnx", "torchscript")
 SUFFIX = {"onnx": ".onnx", "torchscript": ".torchscript.pt"}
@@ -169,11 +170,11 @@ def export(*, checkpoint: str | Path | None = None, fmt: str = "onnx", out: str 
     if fmt not in FORMATS:
         raise ExportError(f"--format {fmt!r}: use onnx or torchscript")
     path = evaluate.resolve_checkpoint(checkpoint)
-    ckpt = runner.read_checkpoint(path)
+    ckpt = read_checkpoint(path)
     out_path = Path(out) if out is not None else default_out(path, fmt)
     evaluate.check_writable(out_path, "--out")
     metadata = policy_metadata(ckpt, path)
-    actor = runner.load_policy(path, "cpu")
+    actor = load_policy(path, "cpu")
     try:
         (export_onnx if fmt == "onnx" else export_torchscript)(actor, metadata, out_path)
     except OSError as e:

@@ -1,4 +1,4 @@
-"""The env contract in one place: stage ids, observation layout, action size.
+"""The env contract in one place: stage ids, throw results, observation layout, action size.
 
 Export, deployment and the network all slice observations through ``OBS`` so that the layout is named
 exactly once. Frames: robot base frame (= world frame of each world; worlds share the origin).
@@ -22,6 +22,14 @@ class Stage(IntEnum):
     MOVE_TO_TARGET = 3
     HOVER_AT_TARGET = 4
     THROW_BACK = 5
+
+
+class ThrowResult(IntEnum):
+    """How TB's throw went, judged when the ball leaves the tray; mirrored by ``THROW_*`` in ``kernels/stages.py``."""
+
+    NONE = 0
+    SUCCESS = 1
+    FAILED = 2
 
 
 NUM_STAGES = len(Stage)

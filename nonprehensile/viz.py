@@ -38,10 +38,12 @@ import torch
 import warp as wp
 from rich.console import Console
 
-from nonprehensile import evaluate, runner
+from nonprehensile import evaluate
 from nonprehensile.evaluate import EvalError, check_writable
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS
+from nonprehensile.train.checkpoint import load_policy, read_checkpoint
+from nonprehensile.train.launch import resolve_device
 
 WORLD_SPACING = 2.0
 """Distance between shown worlds along y, m."""
@@ -555,7 +557,7 @@ def play(
         check_writable(usd_path, "--usd")
     if policy == "checkpoint":
         path = evaluate.resolve_checkpoint(checkpoint)
-        ckpt = runner.read_checkpoint(path)
+        ckpt = read_checkpoint(path)
         robot = evaluate.checkpoint_robot(ckpt)
     else:
         path, robot = None, "iiwa7"
@@ -564,8 +566,8 @@ def play(
     fps = video_mod.DEFAULT_FPS if fps is None else float(fps)
     if video is not None:
         video_path = video_mod.check_video(video, fps, cfg.sim.control_dt)
-    device = runner.resolve_device(device)
-    actor = runner.load_policy(path, device) if path is not None else None
+    device = resolve_device(device)
+    actor = load_policy(path, device) if path is not None else None
 
     from nonprehensile.env import make_env
     from nonprehensile.robots import get_robot

@@ -8,10 +8,11 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 import warp as wp
 
+from nonprehensile import task_np
 from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
 from nonprehensile.kernels import observations, rewards, stages, terminations
 from nonprehensile.kernels.task_math import make_task_params
-from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, Stage
+from nonprehensile.layout import OBS_DIM, Stage
 from nonprehensile.robots import IIWA7
 
 Q_LIMIT, QD_LIMIT, _ = IIWA7.limits()
@@ -216,34 +217,14 @@ def reward_twin(
 def observation_twin(
     w: World, stage: np.ndarray, task: TaskConfig | None = None, hover_point: np.ndarray | None = None
 ) -> np.ndarray:
-    """obs (N, 52) as compute_observations defines it, without noise (``hover_point`` (N, 3): default 0)."""
+    """obs (N, 52) as compute_observations defines it, without noise (``hover_point`` (N, 3): default 0): the
+    host reference ``task_np.build_observation`` on the world's arrays."""
     task = task or TaskConfig()
-    hover_point = np.zeros((w.n, 3)) if hover_point is None else np.asarray(hover_point, dtype=np.float64)
-    goal = np.where((stage >= Stage.MOVE_TO_TARGET)[:, None], w.target, hover_point)
-    obs = np.zeros((w.n, OBS_DIM))
-
-    def put(name, value, active=True):
-        obs[:, OBS[name]] = np.where(np.asarray(active)[..., None], value * OBS_SCALE[name], 0.0)
-
-    put("prev_action", w.action)
-    put("joint_pos", w.joint_q / Q_LIMIT)
-    put("joint_vel", w.joint_qd)
-    put("ball_pos", w.ball_pos)
-    put("tray_pos", w.tray_pos)
-    put("ball_vel", w.ball_vel)
-    put("tray_vel", w.tray_vel)
-    put("tray_quat", w.tray_quat)
-    put("target_minus_ball", goal - w.ball_pos, stage >= Stage.HOVER)
-    put("release_minus_ball", np.array(task.release_point) - w.ball_pos, stage >= Stage.THROW_BACK)
-    put("vreq_minus_ball_vel", w.v_req - w.ball_vel, stage >= Stage.THROW_BACK)
-    put("stage_onehot", np.eye(NUM_STAGES)[stage])
-    return np.where(np.isfinite(obs), obs, 0.0)
-
-
-def flight_closest_approach_twin(p0, v0, g, goal, horizon: float, samples: int = 200_001) -> float:
-    t = np.linspace(0.0, horizon, samples)[:, None]
-    path = p0 + v0 * t + 0.5 * g * t**2
-    return float(np.min(np.linalg.norm(path - goal, axis=-1)))
+    return task_np.build_observation(
+        prev_action=w.action, joint_pos=w.joint_q, joint_vel=w.joint_qd, q_limit=Q_LIMIT, ball_pos=w.ball_pos,
+        tray_pos=w.tray_pos, ball_vel=w.ball_vel, tray_vel=w.tray_vel, tray_quat=w.tray_quat, target=w.target,
+        release_point=task.release_point, v_req=w.v_req, stage=np.asarray(stage), hover_point=hover_point,
+    ).astype(np.float64)  # fmt: skip
 
 
 # --- harness ----------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
-"""Deployment (nonprehensile/deploy.py): estimators, the host stage twin, the runner against the simulator's own
-observation, the deploy-sim evaluation and the FRI dry run."""
+"""Deployment (nonprehensile/deploy/, task_np.py, deploy_sim.py): estimators, the host stage twin, the runner
+against the simulator's own observation, the deploy-sim evaluation and the FRI dry run."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ import pytest
 import torch
 from task_twin import Task, World, quat_from_axis_angle, quat_rotate
 
-from nonprehensile import deploy
+from nonprehensile import deploy, deploy_sim
 from nonprehensile.config import ConfigError, TaskConfig, TerminationConfig
-from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, STAGE_LABELS, Stage
+from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, STAGE_LABELS, Stage, ThrowResult
 from nonprehensile.robots import IIWA7
 
 REPO = Path(__file__).resolve().parents[1]
@@ -78,7 +78,7 @@ def test_ball_filter_beats_the_raw_tracker_in_flight_with_noise_and_latency():
     p0, v0 = np.array([2.8, 0.1, 1.2]), np.array([-3.6, -0.1, 3.0])
     truth = lambda t: p0 + v0 * t + 0.5 * g * t * t  # noqa: E731
     rng = np.random.default_rng(1)
-    tracker = deploy.TrackerSim(1, sensing, rng)
+    tracker = deploy_sim.TrackerSim(1, sensing, rng)
     tracker.reset(0, truth(0.0))
     ball = deploy.BallFilter(sensing, TaskConfig(), g)
     ball.reset(p0, 0.0)
@@ -176,9 +176,10 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
     harness = Task(n, task=task)
     base = World(n=n)
     twins = [deploy.StageTracker(task) for _ in range(n)]
-    harness.reset_stages(np.ones(n, dtype=np.int32), base.device())
+    starts = np.where(np.arange(n) % 8 == 7, Stage.MOVE_TO_TARGET, Stage.CATCH)  # a few curriculum starts
+    harness.reset_stages(np.ones(n, dtype=np.int32), base.device(), start_stage=starts)
     for w in range(n):
-        twins[w].reset(base.ball_pos[w])
+        twins[w].reset(base.ball_pos[w], starts[w])
     target = base.tray_pos + np.where(rng.random((n, 1)) < 0.7, rng.uniform(-0.02, 0.02, (n, 3)), 0.3)
     target[:, 2] = base.tray_pos[:, 2] + 0.04
     v_req = rng.normal(0.0, 1.0, (n, 3)) + np.array([2.0, 0.0, 2.0])
@@ -209,19 +210,20 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
         harness.update_stages(state.device())
         k_stage, k_hold = harness.stage.numpy(), harness.hold_steps.numpy()
         k_throw, k_miss = harness.throw_result.numpy(), harness.throw_miss.numpy()
-        k_hover = harness.hover_point.numpy()
+        k_hover, k_mask = harness.hover_point.numpy(), harness.completed_mask.numpy()
         for w in np.flatnonzero(~done):
             tw = twins[w]
             tw.update(ball_pos[w], ball_vel[w], base.tray_pos[w], normal[w], base.tray_vel[w], target[w], launch[w],
                       v_req[w], capped[w])  # fmt: skip
             assert (tw.stage, tw.hold, tw.throw_result) == (k_stage[w], k_hold[w], k_throw[w]), f"world {w}"
+            assert tw.completed_mask == k_mask[w], f"world {w}"
             np.testing.assert_allclose(tw.hover_point, k_hover[w], atol=1e-5)
-            if tw.throw_result != deploy.THROW_NONE:
+            if tw.throw_result != ThrowResult.NONE:
                 assert tw.throw_miss == pytest.approx(k_miss[w], abs=1e-4)
                 done[w] = True  # the simulator ends the episode here
     assert any(tw.completed_mask & (1 << Stage.HOVER_AT_TARGET) for tw in twins)  # some reached TB
-    assert any(tw.throw_result == deploy.THROW_SUCCESS for tw in twins)
-    assert any(tw.throw_result == deploy.THROW_FAILED for tw in twins)
+    assert any(tw.throw_result == ThrowResult.SUCCESS for tw in twins)
+    assert any(tw.throw_result == ThrowResult.FAILED for tw in twins)
 
 
 # --- the runner against the simulator -----------------------------------------------------------------------------
@@ -359,7 +361,7 @@ def test_deploy_sim_evaluation_reports_both_runs(tmp_path):
     """From a training checkpoint (exported to ONNX on the fly), 2 worlds, short episodes."""
     from nonprehensile.env import EnvConfig
     from nonprehensile.ppo import ActorCritic, NetworkSpec
-    from nonprehensile.runner import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_atomic
+    from nonprehensile.train import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_atomic
 
     spec = NetworkSpec()
     torch.manual_seed(0)
@@ -381,7 +383,7 @@ def test_deploy_sim_evaluation_reports_both_runs(tmp_path):
     cfg = EnvConfig(termination=replace(TerminationConfig(), time_out_steps=20))
     sensing = deploy.SensingConfig(encoder_noise_rad=1e-5)
     out = tmp_path / "deploy.json"
-    r = deploy.evaluate_deploy_sim(path, episodes=3, seed=0, sensing=sensing, num_envs=2, device="cpu", config=cfg,
+    r = deploy_sim.evaluate_deploy_sim(path, episodes=3, seed=0, sensing=sensing, num_envs=2, device="cpu", config=cfg,
                                    json_out=out)  # fmt: skip
     assert out.is_file()
     for key in ("stages", "success", "ends", "throw_back", "episode_length_s", "ideal", "success_drop",

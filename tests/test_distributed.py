@@ -1,5 +1,5 @@
 """Data-parallel training on the CPU: two gloo ranks (spawned processes, the torchrun environment variables set
-by hand) train the toy env through ``runner.train``, the code path of ``nonprehensile train`` under torchrun;
+by hand) train the toy env through ``train.train``, the code path of ``nonprehensile train`` under torchrun;
 their collectives against single-process references; the merged statistics; the ``--gpus`` launcher's command
 line (nothing launched)."""
 
@@ -21,9 +21,11 @@ from rich.console import Console
 from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse fixture)
 from typer.testing import CliRunner
 
-from nonprehensile import distributed, runner
+from nonprehensile import distributed, train
 from nonprehensile.cli import app
 from nonprehensile.distributed import Distributed, merge_rank_stats
+from nonprehensile.train import launch
+from nonprehensile.train import runner as train_runner
 
 ENVS, ITERATIONS, SEED = 8, 2, 3
 
@@ -85,19 +87,19 @@ def _train_rank(rank: int, world_size: int, port: int, out: str, iterations: int
     factory = toy_env if sigint_at is None or rank != 1 else functools.partial(ctrl_c_env, sigint_at=sigint_at)
     out = Path(out)
     writes: list[str] = []
-    made: list[runner.Runner] = []
-    save_atomic, write_json = runner.save_atomic, runner._write_json_atomic
-    runner.save_atomic = lambda obj, path: (writes.append(str(path)), save_atomic(obj, path))[1]
-    runner._write_json_atomic = lambda obj, path: (writes.append(str(path)), write_json(obj, path))[1]
+    made: list[train.Runner] = []
+    save_atomic, write_json = train_runner.save_atomic, launch.write_json_atomic
+    train_runner.save_atomic = lambda obj, path: (writes.append(str(path)), save_atomic(obj, path))[1]
+    launch.write_json_atomic = lambda obj, path: (writes.append(str(path)), write_json(obj, path))[1]
 
-    class RecordedRunner(runner.Runner):
+    class RecordedRunner(train.Runner):
         def __init__(self, *a, **kw):
             super().__init__(*a, **kw)
             made.append(self)
 
-    runner.Runner = RecordedRunner
+    launch.Runner = RecordedRunner
     console = io.StringIO()
-    result = runner.train(envs=ENVS, device="cpu", iterations=iterations, seed=SEED, run_name="dist",
+    result = train.train(envs=ENVS, device="cpu", iterations=iterations, seed=SEED, run_name="dist",
                           log_root=out / "runs", save_interval=1, ppo_cfg=SMALL, env_factory=factory,
                           console=Console(file=console, width=200))  # fmt: skip
     (r,) = made
@@ -149,7 +151,7 @@ def test_two_ranks_end_identical_and_only_rank_0_writes(two_rank_run):
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["model_000001.pt", "model_000002.pt"]
     assert len(list(run_dir.glob("events.out.tfevents.*"))) == 1
 
-    ckpt = runner.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
+    ckpt = train.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
     for key in r0["model"]:
         assert torch.equal(ckpt["model"][key], r1["model"][key]), key
     assert ckpt["env_steps"] == ITERATIONS * SMALL.steps_per_env * ENVS * 2  # the worlds of both ranks
@@ -164,18 +166,18 @@ def test_ctrl_c_on_one_rank_stops_every_rank_at_the_same_iteration(tmp_path):
     for key in r0["model"]:
         assert torch.equal(r0["model"][key], r1["model"][key]), key
     assert "interrupted at iteration 2" in r0["console"] and r1["console"] == ""
-    ckpt = runner.read_checkpoint(tmp_path / "runs" / "dist" / "checkpoints" / "model_000002.pt")
+    ckpt = train.read_checkpoint(tmp_path / "runs" / "dist" / "checkpoints" / "model_000002.pt")
     assert ckpt["iteration"] == 2 and ckpt["target_iterations"] == 5
 
 
 def test_resume_on_one_rank_continues_the_two_rank_run(two_rank_run, tmp_path):
     out, (r0, _) = two_rank_run
     resumed_from = out / "runs" / "dist" / "checkpoints" / "model_000002.pt"
-    result = runner.train(envs=ENVS, device="cpu", iterations=ITERATIONS + 1, resume=str(resumed_from),
+    result = train.train(envs=ENVS, device="cpu", iterations=ITERATIONS + 1, resume=str(resumed_from),
                           run_name="one", log_root=tmp_path, env_factory=toy_env,
                           console=Console(file=io.StringIO()))  # fmt: skip
     assert result.iteration == ITERATIONS + 1 and result.checkpoint.name == "model_000003.pt"
-    ckpt = runner.read_checkpoint(result.checkpoint)
+    ckpt = train.read_checkpoint(result.checkpoint)
     assert ckpt["env_steps"] == ITERATIONS * SMALL.steps_per_env * ENVS * 2 + SMALL.steps_per_env * ENVS
     assert ckpt["run"]["ranks"] == 1
     assert any(not torch.equal(ckpt["model"][k], r0["model"][k]) for k in r0["model"])  # it trained on from there
@@ -310,9 +312,9 @@ def test_gpus_refuses_what_cannot_work(fake_launch, monkeypatch, args, env, word
 def test_torchrun_rank_refuses_an_explicit_cuda_index(monkeypatch, tmp_path):
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("RANK", "0")
-    with pytest.raises(runner.TrainSetupError, match="cuda:LOCAL_RANK"):
-        runner.train(device="cuda:1", log_root=tmp_path, env_factory=toy_env)
+    with pytest.raises(train.TrainSetupError, match="cuda:LOCAL_RANK"):
+        train.train(device="cuda:1", log_root=tmp_path, env_factory=toy_env)
     monkeypatch.setenv("RANK", "1")  # another rank: stops without a message of its own
     with pytest.raises(distributed.QuietExit):
-        runner.train(device="cuda:1", log_root=tmp_path, env_factory=toy_env)
+        train.train(device="cuda:1", log_root=tmp_path, env_factory=toy_env)
     assert not any(tmp_path.iterdir())

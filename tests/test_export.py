@@ -14,7 +14,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from nonprehensile import runner
+from nonprehensile import train
 from nonprehensile.cli import app
 from nonprehensile.config import PPOConfig, RunnerConfig
 from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM, OBS_PARTS
@@ -22,11 +22,11 @@ from nonprehensile.robots import IIWA7
 
 
 def make_checkpoint(path: Path, robot: str = "iiwa7") -> Path:
-    """A randomly initialised policy saved in the training checkpoint format (runner.Runner.save)."""
+    """A randomly initialised policy saved in the training checkpoint format (train.Runner.save)."""
     torch.manual_seed(0)
     stub_env = SimpleNamespace(num_envs=1, device=torch.device("cpu"))
     run_info = {"name": "test", "seed": 1, "num_envs": 1, "device": "cpu", "robot": robot}
-    r = runner.Runner(stub_env, PPOConfig(), RunnerConfig(), path.parent, run_info=run_info)
+    r = train.Runner(stub_env, PPOConfig(), RunnerConfig(), path.parent, run_info=run_info)
     return r.save(path)
 
 
@@ -35,7 +35,7 @@ def make_bad_layout_checkpoint(path: Path) -> Path:
     make_checkpoint(path)
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     ckpt["layout_version"], ckpt["obs_dim"] = "v0-48", 48
-    runner.save_atomic(ckpt, path)
+    train.save_atomic(ckpt, path)
     return path
 
 
@@ -92,7 +92,7 @@ def test_onnx_matches_the_torch_policy_and_carries_metadata(checkpoint):
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     got = session.run(["action"], {"obs": obs.numpy()})[0]
     with torch.no_grad():
-        want = runner.load_policy(checkpoint)(obs).numpy()
+        want = train.load_policy(checkpoint)(obs).numpy()
     assert got.shape == (64, 7)
     np.testing.assert_allclose(got, want, atol=1e-5)
     assert np.abs(got).max() < 1.0  # the Softsign is part of the exported graph
@@ -111,7 +111,7 @@ def test_torchscript_matches_the_torch_policy_and_carries_metadata(checkpoint, t
     module = torch.jit.load(str(out), _extra_files=extra)
     obs = random_obs()
     with torch.no_grad():
-        np.testing.assert_allclose(module(obs).numpy(), runner.load_policy(checkpoint)(obs).numpy(), atol=1e-5)
+        np.testing.assert_allclose(module(obs).numpy(), train.load_policy(checkpoint)(obs).numpy(), atol=1e-5)
         assert module(obs[:3]).shape == (3, 7)  # scripted, not traced for one batch size
     check_metadata(json.loads(extra["metadata.json"]))
 

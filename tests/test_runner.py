@@ -13,7 +13,7 @@ import torch
 
 from nonprehensile.config import PPOConfig, RunnerConfig
 from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS, OBS_DIM, STAGE_LABELS
-from nonprehensile.runner import (
+from nonprehensile.train import (
     CheckpointError,
     EpisodeStats,
     IncompatibleCheckpointError,

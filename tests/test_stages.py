@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from task_twin import TRAY_POS, Task, World, flight_closest_approach_twin, quat_from_axis_angle, quat_rotate
+from task_twin import TRAY_POS, Task, World, quat_from_axis_angle, quat_rotate
 
 from nonprehensile.config import TaskConfig
 from nonprehensile.kernels import stages
-from nonprehensile.kernels.stages import ThrowResult
-from nonprehensile.layout import Stage
+from nonprehensile.layout import Stage, ThrowResult
+from nonprehensile.task_np import flight_closest_approach
 
 C, S, H, MT, HT, TB = list(Stage)
 R_BALL = 0.04
@@ -264,7 +264,7 @@ def test_throw_near_release_point_counts():
 
 def test_throw_must_reach_the_launch_point_unless_capped():
     v = 1.15 * V_REQ  # within the 25% speed tolerance, but flies too far
-    expected_miss = flight_closest_approach_twin(RELEASE, v, G, LAUNCH, TaskConfig().throw_horizon)
+    expected_miss = flight_closest_approach(RELEASE, v, G, LAUNCH, TaskConfig().throw_horizon)
     assert expected_miss > 0.15
     out = _throw(RELEASE, v, capped=0)
     assert out["throw"] == ThrowResult.FAILED
@@ -286,7 +286,7 @@ def test_closest_approach_matches_brute_force_with_per_world_gravity():
     t.set_stage(TB)
     t.update_stages(w.device())
     horizon = TaskConfig().throw_horizon
-    expected = [flight_closest_approach_twin(p0[i], v0[i], gravity[i], goal[i], horizon) for i in range(n)]
+    expected = [flight_closest_approach(p0[i], v0[i], gravity[i], goal[i], horizon) for i in range(n)]
     np.testing.assert_allclose(t.throw_miss.numpy(), expected, atol=1e-3)
     assert np.all(t.throw_result.numpy() != ThrowResult.NONE)
 

@@ -6,9 +6,8 @@ from task_twin import Q_LIMIT, QD_LIMIT, TRAY_POS, Task, World, quat_from_axis_a
 
 from nonprehensile.config import TerminationConfig
 from nonprehensile.kernels import terminations
-from nonprehensile.kernels.stages import ThrowResult
 from nonprehensile.kernels.terminations import END_COUNT_LABELS, NUM_END_COUNTS, Termination
-from nonprehensile.layout import Stage
+from nonprehensile.layout import Stage, ThrowResult
 
 C, S, H, MT, HT, TB = list(Stage)
 REST = TRAY_POS + [0.0, 0.0, 0.04]

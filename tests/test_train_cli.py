@@ -10,10 +10,11 @@ import torch
 from test_runner import ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse fixture)
 from typer.testing import CliRunner
 
-from nonprehensile import runner
+from nonprehensile import train
 from nonprehensile.cli import app
 from nonprehensile.env import training_config
 from nonprehensile.layout import LAYOUT_VERSION
+from nonprehensile.train import launch
 
 made: list[ToyReachEnv] = []
 
@@ -31,7 +32,7 @@ def toy_env(monkeypatch):
         made.append(env)
         return env
 
-    monkeypatch.setattr(runner, "create_env", create_env)
+    monkeypatch.setattr(launch, "create_env", create_env)
     return create_env
 
 
@@ -57,14 +58,14 @@ def test_train_smoke_writes_checkpoints_config_and_events(tmp_path, toy_env):
     config = json.loads((run_dir / "config.json").read_text())
     assert config["run"]["num_envs"] == 8 and config["ppo"]["gamma"] == 0.995
     assert made[0].num_envs == 8 and made[0].robot == "iiwa7" and made[0].closed
-    ckpt = runner.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
+    ckpt = train.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
     assert ckpt["iteration"] == 2 and ckpt["layout_version"] == LAYOUT_VERSION
 
 
 def test_train_defaults_to_few_worlds_on_the_cpu_with_a_warning(tmp_path, toy_env):
     result = invoke("--iterations", "1", "--log-dir", str(tmp_path), "--run-name", "cpu")
     assert result.exit_code == 0, result.output
-    assert made[0].num_envs == runner.CPU_DEFAULT_ENVS and str(made[0].device) == "cpu"
+    assert made[0].num_envs == train.CPU_DEFAULT_ENVS and str(made[0].device) == "cpu"
     assert "warning:" in result.stderr and "--envs" in result.stderr
 
 
@@ -90,7 +91,7 @@ def test_train_resume_continues_the_run(tmp_path, toy_env):
 
 
 def test_train_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, toy_env, monkeypatch):
-    monkeypatch.setattr(runner, "create_env", lambda *a, **_: toy_env(*a, interrupt_at=30))  # iteration 2 of 24 steps
+    monkeypatch.setattr(launch, "create_env", lambda *a, **_: toy_env(*a, interrupt_at=30))  # iteration 2 of 24 steps
     result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "c")
     assert result.exit_code == 130, result.output
     assert "Traceback" not in result.output and "interrupted at iteration 1" in result.output
@@ -178,7 +179,7 @@ def test_a_config_error_from_the_env_is_one_line(tmp_path, monkeypatch):
     def bad_env(*args, **kwargs):
         raise ConfigError("task.ball_radius: 0.05 differs from the robot model's 0.04")
 
-    monkeypatch.setattr(runner, "create_env", bad_env)
+    monkeypatch.setattr(launch, "create_env", bad_env)
     result = invoke("--envs", "8", "--device", "cpu", "--iterations", "1", "--log-dir", str(tmp_path))
     assert_one_line_error(result, "task.ball_radius")
 

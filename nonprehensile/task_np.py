@@ -1,0 +1,223 @@
+"""The task in NumPy, for one world or a batch: the host reference of the task kernels.
+
+``kernels/stages.py`` (the stage machine), ``kernels/task_math.py`` (ball on the tray, stable, the throw's
+closest approach) and ``kernels/observations.py`` (the 52 observation values) run on the GPU; this module is
+their twin on the host, with the same formulas and thresholds (``TaskConfig``). Deployment runs it on the
+robot PC (``deploy.PolicyRunner``), and the kernel tests compare the kernels against it. It imports neither
+Warp nor torch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nonprehensile.config import TaskConfig
+from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, Stage, ThrowResult
+
+DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
+"""The nominal gravity, m/s² (the simulator draws each world's around it)."""
+
+
+# --- the stage machine (kernels/stages.py) -----------------------------------------------------------------------
+
+
+def ball_on_tray(task: TaskConfig, ball_pos, tray_pos, normal) -> bool:
+    """kernels/task_math.py ball_on_tray: gap to the top face along the normal within catch_gap, the centre not
+    below the face, inside the disc radius."""
+    d = np.asarray(ball_pos) - np.asarray(tray_pos)
+    h = float(d @ normal)
+    r = float(np.linalg.norm(d - h * np.asarray(normal)))
+    return h >= 0.0 and h - task.ball_radius <= task.catch_gap and r <= task.tray_radius
+
+
+def ball_stable(task: TaskConfig, on: bool, ball_vel, tray_vel) -> bool:
+    return (
+        on
+        and float(np.linalg.norm(ball_vel)) < task.stable_speed
+        and float(np.linalg.norm(np.asarray(ball_vel) - np.asarray(tray_vel))) < task.stable_rel_speed
+    )
+
+
+def flight_closest_approach(p0, v0, g, goal, horizon: float, grid: int = 64, refine: int = 24) -> float:
+    """kernels/task_math.py flight_closest_approach: the smallest |p0 + v0 t + g t²/2 - goal| for t in
+    [0, horizon], by the same grid and golden-section search, m."""
+    p0, v0, g, goal = (np.asarray(a, dtype=np.float64) for a in (p0, v0, g, goal))
+
+    def dist(t: float) -> float:
+        return float(np.linalg.norm(p0 + v0 * t + (0.5 * t * t) * g - goal))
+
+    dt = horizon / grid
+    ts = np.arange(grid + 1) * dt
+    path = p0 + ts[:, None] * v0 + (0.5 * ts * ts)[:, None] * g
+    ds = np.linalg.norm(path - goal, axis=1)
+    i = int(np.argmin(ds))
+    best, best_t = float(ds[i]), float(ts[i])
+    lo, hi = max(best_t - dt, 0.0), min(best_t + dt, horizon)
+    phi = 0.6180339887
+    a, b = hi - phi * (hi - lo), lo + phi * (hi - lo)
+    fa, fb = dist(a), dist(b)
+    for _ in range(refine):
+        if fa < fb:
+            hi, b, fb = b, a, fa
+            a = hi - phi * (hi - lo)
+            fa = dist(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + phi * (hi - lo)
+            fb = dist(b)
+    return min(best, fa, fb)
+
+
+class StageTracker:
+    """The stage machine of ``kernels/stages.py`` (update_stages / reset_stages) for one world, on the host,
+    with the same transitions, thresholds (TaskConfig) and counters. The throw back is judged as there; the
+    closest approach uses the runner's gravity (the nominal one on a robot: the simulator uses the world's
+    perturbed draw, a difference below 1 mm over the flight). After the throw (SUCCESS or FAILED, where the
+    simulator ends the episode) the stage stays TB and ``throw_result`` keeps the verdict (``ThrowResult``)."""
+
+    def __init__(self, task: TaskConfig, gravity=DEFAULT_GRAVITY):
+        self.task = task
+        self.gravity = np.asarray(gravity, dtype=np.float64)
+        self.reset(np.zeros(3))
+
+    def reset(self, ball_pos, start_stage: int = Stage.CATCH) -> None:
+        """As reset_stages: start in ``start_stage`` with the stages before it counted as completed."""
+        self.stage = int(start_stage)
+        self.hold = 0
+        self.hover_point = np.array(ball_pos, dtype=np.float64)
+        self.completed_mask = (1 << int(start_stage)) - 1
+        self.throw_result = ThrowResult.NONE
+        self.throw_miss = -1.0
+        self.reverted = False
+        self.completed = -1
+
+    def update(self, ball_pos, ball_vel, tray_pos, normal, tray_vel, target, launch_point, v_req, vreq_capped) -> int:
+        """One control step's transition (at most one); returns the new stage."""
+        task = self.task
+        pb = np.asarray(ball_pos, dtype=np.float64)
+        vb = np.asarray(ball_vel, dtype=np.float64)
+        on = ball_on_tray(task, pb, tray_pos, normal)
+        stable = ball_stable(task, on, vb, tray_vel)
+        s, hold = self.stage, self.hold
+        new_s, completed, reverted = s, -1, False
+        if self.throw_result != ThrowResult.NONE:  # thrown: the episode is over (the simulator resets here)
+            self.completed, self.reverted = -1, False
+            return s
+        if s == Stage.CATCH:
+            if on:
+                new_s, completed = Stage.STABILIZE, Stage.CATCH
+        elif s == Stage.STABILIZE:
+            if not on:
+                new_s, reverted = Stage.CATCH, True
+            elif stable:
+                new_s, completed = Stage.HOVER, Stage.STABILIZE
+                self.hover_point = pb.copy()
+                hold = 1
+        elif s == Stage.HOVER:
+            near = float(np.linalg.norm(pb - self.hover_point)) <= task.hover_radius
+            if (not on) or (not near) or ((not stable) and hold > 0):
+                new_s, reverted, hold = Stage.STABILIZE, True, 0
+            elif stable:
+                hold += 1
+                if hold >= task.hover_steps:
+                    new_s, completed, hold = Stage.MOVE_TO_TARGET, Stage.HOVER, 0
+        elif s == Stage.MOVE_TO_TARGET:
+            if not on:
+                new_s, reverted, hold = Stage.HOVER, True, 0
+            elif float(np.linalg.norm(pb - target)) <= task.target_radius:
+                new_s, completed = Stage.HOVER_AT_TARGET, Stage.MOVE_TO_TARGET
+                hold = 1 if stable else 0
+        elif s == Stage.HOVER_AT_TARGET:
+            near = float(np.linalg.norm(pb - target)) <= task.target_radius
+            if (not on) or (not near) or ((not stable) and hold > 0):
+                new_s, reverted, hold = Stage.MOVE_TO_TARGET, True, 0
+            elif stable:
+                hold += 1
+                if hold >= task.target_hover_steps:
+                    new_s, completed, hold = Stage.THROW_BACK, Stage.HOVER_AT_TARGET, 0
+        elif s == Stage.THROW_BACK and not on:
+            vr = np.asarray(v_req, dtype=np.float64)
+            self.throw_miss = flight_closest_approach(pb, vb, self.gravity, launch_point, task.throw_horizon)
+            at_release = float(np.linalg.norm(pb - np.asarray(task.release_point))) <= task.release_radius
+            fast_enough = float(np.linalg.norm(vb - vr)) < task.throw_speed_tolerance * float(np.linalg.norm(vr))
+            reaches = bool(vreq_capped) or self.throw_miss <= task.launch_radius
+            if at_release and fast_enough and reaches:
+                self.throw_result, completed = ThrowResult.SUCCESS, Stage.THROW_BACK
+            else:
+                self.throw_result = ThrowResult.FAILED
+        if completed >= 0:
+            self.completed_mask |= 1 << int(completed)
+        self.stage, self.hold = int(new_s), int(hold)
+        self.completed, self.reverted = int(completed), reverted
+        return self.stage
+
+
+# --- the observation (kernels/observations.py) -------------------------------------------------------------------
+
+
+def observation_goal(stage, target, hover_point):
+    """The point the ``target_minus_ball`` part measures from: the hover point in H, the target from MT on
+    (layout v2); None before H, where the part is zero. Batched: ``stage`` (N,) gives (N, 3) with zero rows
+    before H."""
+    stage = np.asarray(stage)
+    if stage.ndim == 0:
+        if stage < Stage.HOVER:
+            return None
+        goal = target if stage >= Stage.MOVE_TO_TARGET else hover_point
+        if goal is None:
+            raise ValueError("build_observation: stage H needs the hover point")
+        return np.asarray(goal, dtype=np.float64)
+    hover_point = np.zeros((len(stage), 3)) if hover_point is None else np.asarray(hover_point, dtype=np.float64)
+    goal = np.where((stage >= Stage.MOVE_TO_TARGET)[:, None], np.asarray(target, dtype=np.float64), hover_point)
+    return np.where((stage >= Stage.HOVER)[:, None], goal, 0.0)
+
+
+def build_observation(
+    *,
+    prev_action,
+    joint_pos,
+    joint_vel,
+    q_limit,
+    ball_pos,
+    tray_pos,
+    ball_vel,
+    tray_vel,
+    tray_quat,
+    target,
+    release_point,
+    v_req,
+    stage,
+    hover_point=None,
+) -> np.ndarray:
+    """The 52 values of ``kernels/observations.py`` compute_observations (without its training noise), float32:
+    each part times its scale, joint positions over the limits, the target part the hover point in H and the
+    target from MT on (zero in C and S), release / v_req parts zero before TB, non-finite values as 0.
+
+    One world (``stage`` an int, vectors (3,), joints (7,)) gives (52,); a batch (``stage`` (N,), arrays
+    (N, ...)) gives (N, 52). ``hover_point`` is needed in H."""
+    stage = np.asarray(stage)
+    batch = stage.shape
+    pb, vb = np.asarray(ball_pos, dtype=np.float64), np.asarray(ball_vel, dtype=np.float64)
+    obs = np.zeros((*batch, OBS_DIM), dtype=np.float64)
+
+    def put(name, value, active=True):
+        active = np.asarray(active)[..., None]
+        obs[..., OBS[name]] = np.where(active, np.asarray(value, dtype=np.float64) * OBS_SCALE[name], 0.0)
+
+    put("prev_action", prev_action)
+    put("joint_pos", np.asarray(joint_pos, dtype=np.float64) / np.asarray(q_limit))
+    put("joint_vel", joint_vel)
+    put("ball_pos", pb)
+    put("tray_pos", tray_pos)
+    put("ball_vel", vb)
+    put("tray_vel", tray_vel)
+    put("tray_quat", tray_quat)
+    goal = observation_goal(stage, target, hover_point)
+    if goal is not None:
+        put("target_minus_ball", goal - pb, stage >= Stage.HOVER)
+    throw_active = stage >= Stage.THROW_BACK
+    put("release_minus_ball", np.asarray(release_point, dtype=np.float64) - pb, throw_active)
+    put("vreq_minus_ball_vel", np.asarray(v_req, dtype=np.float64) - vb, throw_active)
+    put("stage_onehot", np.eye(NUM_STAGES)[stage])
+    obs[~np.isfinite(obs)] = 0.0
+    return obs.astype(np.float32)

@@ -1,0 +1,171 @@
+"""Checkpoints of a run: the format (the package docstring), atomic writes, compatibility with this code's
+observation layout and network, the policy for play / eval / export, resume, and the RNG state."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from nonprehensile.config import (
+    NonprehensileError,
+)
+from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
+from nonprehensile.ppo import ActorCritic, NetworkSpec, StageMLP
+
+CHECKPOINT_FORMAT = "nonprehensile-ppo"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(NonprehensileError):
+    """A checkpoint that is missing, unreadable or not ours."""
+
+
+class IncompatibleCheckpointError(CheckpointError):
+    """A checkpoint made for another observation layout or another network."""
+
+
+def save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` to a temporary file next to ``path``, then rename: a crash leaves the old file or the new
+    one, never half of one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json_atomic(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _describe(spec: NetworkSpec) -> str:
+    return f"stage embedding {spec.stage_embedding_size}, hidden {list(spec.hidden_sizes)}, {spec.activation}"
+
+
+def check_compatible(ckpt: dict, expected: NetworkSpec | None = None, source: str = "checkpoint") -> NetworkSpec:
+    """The checkpoint's network spec, after refusing another format, layout or (if given) network."""
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{source} is not a nonprehensile training checkpoint")
+    if int(ckpt.get("format_version", 0)) > CHECKPOINT_VERSION:
+        raise IncompatibleCheckpointError(
+            f"{source} has checkpoint format {ckpt.get('format_version')}; this code reads up to {CHECKPOINT_VERSION}"
+        )
+    layout = (ckpt.get("layout_version"), ckpt.get("obs_dim"), ckpt.get("action_dim"))
+    if layout != (LAYOUT_VERSION, OBS_DIM, ACTION_DIM):
+        raise IncompatibleCheckpointError(
+            f"{source} was made for observation layout {layout[0]} ({layout[1]} observations, {layout[2]} actions);"
+            f" this code uses layout {LAYOUT_VERSION} ({OBS_DIM} observations, {ACTION_DIM} actions)"
+        )
+    try:
+        spec = NetworkSpec.from_dict(ckpt["network"])
+    except (KeyError, TypeError) as e:
+        raise IncompatibleCheckpointError(f"{source} has no readable network record ({e})") from None
+    built = NetworkSpec(stage_embedding_size=spec.stage_embedding_size, hidden_sizes=spec.hidden_sizes)
+    if spec != built:
+        raise IncompatibleCheckpointError(f"{source} holds a network this code cannot build: {spec}")
+    if expected is not None and spec != expected:
+        raise IncompatibleCheckpointError(
+            f"{source} was made for another network ({_describe(spec)}); this run builds {_describe(expected)}"
+        )
+    return spec
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint on the CPU and check its format and layout; CheckpointError with one line otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch.load raises many kinds (pickle, zip, EOF, runtime) for a damaged file
+        # the kind of failure only: PyTorch's messages run to paragraphs (weights-only unpickling advice)
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint (damaged or not ours: {type(e).__name__})"
+        ) from None
+    check_compatible(ckpt, source=str(path))
+    return ckpt
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu") -> StageMLP:
+    """The actor of a checkpoint, in eval mode without gradients: ``actor(obs (N, 52)) -> mean action (N, 7)``
+    in (-1, 1), the deterministic policy for play, eval and export. IncompatibleCheckpointError for another
+    layout."""
+    ckpt = read_checkpoint(path)
+    spec = check_compatible(ckpt, source=str(path))
+    policy = ActorCritic(spec)
+    try:
+        policy.load_state_dict(ckpt["model"])
+    except (KeyError, RuntimeError) as e:
+        first = (str(e).strip().splitlines() or [""])[0][:160]
+        raise IncompatibleCheckpointError(f"{path}: weights do not fit the network ({first})") from None
+    actor = policy.actor.to(device).eval()
+    actor.requires_grad_(False)
+    return actor
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint with the highest iteration in ``run_dir/checkpoints`` (or ``run_dir`` itself)."""
+    best, best_it = None, -1
+    for folder in (run_dir / "checkpoints", run_dir):
+        for p in folder.glob("model_*.pt") if folder.is_dir() else ():
+            m = re.fullmatch(r"model_(\d+)\.pt", p.name)
+            if m and int(m.group(1)) > best_it:
+                best, best_it = p, int(m.group(1))
+    return best
+
+
+def rng_state() -> dict:
+    name, keys, pos, has_gauss, cached = np.random.get_state()  # noqa: NPY002
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else [],
+        "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)),
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    cuda = list(state.get("cuda", []))
+    if cuda and torch.cuda.is_available():
+        for i, s in enumerate(cuda[: torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(s, i)
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))  # noqa: NPY002
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002
+    torch.manual_seed(seed)
+
+
+def config_from_dict(cls, d: dict):
+    """A config dataclass from a checkpoint's dict; tuples come back as tuples, unknown keys are dropped."""
+    kwargs = {}
+    for f in fields(cls):
+        if f.name in d:
+            v = d[f.name]
+            kwargs[f.name] = tuple(v) if isinstance(v, list) else v
+    return cls(**kwargs)

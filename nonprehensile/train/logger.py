@@ -1,0 +1,214 @@
+"""What a run reports: episode statistics gathered on the device during the rollout, the env's cumulative
+counters, and the live console view (a table on a terminal, one line every few iterations in a log)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from nonprehensile.layout import STAGE_LABELS
+
+
+class EpisodeStats:
+    """Per-iteration statistics accumulated on the device (no host sync per step) and read with one sync.
+
+    Env info keys (0-dim tensors or numbers; others are ignored) are reduced by their prefix:
+    ``termination/*`` are counts, summed over the iteration; ``stage_reached/*`` and ``success`` are shares of the
+    episodes that finished at that step, averaged weighted by how many finished; anything else (``reward/*``) is
+    averaged over the steps."""
+
+    def __init__(self, num_envs: int, device: torch.device, vector_names: dict[str, tuple[str, ...]] | None = None):
+        self.device = device
+        self.vector_names = dict(vector_names or {})
+        self.ep_return = torch.zeros(num_envs, device=device)
+        self.ep_length = torch.zeros(num_envs, device=device)
+        self.totals = torch.zeros(4, device=device)  # finished episodes, their return, their length, step reward
+        # One accumulator per set of info keys (the set is the same at every step unless the env's info is
+        # partial), so a step costs a handful of kernel launches whatever the number of keys.
+        self.info: dict[tuple[str, ...], list[torch.Tensor]] = {}  # keys -> [weighted sums, weights, by-episode]
+        self.steps = 0
+
+    def step(self, reward: torch.Tensor, done: torch.Tensor, info: dict) -> None:
+        d = done.float()
+        finished = d.sum()
+        self.ep_return += reward
+        self.ep_length += 1.0
+        self.totals += torch.stack((finished, (self.ep_return * d).sum(), (self.ep_length * d).sum(), reward.mean()))
+        self.ep_return *= 1.0 - d
+        self.ep_length *= 1.0 - d
+        self.steps += 1
+
+        keys, tensors, numbers = [], [], []
+        for key, value in info.items():
+            if isinstance(value, torch.Tensor) and value.numel() == 1:
+                keys.append(key)
+                tensors.append(value.reshape(()).to(device=self.device, dtype=torch.float32))
+            elif isinstance(value, torch.Tensor) and key in self.vector_names:
+                # a vector of per-term values, named by the env (one tensor, one launch, whatever its length)
+                keys.extend(self.vector_names[key])
+                tensors.append(value.reshape(-1).to(device=self.device, dtype=torch.float32))
+        for key, value in info.items():
+            if isinstance(value, (int, float)):
+                keys.append(key)
+                numbers.append(float(value))
+        if not keys:
+            return
+        if numbers:
+            tensors.append(torch.tensor(numbers, device=self.device))
+        values = torch.cat([t.reshape(-1) for t in tensors]) if len(tensors) > 1 else tensors[0].reshape(-1)
+        values = torch.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
+        key_set = tuple(keys)
+        acc = self.info.get(key_set)
+        if acc is None:
+            by_episode = torch.tensor([_by_episode(k) for k in keys], device=self.device)
+            acc = self.info[key_set] = [torch.zeros_like(values), torch.zeros_like(values), by_episode]
+        weight = torch.where(acc[2], finished, 1.0)
+        acc[0] += values * weight
+        acc[1] += weight
+
+    def read(self) -> dict[str, float]:
+        """This iteration's statistics as floats (one device sync); resets the per-iteration sums."""
+        groups = list(self.info.items())
+        flat = torch.cat([self.totals, *[torch.cat(acc[:2]) for _, acc in groups]]).tolist()
+        finished, ret, length, step_reward = flat[:4]
+        out = {
+            "episode/finished": finished,
+            "train/mean_step_reward": step_reward / max(self.steps, 1),
+        }
+        if finished > 0:
+            out["episode/return"] = ret / finished
+            out["episode/length"] = length / finished
+        sums: dict[str, list[float]] = {}
+        pos = 4
+        for keys, _ in groups:
+            n = len(keys)
+            for i, key in enumerate(keys):
+                total = sums.setdefault(key, [0.0, 0.0])
+                total[0] += flat[pos + i]
+                total[1] += flat[pos + n + i]
+            pos += 2 * n
+        for key, (total, weight) in sums.items():
+            if key.startswith("termination/"):
+                out[key] = total
+            elif weight > 0:
+                out[key] = total / weight
+        self.totals.zero_()
+        self.info.clear()
+        self.steps = 0
+        return out
+
+
+class EnvCounters:
+    """Per-iteration episode statistics from an env's cumulative device counters (``env.episode_counters()``:
+    episode ends by cause, stages reached, throw-back closest approach), read with the same single sync."""
+
+    def __init__(self, env):
+        self.env = env
+        self.last: dict[str, torch.Tensor] | None = None
+        if hasattr(env, "episode_counters"):
+            self.last = {k: v.clone() for k, v in env.episode_counters().items()}
+
+    def read(self) -> dict[str, float]:
+        if self.last is None:
+            return {}
+        now = {k: v.clone() for k, v in self.env.episode_counters().items()}
+        delta = {k: (now[k] - self.last[k]).double().cpu().tolist() for k in now}
+        self.last = now
+        ends = delta["end_count"]
+        labels = self.env.end_count_labels
+        episodes = ends[labels.index("episodes")]
+        out: dict[str, float] = {}
+        for label, count in zip(labels, ends, strict=True):
+            if label not in ("episodes", "success", "time_out"):
+                out[f"termination/{label}"] = count
+        out["termination/time_out"] = ends[labels.index("time_out")]
+        if episodes > 0:
+            out["success"] = ends[labels.index("success")] / episodes
+            for label, count in zip(STAGE_LABELS, delta["reached"], strict=True):
+                out[f"stage_reached/{label}"] = count / episodes
+        if delta["throw_count"][0] > 0:
+            out["throw/closest_approach_m"] = delta["throw_miss_sum"][0] / delta["throw_count"][0]
+        pools = getattr(self.env, "solver_pools", None)
+        if "solver_peak" in now and pools:
+            # peaks since the start, as shares of the room: 1.0 means MuJoCo Warp dropped contacts or rows
+            contacts, rows = now["solver_peak"].double().cpu().tolist()
+            out["perf/contact_pool_peak"] = contacts / pools[0]
+            out["perf/constraint_rows_peak"] = rows / pools[1]
+        return out
+
+
+def _by_episode(key: str) -> bool:
+    """Info keys that are shares of the episodes finished at that step (averaged weighted by their number)."""
+    return key.startswith("stage_reached/") or key == "success"
+
+
+# --- the live view --------------------------------------------------------------------------------------------------
+
+
+def _fmt_eta(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def _fmt(stats: dict, key: str, fmt: str) -> str:
+    return format(stats[key], fmt) if key in stats else "–"
+
+
+class LiveView:
+    """A live table on a terminal; one line every ``print_interval`` iterations otherwise (a log file)."""
+
+    def __init__(self, console: Console | None, print_interval: int):
+        self.console, self.print_interval = console, print_interval
+        self.live: Live | None = None
+
+    def __enter__(self) -> LiveView | None:
+        if self.console is None:  # a rank other than 0
+            return None
+        if self.console.is_terminal:
+            self.live = Live(Table(), console=self.console, refresh_per_second=4)
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.live is not None:
+            self.live.__exit__(*exc)
+
+    def show(self, s: dict, final: bool = False) -> None:
+        stages = " ".join(f"{label} {_fmt(s, f'stage_reached/{label}', '.2f')}" for label in STAGE_LABELS)
+        rows = [
+            ("iteration", f"{s['iteration']}/{s['target_iterations']}"),
+            ("env steps/s", f"{s['perf/steps_per_s']:,.0f}"),
+            (
+                "mean reward",
+                f"{s['train/mean_step_reward']:.4f} per step, {_fmt(s, 'episode/return', '.2f')} per episode",
+            ),
+            ("stage reached", stages),
+            ("success", _fmt(s, "success", ".3f")),
+            ("entropy coef", f"{s['policy/entropy_coef']:.5f}"),
+            ("mean std", f"{s['policy/mean_std']:.3f}"),
+            ("learning rate", f"{s['policy/learning_rate']:.2e}"),
+            ("ETA", _fmt_eta(s["perf/eta_s"])),
+        ]
+        if s.get("robustness/skipped_updates", 0) or s.get("robustness/nonfinite_obs", 0):
+            rows.append(
+                (
+                    "non-finite",
+                    f"{s['robustness/skipped_updates']:.0f} updates skipped, "
+                    f"{s['robustness/nonfinite_obs']:.0f} obs zeroed",
+                )
+            )
+        if self.live is not None:
+            table = Table(show_header=False, box=None, padding=(0, 2))
+            table.add_column(style="bold")
+            table.add_column()
+            for row in rows:
+                table.add_row(*row)
+            self.live.update(table)
+        elif final or s["iteration"] % self.print_interval == 0:
+            self.console.print(" | ".join(f"{k} {v}" for k, v in rows), highlight=False, soft_wrap=True)

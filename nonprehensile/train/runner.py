@@ -1,0 +1,226 @@
+"""The training loop: ``Runner`` runs PPO on an env (the contract in ``nonprehensile.train``'s docstring) for
+one run folder: rollouts, updates, logging and checkpoints."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+
+import torch
+from rich.console import Console
+
+from nonprehensile import __version__
+from nonprehensile.config import (
+    PPOConfig,
+    RunnerConfig,
+)
+from nonprehensile.distributed import Distributed, merge_rank_stats
+from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
+from nonprehensile.ppo import PPO
+from nonprehensile.train.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    IncompatibleCheckpointError,
+    check_compatible,
+    read_checkpoint,
+    rng_state,
+    save_atomic,
+    set_rng_state,
+)
+from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
+from nonprehensile.train.signals import defer_sigint, sigint_sets_flag, sigterm_interrupts
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainResult:
+    run_dir: Path
+    checkpoint: Path
+    """The last checkpoint written."""
+    iteration: int
+    """Iterations completed."""
+    interrupted: bool
+    stats: dict
+    """The statistics of the last iteration."""
+
+
+class Runner:
+    """Runs PPO on an env that follows the contract in this module's docstring: rollouts, updates, logging and
+    checkpoints for one run folder. With several ranks (``dist``), each runs one on its own env; rank 0 alone
+    writes and prints, and ``env_steps`` counts the worlds of all ranks."""
+
+    def __init__(
+        self,
+        env,
+        ppo_cfg: PPOConfig,
+        runner_cfg: RunnerConfig,
+        run_dir: str | Path,
+        *,
+        run_info: dict | None = None,
+        console: Console | None = None,
+        dist: Distributed | None = None,
+    ):
+        runner_cfg.validate()
+        self.env = env
+        self.device = torch.device(env.device)
+        self.ppo_cfg, self.cfg = ppo_cfg, runner_cfg
+        self.run_dir = Path(run_dir)
+        self.run_info = dict(run_info or {})
+        self.dist = dist or Distributed()
+        self.console = console or Console(quiet=not self.dist.is_main)
+        self.algo = PPO(ppo_cfg, env.num_envs, self.device, self.dist)
+        self.iteration = 0
+        """Iterations completed."""
+        self.target_iterations = runner_cfg.num_iterations
+        self.env_steps = 0
+        self.resumed = False
+
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.run_dir / "checkpoints"
+
+    def checkpoint(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "layout_version": LAYOUT_VERSION,
+            "obs_dim": OBS_DIM,
+            "action_dim": ACTION_DIM,
+            "stage_labels": STAGE_LABELS,
+            "network": self.algo.spec.to_dict(),
+            **self.algo.state_dict(),
+            "iteration": self.iteration,
+            "target_iterations": self.target_iterations,
+            "env_steps": self.env_steps,
+            "ppo_config": asdict(self.ppo_cfg),
+            "runner_config": asdict(self.cfg),
+            "run": self.run_info,
+            "rng": rng_state(),
+            "saved_at": datetime.now().isoformat(timespec="seconds"),
+            "nonprehensile_version": __version__,
+        }
+
+    def save(self, path: str | Path | None = None) -> Path:
+        """Write a checkpoint (rank 0 only; every rank holds the same state) and return its path."""
+        path = Path(path) if path is not None else self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
+        if self.dist.is_main:
+            save_atomic(self.checkpoint(), path)
+        return path
+
+    def load(self, ckpt: dict | str | Path, *, restore_rng: bool = True) -> None:
+        """Restore model, optimizer, schedules, counters and (by default) the RNG states from a checkpoint;
+        IncompatibleCheckpointError if it was made for another layout or network."""
+        source = str(ckpt) if not isinstance(ckpt, dict) else "checkpoint"
+        if not isinstance(ckpt, dict):
+            ckpt = read_checkpoint(ckpt)
+        check_compatible(ckpt, self.algo.spec, source=source)
+        try:
+            self.algo.load_state_dict(ckpt)
+        except (KeyError, RuntimeError, ValueError) as e:
+            first = (str(e).strip().splitlines() or [""])[0][:160]
+            raise IncompatibleCheckpointError(f"{source}: state does not fit this network ({first})") from None
+        self.iteration = int(ckpt["iteration"])
+        self.target_iterations = int(ckpt.get("target_iterations", self.target_iterations))
+        self.env_steps = int(ckpt.get("env_steps", 0))
+        self.resumed = True
+        if restore_rng:
+            set_rng_state(ckpt["rng"])
+
+    def learn(self, num_iterations: int | None = None) -> TrainResult:
+        """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
+        resumed checkpoint's target). Ctrl-C or SIGTERM writes a checkpoint and returns with
+        ``interrupted=True`` (several ranks: at the end of the iteration it came in)."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        if num_iterations is not None:
+            self.target_iterations = num_iterations
+        start = self.iteration
+        env, algo, steps, dist = self.env, self.algo, self.ppo_cfg.steps_per_env, self.dist
+        dist.broadcast_module_(algo.policy)  # a no-op after a resume (every rank loaded the same checkpoint)
+        total_envs = sum(dist.all_gather(env.num_envs))
+        writer = None
+        if dist.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            writer = SummaryWriter(log_dir=str(self.run_dir), purge_step=start if self.resumed else None)
+        episode = EpisodeStats(env.num_envs, self.device, getattr(env, "info_vector_names", None))
+        counters = EnvCounters(env)
+        interrupted, last_saved, stats = False, None, {}
+        t_start = time.perf_counter()
+        sigint = sigint_sets_flag() if dist.enabled else contextlib.nullcontext([False])
+        try:
+            with (
+                sigterm_interrupts(),
+                sigint as stop,
+                LiveView(self.console if dist.is_main else None, self.cfg.print_interval) as display,
+            ):
+                obs = env.reset()
+                for it in range(start, self.target_iterations):
+                    t0 = time.perf_counter()
+                    algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
+                    with torch.inference_mode():
+                        for step in range(steps):
+                            actions = algo.act(obs)
+                            obs, reward, done, time_out, info = env.step(actions)
+                            algo.record(reward, done, time_out, info.get("final_obs"))
+                            episode.step(algo.storage.rewards[step], done, info)
+                        algo.compute_returns(obs)
+                    if self.device.type == "cuda":
+                        torch.cuda.synchronize(self.device)  # once per iteration, for honest timings
+                    t1 = time.perf_counter()
+                    with defer_sigint():  # an interrupt here saves after the update and its count
+                        losses = algo.update(it)
+                        self.iteration = it + 1
+                        self.env_steps += steps * total_envs
+                    t2 = time.perf_counter()
+                    done_here = self.iteration - start
+                    per_iteration = (time.perf_counter() - t_start) / done_here
+                    stats = {
+                        **episode.read(),
+                        **counters.read(),
+                        **losses,
+                        "perf/steps_per_s": steps * env.num_envs / max(t2 - t0, 1e-9),
+                        "perf/collection_s": t1 - t0,
+                        "perf/learn_s": t2 - t1,
+                        "perf/eta_s": per_iteration * (self.target_iterations - self.iteration),
+                        "perf/env_steps": float(self.env_steps),
+                    }
+                    if dist.enabled:
+                        gathered = dist.all_gather((stats, stop[0]))
+                        stats = merge_rank_stats([s for s, _ in gathered])
+                        interrupted = any(flag for _, flag in gathered)
+                    if writer is not None:
+                        for key, value in stats.items():
+                            if math.isfinite(value):
+                                writer.add_scalar(key, value, it)
+                    stats.update(iteration=self.iteration, target_iterations=self.target_iterations)
+                    if display is not None:
+                        display.show(stats, final=self.iteration == self.target_iterations)
+                    if (
+                        interrupted
+                        or self.iteration % self.cfg.save_interval == 0
+                        or self.iteration == self.target_iterations
+                    ):
+                        last_saved = self.save()
+                    if interrupted:
+                        break
+        except KeyboardInterrupt:
+            interrupted = True
+            last_saved = self.save()
+        finally:
+            if writer is not None:
+                writer.close()
+        if interrupted:
+            self.console.print(
+                f"interrupted at iteration {self.iteration}; checkpoint {last_saved}; "
+                f"resume with: nonprehensile train --resume {self.run_dir}",
+                highlight=False,
+                soft_wrap=True,
+            )
+        if last_saved is None:  # nothing to do (already at the target)
+            last_saved = self.save()
+        return TrainResult(
+            run_dir=self.run_dir, checkpoint=last_saved, iteration=self.iteration, interrupted=interrupted, stats=stats
+        )

@@ -1,0 +1,84 @@
+"""The host reference of the task (nonprehensile/task_np.py) on its own: the closest approach against brute
+force, one world against a batch, and that the deployment side imports neither Warp nor torch. The kernels are
+compared against it in test_observations.py, test_stages.py and test_deploy.py."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nonprehensile import task_np
+from nonprehensile.layout import OBS, Stage
+
+
+def _brute_force_closest_approach(p0, v0, g, goal, horizon: float, samples: int = 200_001) -> float:
+    t = np.linspace(0.0, horizon, samples)[:, None]
+    path = p0 + v0 * t + 0.5 * g * t**2
+    return float(np.min(np.linalg.norm(path - goal, axis=-1)))
+
+
+def test_closest_approach_matches_brute_force():
+    rng = np.random.default_rng(0)
+    g = np.array([0.0, 0.0, -9.81])
+    for _ in range(20):
+        p0, goal = rng.uniform(-1, 1, 3) + [0.5, 0, 1], rng.uniform(-3, 3, 3)
+        v0 = rng.normal(0.0, 3.0, 3)
+        got = task_np.flight_closest_approach(p0, v0, g, goal, 1.5)
+        assert got == pytest.approx(_brute_force_closest_approach(p0, v0, g, goal, 1.5), abs=1e-5)
+
+
+def _world(rng, n: int) -> dict:
+    return {
+        "prev_action": rng.uniform(-1, 1, (n, 7)),
+        "joint_pos": rng.uniform(-2, 2, (n, 7)),
+        "joint_vel": rng.normal(0, 1, (n, 7)),
+        "q_limit": np.full(7, 2.9),
+        "ball_pos": rng.normal(0, 1, (n, 3)),
+        "tray_pos": rng.normal(0, 1, (n, 3)),
+        "ball_vel": rng.normal(0, 1, (n, 3)),
+        "tray_vel": rng.normal(0, 1, (n, 3)),
+        "tray_quat": rng.normal(0, 1, (n, 4)),
+        "target": rng.normal(0, 1, (n, 3)),
+        "release_point": np.array([0.55, 0.0, 1.0]),
+        "v_req": rng.normal(0, 1, (n, 3)),
+        "hover_point": rng.normal(0, 1, (n, 3)),
+    }
+
+
+def test_one_world_equals_its_row_of_a_batch():
+    rng = np.random.default_rng(1)
+    n = 12
+    w = _world(rng, n)
+    stage = np.arange(n) % len(Stage)
+    batch = task_np.build_observation(stage=stage, **w)
+    shared = ("q_limit", "release_point")
+    for i in range(n):
+        one = {k: (v if k in shared else v[i]) for k, v in w.items()}
+        np.testing.assert_array_equal(task_np.build_observation(stage=int(stage[i]), **one), batch[i])
+    # the goal part: zero in C and S, the hover point in H, the target from MT on
+    goal = batch[:, OBS["target_minus_ball"]]
+    np.testing.assert_array_equal(goal[stage < Stage.HOVER], 0.0)
+    h = stage == Stage.HOVER
+    np.testing.assert_allclose(goal[h], (w["hover_point"] - w["ball_pos"])[h], rtol=1e-6)
+    later = stage >= Stage.MOVE_TO_TARGET
+    np.testing.assert_allclose(goal[later], (w["target"] - w["ball_pos"])[later], rtol=1e-6)
+
+
+def test_hover_stage_without_a_hover_point_is_refused():
+    w = {k: v[0] if v.ndim == 2 else v for k, v in _world(np.random.default_rng(2), 1).items()}
+    del w["hover_point"]
+    with pytest.raises(ValueError, match="hover point"):
+        task_np.build_observation(stage=int(Stage.HOVER), **w)
+    assert task_np.build_observation(stage=int(Stage.STABILIZE), **w).shape == (52,)
+
+
+def test_the_robot_side_imports_neither_warp_nor_torch():
+    code = (
+        "import sys, nonprehensile.deploy, nonprehensile.task_np; "
+        "print(sorted(m for m in ('warp', 'torch', 'newton') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
