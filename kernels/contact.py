@@ -26,7 +26,7 @@ touches (inelastic below ``min_impact_speed``), and the ball against the arm's l
 import warp as wp
 
 from .task_math import tray_normal
-from .world import WorldLayout, ball_state, tray_frame
+from .world import WorldKinematics, WorldLayout, ball_state, tray_frame
 
 CONTACT_ITERATIONS = wp.constant(4)
 """Fixed-point steps that find where (and when) the ball meets the disc within a physics step."""
@@ -103,20 +103,20 @@ def apply_ball_tray_impacts(
     body_f_out: wp.array(dtype=wp.spatial_vector),
     mjw_geom_friction_out: wp.array2d(dtype=wp.vec3),
 ):
-    w = wp.tid()
-    tb = w * layout.bodies_per_world + layout.tray_body
+    worldid = wp.tid()
+    tb = worldid * layout.bodies_per_world + layout.tray_body
     body_f_out[tb] = wp.spatial_vector(wp.vec3(0.0), wp.vec3(0.0))
-    mu = friction[w]
+    mu = friction[worldid]
     # MuJoCo's friction of the pair is the max of the two geoms; both get this world's value, or nearly none in
     # a step that the impact law resolves (below): MuJoCo's own contact then only keeps the ball out of the
     # tray, while its friction, acting on the sliding ball, would push it along the normal too.
     mu_solver = mu
 
-    x_tray, com, v_com, omega_tray = tray_frame(layout, body_q, body_qd, body_com, w)
+    x_tray, com, v_com, omega_tray = tray_frame(layout, body_q, body_qd, body_com, worldid)
     n = tray_normal(wp.transform_get_rotation(x_tray))
     p_s = wp.transform_get_translation(x_tray)
-    p_b, v_b, w_b = ball_state(layout, joint_q, joint_qd, w)
-    g = gravity[w]
+    p_b, v_b, w_b = ball_state(layout, joint_q, joint_qd, worldid)
+    g = gravity[worldid]
 
     # Contact with the nearest point of the disc: its face, or its rim for a ball over the edge. The rim's normal
     # turns as the ball approaches it, so the contact is found where the ball will be at the impact: a few
@@ -147,8 +147,8 @@ def apply_ball_tray_impacts(
 
     if hit:
         mu_solver = IMPACT_STEP_FRICTION
-        m = ball_mass[w]
-        e = restitution[w]
+        m = ball_mass[worldid]
+        e = restitution[worldid]
         # the state at the moment of impact: gravity has acted for t_hit
         v_hit = v_b + g * t_hit
         v_rel = v_hit - v_c
@@ -173,8 +173,8 @@ def apply_ball_tray_impacts(
         p_end = p_touch + v_post * rest + (0.5 * rest * rest) * g
         p_new = p_end - (v_new + g * p.dt) * p.dt
 
-        qo = w * layout.coords_per_world + layout.ball_coord
-        do = w * layout.dofs_per_world + layout.ball_dof
+        qo = worldid * layout.coords_per_world + layout.ball_coord
+        do = worldid * layout.dofs_per_world + layout.ball_dof
         for k in range(3):
             joint_q[qo + k] = p_new[k]
             joint_qd[do + k] = v_new[k]
@@ -182,10 +182,10 @@ def apply_ball_tray_impacts(
         force = -impulse / p.dt
         body_f_out[tb] = wp.spatial_vector(force, wp.cross(c - com, force))
 
-    fb = mjw_geom_friction_out[w, p.mjc_ball_geom]
-    ft = mjw_geom_friction_out[w, p.mjc_tray_geom]
-    mjw_geom_friction_out[w, p.mjc_ball_geom] = wp.vec3(mu_solver, fb[1], fb[2])
-    mjw_geom_friction_out[w, p.mjc_tray_geom] = wp.vec3(mu_solver, ft[1], ft[2])
+    fb = mjw_geom_friction_out[worldid, p.mjc_ball_geom]
+    ft = mjw_geom_friction_out[worldid, p.mjc_tray_geom]
+    mjw_geom_friction_out[worldid, p.mjc_ball_geom] = wp.vec3(mu_solver, fb[1], fb[2])
+    mjw_geom_friction_out[worldid, p.mjc_tray_geom] = wp.vec3(mu_solver, ft[1], ft[2])
 
 
 @wp.kernel
@@ -209,17 +209,28 @@ def read_world_state(
 ):
     """Copies the current state into fixed per-world buffers, so that the views PyTorch holds stay
     valid whichever of Newton's two State objects is current."""
-    w = wp.tid()
+    worldid = wp.tid()
     for i in range(7):
-        arm_q_out[w, i] = joint_q[w * layout.coords_per_world + i]
-        arm_qd_out[w, i] = joint_qd[w * layout.dofs_per_world + i]
-    x, com, v_com, omega = tray_frame(layout, body_q, body_qd, body_com, w)
+        arm_q_out[worldid, i] = joint_q[worldid * layout.coords_per_world + i]
+        arm_qd_out[worldid, i] = joint_qd[worldid * layout.dofs_per_world + i]
+    x, com, v_com, omega = tray_frame(layout, body_q, body_qd, body_com, worldid)
     p_s = wp.transform_get_translation(x)
-    tray_pos_out[w] = p_s
-    tray_quat_out[w] = wp.transform_get_rotation(x)
+    tray_pos_out[worldid] = p_s
+    tray_quat_out[worldid] = wp.transform_get_rotation(x)
     # body_qd holds the velocity of the centre of mass; the tray frame (top face centre) is offset from it
-    tray_vel_out[w] = v_com + wp.cross(omega, p_s - com)
-    tray_omega_out[w] = omega
-    p_b, v_b, w_b = ball_state(layout, joint_q, joint_qd, w)
-    ball_pos_out[w] = p_b
-    ball_vel_out[w] = v_b
+    tray_vel_out[worldid] = v_com + wp.cross(omega, p_s - com)
+    tray_omega_out[worldid] = omega
+    p_b, v_b, w_b = ball_state(layout, joint_q, joint_qd, worldid)
+    ball_pos_out[worldid] = p_b
+    ball_vel_out[worldid] = v_b
+
+
+def launch_read_world_state(layout: WorldLayout, state, body_com: wp.array, kin: WorldKinematics) -> None:
+    """Copy Newton's ``state`` (body_q, body_qd, joint_q, joint_qd) into ``kin``, one thread per world."""
+    wp.launch(
+        read_world_state,
+        dim=kin.ball_pos.shape[0],
+        inputs=[layout, state.body_q, state.body_qd, body_com, state.joint_q, state.joint_qd],
+        outputs=[kin.arm_q, kin.arm_qd, kin.tray_pos, kin.tray_quat, kin.tray_vel, kin.tray_omega, kin.ball_pos,
+                 kin.ball_vel],
+    )  # fmt: skip

@@ -14,6 +14,7 @@ with MuJoCo's own ``qM`` and ``qfrc_bias``.
 
 import warp as wp
 
+from .observations import advance_noise_counter
 from .world import WorldLayout
 
 mat73 = wp.types.matrix(shape=(7, 3), dtype=wp.float32)
@@ -126,31 +127,31 @@ def compute_joint_torques(
 ):
     """One physics step of the law for world ``tid``; ``set_target`` = 1 on the first physics step of a
     control step, where the target is taken from the action and the q of that moment."""
-    w = wp.tid()
+    worldid = wp.tid()
     q = vec7()
     qd = vec7()
     for i in range(7):
-        q[i] = joint_q[w * layout.coords_per_world + i]
-        qd[i] = joint_qd[w * layout.dofs_per_world + i]
+        q[i] = joint_q[worldid * layout.coords_per_world + i]
+        qd[i] = joint_qd[worldid * layout.dofs_per_world + i]
     # the target lives in a register: reading back what this kernel wrote would break its adjoint
     qt = vec7()
     for i in range(7):
         if set_target != 0:
             lim = p.target_fraction * p.q_limit[i]
-            a = wp.clamp(actions[w, i], -1.0, 1.0)
+            a = wp.clamp(actions[worldid, i], -1.0, 1.0)
             qt[i] = wp.clamp(q[i] + p.control_dt * a * p.action_scale, -lim, lim)
-            q_target_out[w, i] = qt[i]
+            q_target_out[worldid, i] = qt[i]
         else:
-            qt[i] = q_target_out[w, i]
+            qt[i] = q_target_out[worldid, i]
     qdd = vec7()
     for i in range(7):
         qdd[i] = p.stiffness[i] * (qt[i] - q[i]) - p.damping[i] * qd[i]
-    mass, g = eval_mass_and_gravity(p, q, gravity[w % gravity.shape[0]])
+    mass, g = eval_mass_and_gravity(p, q, gravity[worldid % gravity.shape[0]])
     tau = mass * qdd + g
     for i in range(7):
         t = wp.clamp(tau[i], -p.tau_limit[i], p.tau_limit[i])
-        joint_f_out[w * layout.dofs_per_world + i] = t
-        tau_out[w, i] = t
+        joint_f_out[worldid * layout.dofs_per_world + i] = t
+        tau_out[worldid, i] = t
 
 
 @wp.kernel
@@ -164,14 +165,14 @@ def eval_arm_dynamics(
     gravity_force_out: wp.array2d(dtype=wp.float32),
 ):
     """M(q) and g(q) for arbitrary joint positions (N, 7): for tests and tools."""
-    w = wp.tid()
+    worldid = wp.tid()
     q = vec7()
     for i in range(7):
-        q[i] = joint_q[w, i]
-    mass, g = eval_mass_and_gravity(p, q, gravity[w % gravity.shape[0]])
-    mass_out[w] = mass
+        q[i] = joint_q[worldid, i]
+    mass, g = eval_mass_and_gravity(p, q, gravity[worldid % gravity.shape[0]])
+    mass_out[worldid] = mass
     for i in range(7):
-        gravity_force_out[w, i] = g[i]
+        gravity_force_out[worldid, i] = g[i]
 
 
 @wp.kernel
@@ -191,15 +192,26 @@ def prepare_actions(
     add Gaussian action noise (std ``noise_std`` in action units; 0 disables; step t's draws come from a key
     hashed from (seed, counter), as the observation noise's), zero non-finite actions, clip to [-1, 1], and
     count the step in ``episode_step``."""
-    w, j = wp.tid()
-    prev_action_out[w, j] = action[w, j]
-    a = actions_in[w, j]
+    worldid, j = wp.tid()
+    prev_action_out[worldid, j] = action[worldid, j]
+    a = actions_in[worldid, j]
     if noise_std > 0.0:
-        rng = wp.rand_init(int(wp.rand_init(seed, counter[0])), w * 7 + j)
+        rng = wp.rand_init(int(wp.rand_init(seed, counter[0])), worldid * 7 + j)
         a = a + noise_std * wp.randn(rng)
     # non-finite actions are zeroed, not propagated into the physics
     if not wp.isfinite(a):
         a = 0.0
-    action[w, j] = wp.clamp(a, -1.0, 1.0)
+    action[worldid, j] = wp.clamp(a, -1.0, 1.0)
     if j == 0:
-        episode_step[w] = episode_step[w] + 1
+        episode_step[worldid] = episode_step[worldid] + 1
+
+
+def launch_prepare_actions(
+    actions_in: wp.array, noise_std: float, seed: int, noise_counter: wp.array, action: wp.array,
+    episode_step: wp.array, prev_action: wp.array,
+) -> None:  # fmt: skip
+    """``prepare_actions`` on every (world, joint), then the action noise's counter moves on (where noise is on)."""
+    wp.launch(prepare_actions, dim=action.shape, inputs=[actions_in, noise_std, seed, noise_counter],
+              outputs=[action, episode_step, prev_action])  # fmt: skip
+    if noise_std > 0.0:
+        wp.launch(advance_noise_counter, dim=1, inputs=[noise_counter])

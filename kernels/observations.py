@@ -8,7 +8,7 @@ it, then ``advance_noise_counter`` (one thread) moves the noise stream on.
 ``compute_observations`` in:
     params                     TaskParams (release_point)
     last_action (N, 7) float32 the action applied this step: the policy's "previous action" next step
-    joint_q, joint_qd (N, 7) float32
+    arm_q, arm_qd (N, 7) float32
     q_limit (7,) float32       symmetric position limits: joint_pos part = q / q_limit
     tray_pos, tray_quat, tray_vel, ball_pos, ball_vel, target, v_req (N,)   as for update_stages
     hover_point (N,) vec3      the stage machine's H reference (where S ended)
@@ -31,8 +31,9 @@ import warp as wp
 from nonprehensile.config import ObservationConfig
 from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
 
-from .stages import NUM_STAGES, STAGE_HOVER, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK
+from .stages import NUM_STAGES, STAGE_HOVER, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK, StageState
 from .task_math import TaskParams
+from .world import WorldKinematics
 
 O_PREV_ACTION = wp.constant(OBS["prev_action"].start)
 O_JOINT_POS = wp.constant(OBS["joint_pos"].start)
@@ -84,8 +85,8 @@ def compute_observations(
     # In:
     params: TaskParams,
     last_action: wp.array2d(dtype=wp.float32),
-    joint_q: wp.array2d(dtype=wp.float32),
-    joint_qd: wp.array2d(dtype=wp.float32),
+    arm_q: wp.array2d(dtype=wp.float32),
+    arm_qd: wp.array2d(dtype=wp.float32),
     q_limit: wp.array(dtype=wp.float32),
     tray_pos: wp.array(dtype=wp.vec3),
     tray_quat: wp.array(dtype=wp.quat),
@@ -106,8 +107,8 @@ def compute_observations(
 
     for j in range(JOINTS):
         obs_out[worldid, O_PREV_ACTION + j] = _finite_or_zero(last_action[worldid, j] * S_PREV_ACTION)
-        obs_out[worldid, O_JOINT_POS + j] = _finite_or_zero(joint_q[worldid, j] / q_limit[j] * S_JOINT_POS)
-        obs_out[worldid, O_JOINT_VEL + j] = _finite_or_zero(joint_qd[worldid, j] * S_JOINT_VEL)
+        obs_out[worldid, O_JOINT_POS + j] = _finite_or_zero(arm_q[worldid, j] / q_limit[j] * S_JOINT_POS)
+        obs_out[worldid, O_JOINT_VEL + j] = _finite_or_zero(arm_qd[worldid, j] * S_JOINT_VEL)
     _put3(obs_out, worldid, O_BALL_POS, pb, S_BALL_POS)
     _put3(obs_out, worldid, O_TRAY_POS, tray_pos[worldid], S_TRAY_POS)
     _put3(obs_out, worldid, O_BALL_VEL, vb, S_BALL_VEL)
@@ -175,3 +176,33 @@ def add_observation_noise(
 def advance_noise_counter(counter: wp.array(dtype=wp.int32)):
     """One thread: move a noise stream (observations or actions) on by one step."""
     counter[0] = counter[0] + 1
+
+
+# --- the launchers -----------------------------------------------------------------------------------------
+
+
+def launch_observations(
+    params: TaskParams,
+    last_action: wp.array,
+    kin: WorldKinematics,
+    q_limit: wp.array,
+    goals,
+    state: StageState,
+    obs: wp.array,
+    noise_std: wp.array | None = None,
+    noise_counter: wp.array | None = None,
+) -> None:
+    """``compute_observations`` into ``obs`` (N, 52), then, where ``noise_std`` is given, the observation noise
+    and the advance of its counter. ``goals``: target and v_req per world (``throws.ResetDraws``)."""
+    n = obs.shape[0]
+    wp.launch(
+        compute_observations,
+        dim=n,
+        inputs=[params, last_action, kin.arm_q, kin.arm_qd, q_limit, *kin.task_inputs(), goals.target, goals.v_req,
+                state.hover_point, state.stage],
+        outputs=[obs],
+    )  # fmt: skip
+    if noise_std is not None:
+        wp.launch(add_observation_noise, dim=n, inputs=[params, noise_std, state.stage, noise_counter],
+                  outputs=[obs])  # fmt: skip
+        wp.launch(advance_noise_counter, dim=1, inputs=[noise_counter])

@@ -8,11 +8,16 @@ buffers, which the impact law reads; it also writes MuJoCo's geom friction of ba
 scene's friction before every physics step (kernels/contact.py).
 """
 
+from __future__ import annotations
+
+from dataclasses import dataclass
+
 import warp as wp
 
 from .randomize import ResetParams, draw_target
-from .stages import STAGE_HOVER_AT_TARGET
+from .stages import STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import tray_normal
+from .terminations import NUM_END_COUNTS, EpisodeEnds
 from .world import WorldLayout, set_ball_state
 
 
@@ -50,42 +55,42 @@ def apply_world_resets(
     mjw_body_inertia: wp.array2d(dtype=wp.vec3),
     mjw_body_invweight0: wp.array2d(dtype=wp.vec2),
 ):
-    w = wp.tid()
-    flag = reset[w] != 0
-    world_mask_out[w] = flag
+    worldid = wp.tid()
+    flag = reset[worldid] != 0
+    world_mask_out[worldid] = flag
     if not flag:
         return
-    qo = w * layout.coords_per_world
-    do = w * layout.dofs_per_world
+    qo = worldid * layout.coords_per_world
+    do = worldid * layout.dofs_per_world
     for i in range(7):
-        joint_q_out[qo + i] = joint_q0[w, i]
+        joint_q_out[qo + i] = joint_q0[worldid, i]
         joint_qd_out[do + i] = 0.0
-        joint_target_out[w, i] = joint_q0[w, i]
-        action_out[w, i] = 0.0
-        prev_action_out[w, i] = 0.0
-    set_ball_state(layout, joint_q_out, joint_qd_out, w, ball_pos0[w], ball_vel0[w])
+        joint_target_out[worldid, i] = joint_q0[worldid, i]
+        action_out[worldid, i] = 0.0
+        prev_action_out[worldid, i] = 0.0
+    set_ball_state(layout, joint_q_out, joint_qd_out, worldid, ball_pos0[worldid], ball_vel0[worldid])
     bq = qo + layout.ball_coord
     joint_q_out[bq + 3] = 0.0
     joint_q_out[bq + 4] = 0.0
     joint_q_out[bq + 5] = 0.0
     joint_q_out[bq + 6] = 1.0
-    episode_step_out[w] = 0
+    episode_step_out[worldid] = 0
 
-    e = restitution_draw[w]
-    mu = friction_draw[w]
-    s = ball_mass_scale[w]
-    g = gravity_draw[w]
-    restitution_out[w] = e
-    friction_out[w] = mu
-    ball_mass_out[w] = nominal_ball_mass * s
-    gravity_out[w] = g
-    mjw_gravity[w] = g
+    e = restitution_draw[worldid]
+    mu = friction_draw[worldid]
+    s = ball_mass_scale[worldid]
+    g = gravity_draw[worldid]
+    restitution_out[worldid] = e
+    friction_out[worldid] = mu
+    ball_mass_out[worldid] = nominal_ball_mass * s
+    gravity_out[worldid] = g
+    mjw_gravity[worldid] = g
     # (MuJoCo's geom friction of ball and tray follows friction_out: the impact kernel writes it every step)
     # a free body: scaling its mass scales its inertia and inverse weights exactly
-    mjw_body_mass[w, mjc_ball_body] = nominal_ball_mass * s
-    mjw_body_subtreemass[w, mjc_ball_body] = nominal_ball_mass * s
-    mjw_body_inertia[w, mjc_ball_body] = nominal_ball_inertia * s
-    mjw_body_invweight0[w, mjc_ball_body] = nominal_ball_invweight / s
+    mjw_body_mass[worldid, mjc_ball_body] = nominal_ball_mass * s
+    mjw_body_subtreemass[worldid, mjc_ball_body] = nominal_ball_mass * s
+    mjw_body_inertia[worldid, mjc_ball_body] = nominal_ball_inertia * s
+    mjw_body_invweight0[worldid, mjc_ball_body] = nominal_ball_invweight / s
 
 
 @wp.kernel
@@ -104,17 +109,17 @@ def count_episode_ends(
 ):
     """For each episode that ends this step: which stages it reached (C always; stage k once stage k−1
     was completed) and, where the ball was thrown back, how close its flight came to the launch point."""
-    w = wp.tid()
-    if done[w] == 0:
+    worldid = wp.tid()
+    if done[worldid] == 0:
         return
-    last_throw_miss_out[w] = throw_miss[w]
-    mask = completed_mask[w]
+    last_throw_miss_out[worldid] = throw_miss[worldid]
+    mask = completed_mask[worldid]
     wp.atomic_add(reached_out, 0, 1)
     for k in range(1, num_stages):
         if (mask >> (k - 1)) & 1 != 0:
             wp.atomic_add(reached_out, k, 1)
-    if throw_miss[w] >= 0.0:
-        wp.atomic_add(throw_miss_sum_out, 0, throw_miss[w])
+    if throw_miss[worldid] >= 0.0:
+        wp.atomic_add(throw_miss_sum_out, 0, throw_miss[worldid])
         wp.atomic_add(throw_count_out, 0, 1)
 
 
@@ -142,22 +147,111 @@ def place_mid_task_starts(
     starts before it gets a new target if the drawn one (kept away from the catch point) lies within
     target_min_distance of where its ball actually starts, so that MT always asks for a move.
     Runs after forward kinematics of the reset pose (``body_q``)."""
-    w = wp.tid()
-    if reset[w] == 0:
+    worldid = wp.tid()
+    if reset[worldid] == 0:
         return
-    start_stage_out[w] = 0
+    start_stage_out[worldid] = 0
     if share <= 0.0:
         return
-    rng = wp.rand_init(seed + 104729, w + reset.shape[0] * reset_count[w])
+    rng = wp.rand_init(seed + 104729, worldid + reset.shape[0] * reset_count[worldid])
     if wp.randf(rng) >= share:
         return
     k = wp.min(int(wp.randf(rng) * float(start_choices.shape[0])), start_choices.shape[0] - 1)
     stage = start_choices[k]
-    start_stage_out[w] = stage
-    x = body_q[w * layout.bodies_per_world + layout.tray_body]
+    start_stage_out[worldid] = stage
+    x = body_q[worldid * layout.bodies_per_world + layout.tray_body]
     p = wp.transform_get_translation(x) + (ball_radius + 0.001) * tray_normal(wp.transform_get_rotation(x))
-    set_ball_state(layout, joint_q_out, joint_qd_out, w, p, wp.vec3(0.0))
+    set_ball_state(layout, joint_q_out, joint_qd_out, worldid, p, wp.vec3(0.0))
     if stage >= STAGE_HOVER_AT_TARGET:  # hover at the target, so the target is here
-        target_out[w] = p
-    elif wp.length(target_out[w] - p) < reset_params.target_min_distance:
-        target_out[w] = draw_target(reset_params, rng, p)
+        target_out[worldid] = p
+    elif wp.length(target_out[worldid] - p) < reset_params.target_min_distance:
+        target_out[worldid] = draw_target(reset_params, rng, p)
+
+
+# --- the episode counters and the launchers ----------------------------------------------------------------
+
+
+@dataclass
+class EpisodeCounters:
+    """Cumulative per-run statistics on the device (never cleared by the step; the logger reads differences)."""
+
+    end_count: wp.array
+    """(NUM_END_COUNTS,) int32, episode ends by cause (kernels/terminations.py END_COUNT_LABELS)."""
+    reached: wp.array
+    """(NUM_STAGES,) int32, ended episodes that reached each stage."""
+    throw_miss_sum: wp.array
+    """(1,) float32, sum of the thrown-back flights' closest approach to the launch point, m."""
+    throw_count: wp.array
+    """(1,) int32, ended episodes with a throw back."""
+    last_throw_miss: wp.array
+    """(N,) float32, each world's last ended episode's closest approach, m (−1: no throw)."""
+    solver_peak: wp.array
+    """(2,) int32, the most contacts of all worlds at once and the most constraint rows of a world
+    (kernels/world.py track_solver_pools)."""
+
+    @classmethod
+    def allocate(cls, num_worlds: int, num_stages: int, device=None) -> EpisodeCounters:
+        def ints(size):
+            return wp.zeros(size, dtype=wp.int32, device=device)
+
+        return cls(end_count=ints(NUM_END_COUNTS), reached=ints(num_stages),
+                   throw_miss_sum=wp.zeros(1, dtype=wp.float32, device=device), throw_count=ints(1),
+                   last_throw_miss=wp.full(num_worlds, -1.0, dtype=wp.float32, device=device),
+                   solver_peak=ints(2))  # fmt: skip
+
+
+def launch_count_episode_ends(
+    ends: EpisodeEnds, state: StageState, events: StageEvents, counters: EpisodeCounters
+) -> None:
+    wp.launch(
+        count_episode_ends,
+        dim=ends.done.shape[0],
+        inputs=[ends.done, state.completed_mask, events.throw_miss, counters.reached.shape[0]],
+        outputs=[counters.reached, counters.throw_miss_sum, counters.throw_count, counters.last_throw_miss],
+    )
+
+
+@dataclass
+class NominalBall:
+    """The ball's MuJoCo constants before the mass draw (the reset scales them with it)."""
+
+    mass: float
+    inertia: wp.vec3
+    invweight: wp.vec2
+    mjc_body: int
+    """The ball's body index in MuJoCo Warp's model."""
+
+
+def launch_apply_world_resets(
+    flags: wp.array, draws, ball: NominalBall, scene, prev_action: wp.array, episode_step: wp.array,
+    world_mask: wp.array,
+) -> None:  # fmt: skip
+    """``apply_world_resets`` for the worlds whose flag is set: the drawn state (``draws``:
+    ``throws.ResetDraws``) into the scene's Newton state and per-world buffers (``scene``:
+    ``nonprehensile.scene.Scene``) and into MuJoCo Warp's model."""
+    d, s, mjw = draws, scene.state_0, scene.solver.mjw_model
+    wp.launch(
+        apply_world_resets,
+        dim=flags.shape[0],
+        inputs=[flags, d.joint_q0, d.launch_point, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
+                d.gravity, ball.mass, ball.inertia, ball.invweight, scene.layout, ball.mjc_body],
+        outputs=[s.joint_q, s.joint_qd, scene.joint_target, scene.action, prev_action, episode_step,
+                 scene.restitution, scene.friction, scene.ball_mass, scene.gravity, world_mask, mjw.opt.gravity,
+                 mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
+    )  # fmt: skip
+
+
+def launch_place_mid_task_starts(
+    flags: wp.array, share: float, seed: int, sampler, start_choices: wp.array, scene, ball_radius: float,
+    start_stage: wp.array, draws,
+) -> None:  # fmt: skip
+    """``place_mid_task_starts`` after forward kinematics of the reset pose; ``sampler``:
+    ``throws.ResetSampler`` (its reset counter and parameters)."""
+    s = scene.state_0
+    wp.launch(
+        place_mid_task_starts,
+        dim=flags.shape[0],
+        inputs=[flags, share, seed, sampler.reset_count, start_choices, scene.layout, s.body_q, ball_radius,
+                sampler.params],
+        outputs=[start_stage, s.joint_q, s.joint_qd, draws.target],
+    )  # fmt: skip

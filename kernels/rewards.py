@@ -37,7 +37,7 @@ tray's linear velocity and normal; Z = +z (world up).
 ``compute_rewards`` in:
     params                     TaskParams (kernels/task_math.py)
     weights (NUM_STAGES, NUM_TERMS) float32   from ``make_reward_weights``
-    joint_q, joint_qd (N, 7) float32
+    arm_q, arm_qd (N, 7) float32
     qd_prev, qdd_prev (N, 7) float32   joint velocity and acceleration of the previous control step
                                        (kept by update_joint_history)
     q_limit, qd_limit (7,) float32     symmetric joint limits
@@ -62,15 +62,18 @@ event terms are piecewise constant).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import warp as wp
 
 from nonprehensile.config import ConfigError, RewardConfig
 from nonprehensile.layout import NUM_STAGES
 
-from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET
+from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import TaskParams, tray_normal
-from .terminations import CAUSE_NON_FINITE
+from .terminations import CAUSE_NON_FINITE, EpisodeEnds
+from .world import NUM_ARM_JOINTS, WorldKinematics
 
 # The stage × term weight table, the only place reward weights are typed (SPEC section 6, as amended by
 # "Progress must pay"). Rows are the terms in the kernel's order (the columns of reward_terms_out); the
@@ -277,8 +280,8 @@ def compute_rewards(
     # In:
     params: TaskParams,
     weights: wp.array2d(dtype=wp.float32),
-    joint_q: wp.array2d(dtype=wp.float32),
-    joint_qd: wp.array2d(dtype=wp.float32),
+    arm_q: wp.array2d(dtype=wp.float32),
+    arm_qd: wp.array2d(dtype=wp.float32),
     qd_prev: wp.array2d(dtype=wp.float32),
     qdd_prev: wp.array2d(dtype=wp.float32),
     q_limit: wp.array(dtype=wp.float32),
@@ -320,8 +323,8 @@ def compute_rewards(
     acc2 = wp.float32(0.0)
     jerk2 = wp.float32(0.0)
     for j in range(JOINTS):
-        q = joint_q[worldid, j]
-        qd = joint_qd[worldid, j]
+        q = arm_q[worldid, j]
+        qd = arm_qd[worldid, j]
         n_q += wp.where(wp.abs(q) >= params.penalty_joint_pos_fraction * q_limit[j], 1.0, 0.0)
         n_qd += wp.where(wp.abs(qd) >= params.penalty_joint_vel_fraction * qd_limit[j], 1.0, 0.0)
         a_now = _softshrink(action[worldid, j], params.softshrink)
@@ -392,7 +395,7 @@ def update_potentials(
 @wp.kernel(enable_backward=False)
 def update_joint_history(
     # In:
-    joint_qd: wp.array2d(dtype=wp.float32),
+    arm_qd: wp.array2d(dtype=wp.float32),
     qdd: wp.array2d(dtype=wp.float32),
     reset: wp.array(dtype=wp.int32),
     # Out:
@@ -404,8 +407,87 @@ def update_joint_history(
     (world, joint): a reset world starts from its new joint velocity with zero acceleration, so the first
     step of an episode has no spurious acceleration or jerk."""
     worldid, j = wp.tid()
-    qd_prev_out[worldid, j] = joint_qd[worldid, j]
+    qd_prev_out[worldid, j] = arm_qd[worldid, j]
     if reset[worldid] != 0:
         qdd_prev_out[worldid, j] = 0.0
     else:
         qdd_prev_out[worldid, j] = qdd[worldid, j]
+
+
+# --- per-world buffers and the launchers -------------------------------------------------------------------
+
+
+@dataclass
+class RewardBuffers:
+    """The reward's per-world buffers: this step's terms and reward (outputs), the potentials Φ(s) and Φ(s′),
+    and the joint history the acceleration and jerk costs difference against."""
+
+    reward_terms: wp.array
+    """(N, NUM_TERMS) float32, raw value of every term this step (names in TERM_NAMES)."""
+    reward: wp.array
+    """(N,) float32, this step's reward."""
+    phi: wp.array
+    """(N,) float32, Φ(s) of the state the step starts from."""
+    phi_next: wp.array
+    """(N,) float32, Φ(s′) (before the terminal zero)."""
+    qd_prev: wp.array
+    """(N, 7) float32, the previous step's joint velocity."""
+    qdd_prev: wp.array
+    """(N, 7) float32, the previous step's joint acceleration."""
+    qdd: wp.array
+    """(N, 7) float32, this step's joint acceleration."""
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> RewardBuffers:
+        def f32(*shape):
+            return wp.zeros(shape, dtype=wp.float32, device=device)
+
+        n, j = num_worlds, NUM_ARM_JOINTS
+        return cls(reward_terms=f32(n, NUM_TERMS), reward=f32(n), phi=f32(n), phi_next=f32(n), qd_prev=f32(n, j),
+                   qdd_prev=f32(n, j), qdd=f32(n, j))  # fmt: skip
+
+
+def launch_compute_rewards(
+    params: TaskParams,
+    weights: wp.array,
+    kin: WorldKinematics,
+    q_limit: wp.array,
+    qd_limit: wp.array,
+    action: wp.array,
+    prev_action: wp.array,
+    goals,
+    state: StageState,
+    events: StageEvents,
+    ends: EpisodeEnds,
+    buf: RewardBuffers,
+) -> None:
+    """``compute_rewards`` on every world. ``goals``: target and v_req per world (``throws.ResetDraws``)."""
+    wp.launch(
+        compute_rewards,
+        dim=buf.reward.shape[0],
+        inputs=[params, weights, kin.arm_q, kin.arm_qd, buf.qd_prev, buf.qdd_prev, q_limit, qd_limit, action,
+                prev_action, *kin.task_inputs(), goals.target, goals.v_req, state.stage, state.hold_steps,
+                events.stage_prev, events.completed, events.first_completion, events.reverted, ends.terminated,
+                ends.success, ends.cause, buf.phi],
+        outputs=[buf.reward_terms, buf.reward, buf.phi_next, buf.qdd],
+    )  # fmt: skip
+
+
+def launch_update_potentials(
+    params: TaskParams, weights: wp.array, reset: wp.array, kin: WorldKinematics, goals, state: StageState,
+    buf: RewardBuffers,
+) -> None:  # fmt: skip
+    """``update_potentials``: Φ(s) of the next step, recomputed for the worlds just reset."""
+    wp.launch(
+        update_potentials,
+        dim=buf.phi.shape[0],
+        inputs=[params, weights, reset, buf.phi_next, *kin.task_inputs(), goals.target, goals.v_req, state.stage,
+                state.hold_steps],
+        outputs=[buf.phi],
+    )  # fmt: skip
+
+
+def launch_update_joint_history(kin: WorldKinematics, reset: wp.array, buf: RewardBuffers) -> None:
+    """``update_joint_history``, one thread per (world, joint)."""
+    wp.launch(update_joint_history, dim=buf.qd_prev.shape, inputs=[kin.arm_qd, buf.qdd, reset],
+              outputs=[buf.qd_prev, buf.qdd_prev])  # fmt: skip

@@ -59,11 +59,14 @@ A ball that leaves the tray in MT drops one stage per step (MT → H → S → C
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import warp as wp
 
 from nonprehensile.layout import Stage, ThrowResult
 
 from .task_math import TaskParams, ball_on_tray, ball_stable, flight_closest_approach, tray_normal, world_gravity
+from .world import WorldKinematics
 
 # the ids of layout.Stage and layout.ThrowResult, as constants a kernel can read
 STAGE_CATCH = wp.constant(int(Stage.CATCH))
@@ -241,3 +244,79 @@ def reset_stages(
     frontier_out[worldid] = start_stage[worldid]
     frontier_steps_out[worldid] = 0
     throw_miss_out[worldid] = -1.0
+
+
+# --- per-world state and the launchers ---------------------------------------------------------------------
+
+
+def _ints(n: int, device, value: int = 0) -> wp.array:
+    return wp.full(n, value, dtype=wp.int32, device=device)
+
+
+@dataclass
+class StageState:
+    """The stage machine's state of every world (the module docstring's "in/out"): ``update_stages`` advances
+    it, ``reset_stages`` starts it."""
+
+    stage: wp.array
+    hold_steps: wp.array
+    hover_point: wp.array
+    completed_mask: wp.array
+    frontier: wp.array
+    frontier_steps: wp.array
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> StageState:
+        return cls(stage=_ints(num_worlds, device), hold_steps=_ints(num_worlds, device),
+                   hover_point=wp.zeros(num_worlds, dtype=wp.vec3, device=device),
+                   completed_mask=_ints(num_worlds, device), frontier=_ints(num_worlds, device),
+                   frontier_steps=_ints(num_worlds, device))  # fmt: skip
+
+
+@dataclass
+class StageEvents:
+    """What this step's ``update_stages`` did in every world (the module docstring's "out"), read by the
+    terminations and the rewards; rewritten every step, except ``throw_miss``, which ``reset_stages`` clears."""
+
+    stage_prev: wp.array
+    completed: wp.array
+    first_completion: wp.array
+    reverted: wp.array
+    throw_result: wp.array
+    throw_miss: wp.array
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> StageEvents:
+        return cls(stage_prev=_ints(num_worlds, device), completed=_ints(num_worlds, device, -1),
+                   first_completion=_ints(num_worlds, device), reverted=_ints(num_worlds, device),
+                   throw_result=_ints(num_worlds, device),
+                   throw_miss=wp.full(num_worlds, -1.0, dtype=wp.float32, device=device))  # fmt: skip
+
+
+def launch_update_stages(
+    params: TaskParams, kin: WorldKinematics, goals, gravity: wp.array, state: StageState, events: StageEvents
+) -> None:
+    """``update_stages`` on every world. ``goals``: the per-world task (``throws.ResetDraws``: target,
+    launch_point, v_req, v_req_capped)."""
+    wp.launch(
+        update_stages,
+        dim=state.stage.shape[0],
+        inputs=[params, *kin.task_inputs(), goals.target, goals.launch_point, goals.v_req, goals.v_req_capped,
+                gravity, state.stage, state.hold_steps, state.hover_point, state.completed_mask, state.frontier,
+                state.frontier_steps],
+        outputs=[events.stage_prev, events.completed, events.first_completion, events.reverted,
+                 events.throw_result, events.throw_miss],
+    )  # fmt: skip
+
+
+def launch_reset_stages(
+    flags: wp.array, ball_pos: wp.array, start_stage: wp.array, state: StageState, events: StageEvents
+) -> None:
+    """``reset_stages`` for the worlds whose flag is set."""
+    wp.launch(
+        reset_stages,
+        dim=state.stage.shape[0],
+        inputs=[flags, ball_pos, start_stage],
+        outputs=[state.stage, state.hold_steps, state.hover_point, state.completed_mask, state.frontier,
+                 state.frontier_steps, events.throw_miss],
+    )  # fmt: skip

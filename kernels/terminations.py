@@ -5,7 +5,7 @@ in kernels/stages.py). Flags are int32 0/1.
 
 ``evaluate_terminations`` in:
     params                       TaskParams (kernels/task_math.py)
-    joint_q, joint_qd (N, 7) float32   rad, rad/s
+    arm_q, arm_qd (N, 7) float32   rad, rad/s
     q_limit, qd_limit (7,) float32     symmetric joint position (|q| ≤ q_limit) and velocity limits
     tray_pos, tray_quat, tray_vel, ball_pos, ball_vel (N,)   as for update_stages
     stage (N,) int32             stage after this step's update
@@ -25,7 +25,7 @@ out:
                                  cause, [END_COUNT_SUCCESS] successes, [END_COUNT_TIME_OUT] time-outs
 
 Causes, checked in this order, the first that holds is recorded:
-    NON_FINITE         any NaN/inf in joint_q, joint_qd or the tray and ball states
+    NON_FINITE         any NaN/inf in arm_q, arm_qd or the tray and ball states
     JOINT_POS_LIMIT    |q_j| ≥ term_joint_pos_fraction · q_limit_j for some joint
     JOINT_VEL_LIMIT    |qd_j| ≥ term_joint_vel_fraction · qd_limit_j for some joint
     TRAY_TOO_LOW       tray_pos.z < min_tray_height
@@ -45,12 +45,14 @@ A termination outranks a success at the same step; both outrank the time-out.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import IntEnum
 
 import warp as wp
 
-from .stages import STAGE_CATCH, STAGE_STABILIZE, THROW_FAILED, THROW_SUCCESS
+from .stages import STAGE_CATCH, STAGE_STABILIZE, THROW_FAILED, THROW_SUCCESS, StageEvents, StageState
 from .task_math import TaskParams, ball_height, ball_radial, tray_normal
+from .world import WorldKinematics
 
 
 class Termination(IntEnum):
@@ -101,8 +103,8 @@ JOINTS = wp.constant(7)
 def evaluate_terminations(
     # In:
     params: TaskParams,
-    joint_q: wp.array2d(dtype=wp.float32),
-    joint_qd: wp.array2d(dtype=wp.float32),
+    arm_q: wp.array2d(dtype=wp.float32),
+    arm_qd: wp.array2d(dtype=wp.float32),
     q_limit: wp.array(dtype=wp.float32),
     qd_limit: wp.array(dtype=wp.float32),
     tray_pos: wp.array(dtype=wp.vec3),
@@ -135,8 +137,8 @@ def evaluate_terminations(
     q_out = False
     qd_out = False
     for j in range(JOINTS):
-        q = joint_q[worldid, j]
-        qd = joint_qd[worldid, j]
+        q = arm_q[worldid, j]
+        qd = arm_qd[worldid, j]
         finite = finite and wp.isfinite(q) and wp.isfinite(qd)
         q_out = q_out or wp.abs(q) >= params.term_joint_pos_fraction * q_limit[j]
         qd_out = qd_out or wp.abs(qd) >= params.term_joint_vel_fraction * qd_limit[j]
@@ -187,3 +189,46 @@ def evaluate_terminations(
         wp.atomic_add(end_count_out, END_COUNT_SUCCESS, 1)
     if time_out != 0:
         wp.atomic_add(end_count_out, END_COUNT_TIME_OUT, 1)
+
+
+# --- per-world state and the launcher ----------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeEnds:
+    """How each world's episode ends this step (the module docstring's "out", ``end_count_out`` aside), int32
+    flags; rewritten every step. ``done`` selects the worlds the env resets."""
+
+    cause: wp.array
+    terminated: wp.array
+    time_out: wp.array
+    success: wp.array
+    done: wp.array
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> EpisodeEnds:
+        def ints():
+            return wp.zeros(num_worlds, dtype=wp.int32, device=device)
+
+        return cls(cause=ints(), terminated=ints(), time_out=ints(), success=ints(), done=ints())
+
+
+def launch_evaluate_terminations(
+    params: TaskParams,
+    kin: WorldKinematics,
+    q_limit: wp.array,
+    qd_limit: wp.array,
+    state: StageState,
+    events: StageEvents,
+    episode_step: wp.array,
+    ends: EpisodeEnds,
+    end_count: wp.array,
+) -> None:
+    """``evaluate_terminations`` on every world; ``end_count`` (NUM_END_COUNTS,) accumulates."""
+    wp.launch(
+        evaluate_terminations,
+        dim=ends.done.shape[0],
+        inputs=[params, kin.arm_q, kin.arm_qd, q_limit, qd_limit, *kin.task_inputs(), state.stage,
+                events.stage_prev, events.throw_result, state.frontier, state.frontier_steps, episode_step],
+        outputs=[ends.cause, ends.terminated, ends.time_out, ends.success, ends.done, end_count],
+    )  # fmt: skip

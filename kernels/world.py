@@ -1,6 +1,55 @@
-"""Where each world's quantities sit in Newton's flat state arrays, named once for every kernel."""
+"""Where each world's quantities sit in Newton's flat state arrays, named once for every kernel, and the
+per-world read-out of that state (``WorldKinematics``) that the task kernels take."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
 
 import warp as wp
+
+NUM_ARM_JOINTS = 7
+"""Joints of the arm (both iiwa models); the first entries of each world's ``joint_q`` and ``joint_qd``."""
+
+
+@dataclass
+class WorldKinematics:
+    """Each world's arm, tray and ball after the last control step, world frame, SI: what ``read_world_state``
+    (kernels/contact.py) copies out of Newton's state into fixed buffers, so that views of them stay valid
+    whichever of Newton's two State objects is current. The task kernels (stages, terminations, rewards,
+    observations) read these."""
+
+    arm_q: wp.array
+    """(N, 7) float32, joint positions, rad (Newton's ``joint_q`` is the flat array of all coordinates)."""
+    arm_qd: wp.array
+    """(N, 7) float32, joint velocities, rad/s."""
+    tray_pos: wp.array
+    """(N,) vec3, the tray frame's origin (the top face's centre), m."""
+    tray_quat: wp.array
+    """(N,) quat (x, y, z, w), the tray frame; its +z is the top face's normal."""
+    tray_vel: wp.array
+    """(N,) vec3, velocity of the tray frame's origin (not of the centre of mass), m/s."""
+    tray_omega: wp.array
+    """(N,) vec3, the tray's angular velocity, rad/s."""
+    ball_pos: wp.array
+    """(N,) vec3, the ball's centre, m."""
+    ball_vel: wp.array
+    """(N,) vec3, m/s."""
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> WorldKinematics:
+        def joints():
+            return wp.zeros((num_worlds, NUM_ARM_JOINTS), dtype=wp.float32, device=device)
+
+        def vectors():
+            return wp.zeros(num_worlds, dtype=wp.vec3, device=device)
+
+        return cls(arm_q=joints(), arm_qd=joints(), tray_pos=vectors(),
+                   tray_quat=wp.zeros(num_worlds, dtype=wp.quat, device=device), tray_vel=vectors(),
+                   tray_omega=vectors(), ball_pos=vectors(), ball_vel=vectors())  # fmt: skip
+
+    def task_inputs(self) -> list[wp.array]:
+        """The tray and ball arguments of the task kernels, in their order."""
+        return [self.tray_pos, self.tray_quat, self.tray_vel, self.ball_pos, self.ball_vel]
 
 
 @wp.struct
@@ -75,7 +124,13 @@ def track_solver_pools(
 ):
     """One thread per world, after the solver: the most contacts MuJoCo Warp held at once (all worlds share one
     pool; a full pool drops contacts) and the most constraint rows of any world, since the buffer was zeroed."""
-    w = wp.tid()
-    if w == 0:
+    worldid = wp.tid()
+    if worldid == 0:
         wp.atomic_max(peak, 0, nacon[0])
-    wp.atomic_max(peak, 1, nefc[w])
+    wp.atomic_max(peak, 1, nefc[worldid])
+
+
+def launch_track_solver_pools(mjw_data, peak: wp.array) -> None:
+    """``track_solver_pools`` after the solver's step (``mjw_data``: MuJoCo Warp's Data, its nacon and nefc)."""
+    wp.launch(track_solver_pools, dim=mjw_data.nefc.shape[0], inputs=[mjw_data.nacon, mjw_data.nefc],
+              outputs=[peak])  # fmt: skip

@@ -94,10 +94,10 @@ class DeploySimActor:
     def __call__(self, obs_unused):
         torch, env, n = self.torch, self.env, self.n
         v = env.scene.views
-        q_true = v.joint_pos.cpu().numpy().astype(np.float64)
+        q_true = v.arm_q.cpu().numpy().astype(np.float64)
         ball_true = v.ball_pos.cpu().numpy().astype(np.float64)
         ball_vel_true = v.ball_vel.cpu().numpy().astype(np.float64)
-        qd_true = v.joint_vel.cpu().numpy().astype(np.float64)
+        qd_true = v.arm_qd.cpu().numpy().astype(np.float64)
         tray_vel_true = v.tray_vel.cpu().numpy().astype(np.float64)
         sim_stage = env.stage_t.cpu().numpy()
         step = env.episode_step_t.cpu().numpy()

@@ -116,6 +116,23 @@ def training_config(robot: str = "iiwa7", *, mid_task_share: float = 0.0, gamma:
 
 
 class Env:
+    """N worlds of the task (the module docstring has the contract). What tools read between steps, all on the
+    device, one row per world:
+
+        scene.kin    WorldKinematics (kernels/world.py): arm, tray and ball after the step
+        scene.views  the same as torch views, with the action, joint targets and torques
+        draws        throws.ResetDraws: the episode's draws (launch point, target, v_req, physics)
+        stages       StageState (kernels/stages.py): stage, hold count, hover point, completed stages
+        events       StageEvents: this step's completion, reversion and throw result
+        ends         EpisodeEnds (kernels/terminations.py): cause, terminated, time-out, success, done
+        rewards      RewardBuffers (kernels/rewards.py): this step's terms and reward, Φ
+        counters     EpisodeCounters (kernels/reset.py): cumulative ends, stages reached, throws
+
+    and as torch views: ``stage_t``, ``cause_t``, ``success_t``, ``throw_miss_t``, ``last_throw_miss_t``,
+    ``target_t``, ``launch_point_t``, ``v_req_t``, ``episode_step_t``. Worlds that end in a step are reset
+    inside it: ``events`` and ``ends`` still describe the ending step, ``stages`` and ``scene.kin`` the new
+    episode."""
+
     def __init__(self, num_envs: int, device: str | None = None, seed: int = 0, config: EnvConfig | None = None):
         self.cfg = cfg = config or EnvConfig()
         cfg.validate()
@@ -169,73 +186,47 @@ class Env:
         self.start_stage = zeros_i()
         self.start_choices = wp.array(np.asarray(cfg.mid_task_stages, np.int32), dtype=wp.int32)
 
-        # task state
+        # task state (kernels/stages.py, terminations.py, rewards.py, reset.py)
         self.actions_in = wp.zeros((n, ACTION_DIM), dtype=wp.float32)
         self.prev_action = wp.zeros((n, ACTION_DIM), dtype=wp.float32)
         self.episode_step = zeros_i()
-        self.stage = zeros_i()
-        self.hold_steps = zeros_i()
-        self.hover_point = wp.zeros(n, dtype=wp.vec3)
-        self.completed_mask = zeros_i()
-        self.frontier = zeros_i()
-        self.frontier_steps = zeros_i()
-        self.stage_prev = zeros_i()
-        self.completed = zeros_i()
-        self.first_completion = zeros_i()
-        self.reverted = zeros_i()
-        self.throw_result = zeros_i()
-        self.throw_miss = wp.full(n, -1.0, dtype=wp.float32)
-        self.cause = zeros_i()
-        self.terminated = zeros_i()
-        self.time_out = zeros_i()
-        self.success = zeros_i()
-        self.done = zeros_i()
-        self.qd_prev = wp.zeros((n, 7), dtype=wp.float32)
-        self.qdd_prev = wp.zeros((n, 7), dtype=wp.float32)
-        self.qdd = wp.zeros((n, 7), dtype=wp.float32)
-        self.reward_terms = wp.zeros((n, reward_k.NUM_TERMS), dtype=wp.float32)
-        self.reward = wp.zeros(n, dtype=wp.float32)
-        self.phi = wp.zeros(n, dtype=wp.float32)
-        self.phi_next = wp.zeros(n, dtype=wp.float32)
+        self.stages = stage_k.StageState.allocate(n)
+        self.events = stage_k.StageEvents.allocate(n)
+        self.ends = term_k.EpisodeEnds.allocate(n)
+        self.rewards = reward_k.RewardBuffers.allocate(n)
         self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
         self.noise_counter = zeros_i(1)
         self.action_noise_counter = zeros_i(1)
         self.obs_noise_std = wp.array(obs_k.noise_std_per_value(cfg.observation, q_lim), dtype=wp.float32)
         self.obs_noise_on = bool(np.any(self.obs_noise_std.numpy() > 0.0))
-        # cumulative episode statistics
-        self.end_count = zeros_i(term_k.NUM_END_COUNTS)
-        self.reached_count = zeros_i(NUM_STAGES)
-        self.throw_miss_sum = wp.zeros(1, dtype=wp.float32)
-        self.throw_count = zeros_i(1)
-        self.last_throw_miss = wp.full(n, -1.0, dtype=wp.float32)
-        self.solver_peak = zeros_i(2)
+        self.counters = reset_k.EpisodeCounters.allocate(n, NUM_STAGES)
         mjd = sc.solver.mjw_data
         self.solver_pools = (int(mjd.naconmax), int(mjd.njmax))
         """(contacts of all worlds, constraint rows per world) that MuJoCo Warp has room for."""
 
         # the ball's nominal MuJoCo constants (the reset scales them with the drawn mass)
-        self.mjw = sc.solver.mjw_model
-        self.mjc_ball_body = sc.mjc_ball_body
-        self.ball_inertia0 = wp.vec3(*self.mjw.body_inertia.numpy()[0, self.mjc_ball_body])
-        self.ball_invweight0 = wp.vec2(*self.mjw.body_invweight0.numpy()[0, self.mjc_ball_body])
-        self.ball_mass0 = float(sc.model.body_mass.numpy()[sc.ball_body])
+        mjw = sc.solver.mjw_model
+        self.ball0 = reset_k.NominalBall(
+            mass=float(sc.model.body_mass.numpy()[sc.ball_body]),
+            inertia=wp.vec3(*mjw.body_inertia.numpy()[0, sc.mjc_ball_body]),
+            invweight=wp.vec2(*mjw.body_invweight0.numpy()[0, sc.mjc_ball_body]),
+            mjc_body=sc.mjc_ball_body,
+        )
 
         t = wp.to_torch
         self._obs_t = t(self.obs)
-        self._reward_t = t(self.reward)
-        self._done_t = t(self.done)
-        self._time_out_t = t(self.time_out)
+        self._reward_t = t(self.rewards.reward)
+        self._done_t = t(self.ends.done)
+        self._time_out_t = t(self.ends.time_out)
         self._actions_in_t = t(self.actions_in)
-        self._reward_terms_t = t(self.reward_terms)
-        self.stage_t = t(self.stage)
-        self.cause_t = t(self.cause)
-        self.success_t = t(self.success)
-        self.throw_miss_t = t(self.throw_miss)
-        self.last_throw_miss_t = t(self.last_throw_miss)
-        """(N,) closest approach of the thrown-back flight to the launch point in each world's last finished
-        episode, m (−1: no throw); ``throw_miss_t`` is the live value, cleared when the world resets."""
+        self._reward_terms_t = t(self.rewards.reward_terms)
+        self.stage_t = t(self.stages.stage)
+        self.cause_t = t(self.ends.cause)
+        self.success_t = t(self.ends.success)
+        self.throw_miss_t = t(self.events.throw_miss)
+        self.last_throw_miss_t = t(self.counters.last_throw_miss)
         self.target_t = t(self.draws.target)
-        self.launch_point_t = t(self.draws.ball_pos)
+        self.launch_point_t = t(self.draws.launch_point)
         self.v_req_t = t(self.draws.v_req)
         self.episode_step_t = t(self.episode_step)
 
@@ -243,107 +234,43 @@ class Env:
 
     def _reset_worlds(self, flags: wp.array) -> None:
         """Draw, write and settle the worlds whose flag is set (launches only)."""
-        sc, n = self.scene, self.num_envs
-        self.sampler.launch(flags, self.draws)
-        d = self.draws
-        mjw, s = self.mjw, sc.state_0
-        wp.launch(
-            reset_k.apply_world_resets,
-            dim=n,
-            inputs=[flags, d.joint_q0, d.ball_pos, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
-                    d.gravity, self.ball_mass0, self.ball_inertia0, self.ball_invweight0, sc.layout,
-                    self.mjc_ball_body],
-            outputs=[s.joint_q, s.joint_qd, sc.joint_target, sc.action, self.prev_action, self.episode_step,
-                     sc.restitution, sc.friction, sc.ball_mass, sc.gravity, self.world_mask, mjw.opt.gravity,
-                     mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
-        )  # fmt: skip
-        newton.eval_fk(sc.model, s.joint_q, s.joint_qd, s)
-        wp.launch(
-            reset_k.place_mid_task_starts,
-            dim=n,
-            inputs=[flags, self.cfg.mid_task_share, self.seed, self.sampler.reset_count, self.start_choices,
-                    sc.layout, s.body_q, self.cfg.task.ball_radius, self.sampler.params],
-            outputs=[self.start_stage, s.joint_q, s.joint_qd, d.target],
-        )  # fmt: skip
-        sc.solver.reset(s, self.world_mask, flags=newton.StateFlags.NONE)
-        sc.read_state()
-        wp.launch(
-            stage_k.reset_stages,
-            dim=n,
-            inputs=[flags, sc.ball_pos, self.start_stage],
-            outputs=[self.stage, self.hold_steps, self.hover_point, self.completed_mask, self.frontier,
-                     self.frontier_steps, self.throw_miss],
-        )  # fmt: skip
-
-    def _task_inputs(self) -> list:
         sc = self.scene
-        return [sc.tray_pos, sc.tray_quat, sc.tray_vel, sc.ball_pos, sc.ball_vel]
+        self.sampler.launch(flags, self.draws)
+        reset_k.launch_apply_world_resets(flags, self.draws, self.ball0, sc, self.prev_action, self.episode_step,
+                                          self.world_mask)  # fmt: skip
+        newton.eval_fk(sc.model, sc.state_0.joint_q, sc.state_0.joint_qd, sc.state_0)
+        reset_k.launch_place_mid_task_starts(flags, self.cfg.mid_task_share, self.seed, self.sampler,
+                                             self.start_choices, sc, self.cfg.task.ball_radius, self.start_stage,
+                                             self.draws)  # fmt: skip
+        sc.solver.reset(sc.state_0, self.world_mask, flags=newton.StateFlags.NONE)
+        sc.read_state()
+        stage_k.launch_reset_stages(flags, sc.kin.ball_pos, self.start_stage, self.stages, self.events)
 
     def _observe(self, reset_flags: wp.array) -> None:
-        sc, n = self.scene, self.num_envs
-        wp.launch(reward_k.update_joint_history, dim=(n, 7), inputs=[sc.joint_vel, self.qdd, reset_flags],
-                  outputs=[self.qd_prev, self.qdd_prev])  # fmt: skip
-        wp.launch(reward_k.update_potentials, dim=n,
-                  inputs=[self.params, self.weights, reset_flags, self.phi_next, *self._task_inputs(),
-                          self.draws.target, self.draws.v_req, self.stage, self.hold_steps],
-                  outputs=[self.phi])  # fmt: skip
-        wp.launch(
-            obs_k.compute_observations,
-            dim=n,
-            inputs=[self.params, sc.action, sc.joint_pos, sc.joint_vel, self.q_limit, *self._task_inputs(),
-                    self.draws.target, self.draws.v_req, self.hover_point, self.stage],
-            outputs=[self.obs],
-        )  # fmt: skip
-        if self.obs_noise_on:
-            wp.launch(obs_k.add_observation_noise, dim=n,
-                      inputs=[self.params, self.obs_noise_std, self.stage, self.noise_counter],
-                      outputs=[self.obs])  # fmt: skip
-            wp.launch(obs_k.advance_noise_counter, dim=1, inputs=[self.noise_counter])
+        kin = self.scene.kin
+        reward_k.launch_update_joint_history(kin, reset_flags, self.rewards)
+        reward_k.launch_update_potentials(self.params, self.weights, reset_flags, kin, self.draws, self.stages,
+                                          self.rewards)  # fmt: skip
+        noise = (self.obs_noise_std, self.noise_counter) if self.obs_noise_on else (None, None)
+        obs_k.launch_observations(self.params, self.scene.action, kin, self.q_limit, self.draws, self.stages,
+                                  self.obs, *noise)  # fmt: skip
 
     def _simulate(self) -> None:
-        sc, n = self.scene, self.num_envs
-        wp.launch(control_k.prepare_actions, dim=(n, ACTION_DIM),
-                  inputs=[self.actions_in, self.cfg.action_noise_std, self.seed + 7919, self.action_noise_counter],
-                  outputs=[sc.action, self.episode_step, self.prev_action])  # fmt: skip
-        if self.cfg.action_noise_std > 0.0:
-            wp.launch(obs_k.advance_noise_counter, dim=1, inputs=[self.action_noise_counter])
+        sc, kin, c = self.scene, self.scene.kin, self.counters
+        control_k.launch_prepare_actions(self.actions_in, self.cfg.action_noise_std, self.seed + 7919,
+                                         self.action_noise_counter, sc.action, self.episode_step,
+                                         self.prev_action)  # fmt: skip
         sc.simulate()
-        mjd = sc.solver.mjw_data
-        wp.launch(world_k.track_solver_pools, dim=n, inputs=[mjd.nacon, mjd.nefc], outputs=[self.solver_peak])
-        wp.launch(
-            stage_k.update_stages,
-            dim=n,
-            inputs=[self.params, *self._task_inputs(), self.draws.target, self.draws.ball_pos,
-                    self.draws.v_req, self.draws.v_req_capped, sc.gravity, self.stage, self.hold_steps,
-                    self.hover_point, self.completed_mask, self.frontier, self.frontier_steps],
-            outputs=[self.stage_prev, self.completed, self.first_completion, self.reverted, self.throw_result,
-                     self.throw_miss],
-        )  # fmt: skip
-        wp.launch(
-            term_k.evaluate_terminations,
-            dim=n,
-            inputs=[self.params, sc.joint_pos, sc.joint_vel, self.q_limit, self.qd_limit, *self._task_inputs(),
-                    self.stage, self.stage_prev, self.throw_result, self.frontier, self.frontier_steps,
-                    self.episode_step],
-            outputs=[self.cause, self.terminated, self.time_out, self.success, self.done, self.end_count],
-        )  # fmt: skip
-        wp.launch(
-            reward_k.compute_rewards,
-            dim=n,
-            inputs=[self.params, self.weights, sc.joint_pos, sc.joint_vel, self.qd_prev, self.qdd_prev,
-                    self.q_limit, self.qd_limit, sc.action, self.prev_action, *self._task_inputs(),
-                    self.draws.target, self.draws.v_req, self.stage, self.hold_steps, self.stage_prev, self.completed,
-                    self.first_completion, self.reverted, self.terminated, self.success, self.cause, self.phi],
-            outputs=[self.reward_terms, self.reward, self.phi_next, self.qdd],
-        )  # fmt: skip
-        wp.launch(
-            reset_k.count_episode_ends,
-            dim=n,
-            inputs=[self.done, self.completed_mask, self.throw_miss, NUM_STAGES],
-            outputs=[self.reached_count, self.throw_miss_sum, self.throw_count, self.last_throw_miss],
-        )
-        self._reset_worlds(self.done)
-        self._observe(self.done)
+        world_k.launch_track_solver_pools(sc.solver.mjw_data, c.solver_peak)
+        stage_k.launch_update_stages(self.params, kin, self.draws, sc.gravity, self.stages, self.events)
+        term_k.launch_evaluate_terminations(self.params, kin, self.q_limit, self.qd_limit, self.stages, self.events,
+                                            self.episode_step, self.ends, c.end_count)  # fmt: skip
+        reward_k.launch_compute_rewards(self.params, self.weights, kin, self.q_limit, self.qd_limit, sc.action,
+                                        self.prev_action, self.draws, self.stages, self.events, self.ends,
+                                        self.rewards)  # fmt: skip
+        reset_k.launch_count_episode_ends(self.ends, self.stages, self.events, c)
+        self._reset_worlds(self.ends.done)
+        self._observe(self.ends.done)
 
     # --- public API ---------------------------------------------------------------------------------
 
@@ -387,13 +314,13 @@ class Env:
         ``end_count_labels``), episodes that reached each stage (``reached``, C…TB), and the throw-back
         closest-approach sum and count, and the peak use of MuJoCo Warp's pools (``solver_peak``: the most contacts of
         all worlds at once, the most constraint rows of a world; their room is ``solver_pools``)."""
-        t = wp.to_torch
+        t, c = wp.to_torch, self.counters
         return {
-            "end_count": t(self.end_count),
-            "reached": t(self.reached_count),
-            "throw_miss_sum": t(self.throw_miss_sum),
-            "throw_count": t(self.throw_count),
-            "solver_peak": t(self.solver_peak),
+            "end_count": t(c.end_count),
+            "reached": t(c.reached),
+            "throw_miss_sum": t(c.throw_miss_sum),
+            "throw_count": t(c.throw_count),
+            "solver_peak": t(c.solver_peak),
         }
 
     @property

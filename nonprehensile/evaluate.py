@@ -178,9 +178,9 @@ class EpisodeTracker:
         self.env = env
         n, dev = env.num_envs, env.device
         t = wp.to_torch
-        self._stage_prev = t(env.stage_prev)
-        self._completed = t(env.completed)
-        self._throw_result = t(env.throw_result)
+        self._stage_prev = t(env.events.stage_prev)
+        self._completed = t(env.events.completed)
+        self._throw_result = t(env.events.throw_result)
         self.max_reached = torch.zeros(n, dtype=torch.int64, device=dev)
         self.length = torch.zeros(n, dtype=torch.int64, device=dev)
 

@@ -41,10 +41,11 @@ def resolve_device(device: str | None) -> wp.context.Device:
 
 @dataclass
 class WorldViews:
-    """Zero-copy torch views (N, …) of the per-world buffers, valid after every step."""
+    """Zero-copy torch views (N, …) of the per-world buffers, valid after every step: ``Scene.kin``
+    (``kernels/world.py:WorldKinematics`` says what each is) and the arm's action, joint target and torque."""
 
-    joint_pos: torch.Tensor
-    joint_vel: torch.Tensor
+    arm_q: torch.Tensor
+    arm_qd: torch.Tensor
     tray_pos: torch.Tensor
     tray_quat: torch.Tensor
     tray_vel: torch.Tensor
@@ -138,14 +139,8 @@ class Scene:
         self.action = wp.zeros((n, 7), dtype=f32)
         self.joint_target = wp.array(np.tile(np.asarray(self.robot.home, np.float32), (n, 1)), dtype=f32)
         self.joint_torque = wp.zeros((n, 7), dtype=f32)
-        self.joint_pos = wp.zeros((n, 7), dtype=f32)
-        self.joint_vel = wp.zeros((n, 7), dtype=f32)
-        self.tray_pos = wp.zeros(n, dtype=wp.vec3)
-        self.tray_quat = wp.zeros(n, dtype=wp.quat)
-        self.tray_vel = wp.zeros(n, dtype=wp.vec3)
-        self.tray_omega = wp.zeros(n, dtype=wp.vec3)
-        self.ball_pos = wp.zeros(n, dtype=wp.vec3)
-        self.ball_vel = wp.zeros(n, dtype=wp.vec3)
+        self.kin = world_k.WorldKinematics.allocate(n)
+        """Arm, tray and ball of every world after the last control step (``read_state``)."""
         # per-world physics parameters (the randomization writes them at reset)
         g = self.model.gravity.numpy()[0] if self.model.gravity.shape[0] else np.array([0.0, 0.0, -9.81])
         self.gravity = wp.array(np.tile(g.astype(np.float32), (n, 1)), dtype=wp.vec3)
@@ -196,15 +191,16 @@ class Scene:
         self.read_state()
 
         t = wp.to_torch
+        k = self.kin
         self.views = WorldViews(
-            joint_pos=t(self.joint_pos),
-            joint_vel=t(self.joint_vel),
-            tray_pos=t(self.tray_pos),
-            tray_quat=t(self.tray_quat),
-            tray_vel=t(self.tray_vel),
-            tray_omega=t(self.tray_omega),
-            ball_pos=t(self.ball_pos),
-            ball_vel=t(self.ball_vel),
+            arm_q=t(k.arm_q),
+            arm_qd=t(k.arm_qd),
+            tray_pos=t(k.tray_pos),
+            tray_quat=t(k.tray_quat),
+            tray_vel=t(k.tray_vel),
+            tray_omega=t(k.tray_omega),
+            ball_pos=t(k.ball_pos),
+            ball_vel=t(k.ball_vel),
             action=t(self.action),
             joint_target=t(self.joint_target),
             joint_torque=t(self.joint_torque),
@@ -236,14 +232,7 @@ class Scene:
         self.state_0, self.state_1 = self.state_1, self.state_0
 
     def read_state(self) -> None:
-        s = self.state_0
-        wp.launch(
-            contact_k.read_world_state,
-            dim=self.num_worlds,
-            inputs=[self.layout, s.body_q, s.body_qd, self.model.body_com, s.joint_q, s.joint_qd],
-            outputs=[self.joint_pos, self.joint_vel, self.tray_pos, self.tray_quat, self.tray_vel, self.tray_omega,
-                     self.ball_pos, self.ball_vel],
-        )  # fmt: skip
+        contact_k.launch_read_world_state(self.layout, self.state_0, self.model.body_com, self.kin)
 
     def simulate(self, with_control: bool = True, hold_target: bool = False) -> None:
         """One control step (``decimation`` physics steps), then the state read-out. The joint target

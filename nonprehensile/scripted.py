@@ -37,7 +37,7 @@ def plan(env, below: float, retreat: float, lead: float, face: float = 0.0, worl
     go from the second to the first."""
     d, sc, dt = env.draws, env.scene, env.control_dt
     worlds = np.arange(env.num_envs) if worlds is None else np.asarray(worlds, dtype=np.int64)
-    p0, v0, g = d.ball_pos.numpy(), d.ball_vel.numpy(), d.gravity.numpy()
+    p0, v0, g = d.launch_point.numpy(), d.ball_vel.numpy(), d.gravity.numpy()
     radius = env.cfg.task.ball_radius
     home = throws.tray_pose(sc.robot, sc.robot.home)[0]
     t = np.arange(1, FLIGHT_STEPS) * dt
@@ -149,7 +149,7 @@ class ScriptedCatcher:
         fresh = np.flatnonzero(step == 0)
         if fresh.size:
             self.replan(fresh)
-        q = views.joint_pos.cpu().numpy()
+        q = views.arm_q.cpu().numpy()
         goal = np.where((step < self.switch)[:, None], self.q_early, self.q_goal)
         act = np.clip((goal - q) / self.step_rad, -1.0, 1.0)
         if self.tracker is not None:

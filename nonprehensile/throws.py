@@ -375,8 +375,8 @@ class ResetDraws:
     """(N,) float32, s."""
     launch_nominal: wp.array
     """(N,) vec3, m: launch point before the perturbation."""
-    ball_pos: wp.array
-    """(N,) vec3, m: ball launch position (perturbed); also the throw-back goal."""
+    launch_point: wp.array
+    """(N,) vec3, m: where the ball is thrown from (perturbed), its first position; also the throw-back goal."""
     ball_vel: wp.array
     """(N,) vec3, m/s: ball launch velocity (perturbed)."""
     target: wp.array
@@ -384,7 +384,7 @@ class ResetDraws:
     v_req: wp.array
     """(N,) vec3, m/s: throw-back velocity the ball should leave the tray with."""
     v_req_capped: wp.array
-    """(N,) int32: 1 where v_req was cut to the speed budget (the free flight falls short of ball_pos)."""
+    """(N,) int32: 1 where v_req was cut to the speed budget (the free flight falls short of launch_point)."""
 
     @classmethod
     def allocate(cls, num_worlds: int, device=None) -> ResetDraws:
@@ -403,7 +403,7 @@ class ResetDraws:
             catch_point=vectors(),
             flight_time=scalars(),
             launch_nominal=vectors(),
-            ball_pos=vectors(),
+            launch_point=vectors(),
             ball_vel=vectors(),
             target=vectors(),
             v_req=vectors(),
@@ -462,7 +462,7 @@ class ResetSampler:
                 out.catch_point,
                 out.flight_time,
                 out.launch_nominal,
-                out.ball_pos,
+                out.launch_point,
                 out.ball_vel,
                 out.target,
                 out.v_req,

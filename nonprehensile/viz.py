@@ -167,8 +167,8 @@ class FrameGrabber:
         self.nb = nb
         self.nq = env.scene.coords_per_world
         self.terms = len(env.term_names)
-        self._reward_terms = wp.to_torch(env.reward_terms)
-        self._reward = wp.to_torch(env.reward)
+        self._reward_terms = wp.to_torch(env.rewards.reward_terms)
+        self._reward = wp.to_torch(env.rewards.reward)
 
     def grab(self, step: int, done: torch.Tensor | None) -> Frame:
         env, w = self.env, self.worlds

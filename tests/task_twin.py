@@ -4,6 +4,7 @@ and launches the task kernels on them (shared by the task tests)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
@@ -12,6 +13,7 @@ from nonprehensile import task_np
 from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
 from nonprehensile.kernels import observations, rewards, stages, terminations
 from nonprehensile.kernels.task_math import make_task_params
+from nonprehensile.kernels.world import WorldKinematics
 from nonprehensile.layout import OBS_DIM, Stage
 from nonprehensile.robots import IIWA7
 
@@ -49,8 +51,8 @@ class World:
     Default: a level tray in front of the robot with the ball resting on it, everything at rest."""
 
     n: int
-    joint_q: np.ndarray = None
-    joint_qd: np.ndarray = None
+    arm_q: np.ndarray = None
+    arm_qd: np.ndarray = None
     tray_pos: np.ndarray = None
     tray_quat: np.ndarray = None
     tray_vel: np.ndarray = None
@@ -59,7 +61,7 @@ class World:
     target: np.ndarray = None
     launch_point: np.ndarray = None
     v_req: np.ndarray = None
-    vreq_capped: np.ndarray = None
+    v_req_capped: np.ndarray = None
     episode_step: np.ndarray = None
     action: np.ndarray = None
     prev_action: np.ndarray = None
@@ -70,8 +72,8 @@ class World:
     def __post_init__(self):
         n = self.n
         defaults = {
-            "joint_q": np.zeros((n, 7)),
-            "joint_qd": np.zeros((n, 7)),
+            "arm_q": np.zeros((n, 7)),
+            "arm_qd": np.zeros((n, 7)),
             "tray_pos": np.tile(TRAY_POS, (n, 1)),
             "tray_quat": np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
             "tray_vel": np.zeros((n, 3)),
@@ -80,7 +82,7 @@ class World:
             "target": np.tile([0.6, 0.25, 1.0], (n, 1)),
             "launch_point": np.tile([2.8, 0.0, 1.2], (n, 1)),
             "v_req": np.tile([4.0, 0.5, 3.0], (n, 1)),
-            "vreq_capped": np.zeros(n, dtype=np.int32),
+            "v_req_capped": np.zeros(n, dtype=np.int32),
             "episode_step": np.ones(n, dtype=np.int32),
             "action": np.zeros((n, 7)),
             "prev_action": np.zeros((n, 7)),
@@ -103,7 +105,7 @@ class World:
                 out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.vec3)
             elif f.name == "tray_quat":
                 out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.quat)
-            elif f.name in ("vreq_capped", "episode_step"):
+            elif f.name in ("v_req_capped", "episode_step"):
                 out[f.name] = wp.array(np.asarray(value, dtype=np.int32), dtype=wp.int32)
             else:
                 out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.float32)
@@ -119,8 +121,8 @@ def random_world(n: int, rng: np.random.Generator) -> World:
     tray_pos = TRAY_POS + rng.uniform(-0.3, 0.3, size=(n, 3))
     return World(
         n=n,
-        joint_q=rng.uniform(-1.0, 1.0, size=(n, 7)) * Q_LIMIT,
-        joint_qd=rng.uniform(-1.0, 1.0, size=(n, 7)) * QD_LIMIT,
+        arm_q=rng.uniform(-1.0, 1.0, size=(n, 7)) * Q_LIMIT,
+        arm_qd=rng.uniform(-1.0, 1.0, size=(n, 7)) * QD_LIMIT,
         tray_pos=tray_pos,
         tray_quat=quat,
         tray_vel=rng.normal(scale=0.8, size=(n, 3)),
@@ -175,7 +177,7 @@ def reward_twin(
     d2 = np.sum((p_rest - w.ball_pos) ** 2, axis=-1)
     dv2 = np.sum((w.tray_vel - w.ball_vel) ** 2, axis=-1)
     d2_release = np.sum((p_rest - np.array(task.release_point)) ** 2, axis=-1)
-    qdd = (w.joint_qd - w.qd_prev) / control_dt
+    qdd = (w.arm_qd - w.qd_prev) / control_dt
     qddd = (qdd - w.qdd_prev) / control_dt
     flips = _softshrink(w.action, cfg.softshrink) * _softshrink(w.prev_action, cfg.softshrink) < 0.0
     paid = (completed >= 0) & ((first_completion != 0) | (not cfg.bonus_once))
@@ -195,8 +197,8 @@ def reward_twin(
         "reward_completion": paid.astype(np.float64),
         "cost_termination": (terminated != 0).astype(np.float64),
         "cost_reversion": (reverted != 0).astype(np.float64),
-        "cost_joint_pos_limit": np.sum(np.abs(w.joint_q) >= cfg.joint_pos_fraction * Q_LIMIT, axis=-1) * 1.0,
-        "cost_joint_vel_limit": np.sum(np.abs(w.joint_qd) >= cfg.joint_vel_fraction * QD_LIMIT, axis=-1) * 1.0,
+        "cost_joint_pos_limit": np.sum(np.abs(w.arm_q) >= cfg.joint_pos_fraction * Q_LIMIT, axis=-1) * 1.0,
+        "cost_joint_vel_limit": np.sum(np.abs(w.arm_qd) >= cfg.joint_vel_fraction * QD_LIMIT, axis=-1) * 1.0,
         "cost_action_sign_change": np.sum(flips, axis=-1) * 1.0,
         "cost_joint_acc": np.linalg.norm(qdd, axis=-1),
         "cost_joint_jerk": np.linalg.norm(qddd, axis=-1),
@@ -221,7 +223,7 @@ def observation_twin(
     host reference ``task_np.build_observation`` on the world's arrays."""
     task = task or TaskConfig()
     return task_np.build_observation(
-        prev_action=w.action, joint_pos=w.joint_q, joint_vel=w.joint_qd, q_limit=Q_LIMIT, ball_pos=w.ball_pos,
+        prev_action=w.action, joint_pos=w.arm_q, joint_vel=w.arm_qd, q_limit=Q_LIMIT, ball_pos=w.ball_pos,
         tray_pos=w.tray_pos, ball_vel=w.ball_vel, tray_vel=w.tray_vel, tray_quat=w.tray_quat, target=w.target,
         release_point=task.release_point, v_req=w.v_req, stage=np.asarray(stage), hover_point=hover_point,
     ).astype(np.float64)  # fmt: skip
@@ -230,8 +232,23 @@ def observation_twin(
 # --- harness ----------------------------------------------------------------------------------------
 
 
+def kinematics(d: dict[str, wp.array]) -> WorldKinematics:
+    """The arm, tray and ball of ``World.device()`` as the struct the task kernels' launchers take."""
+    return WorldKinematics(arm_q=d["arm_q"], arm_qd=d["arm_qd"], tray_pos=d["tray_pos"], tray_quat=d["tray_quat"],
+                           tray_vel=d["tray_vel"], tray_omega=wp.zeros_like(d["tray_vel"]), ball_pos=d["ball_pos"],
+                           ball_vel=d["ball_vel"])  # fmt: skip
+
+
+def goals(d: dict[str, wp.array]) -> SimpleNamespace:
+    """The per-world task of ``World.device()`` with the fields of ``throws.ResetDraws`` the launchers read."""
+    return SimpleNamespace(target=d["target"], launch_point=d["launch_point"], v_req=d["v_req"],
+                           v_req_capped=d["v_req_capped"])  # fmt: skip
+
+
 class Task:
-    """Buffers of the task kernels for n worlds, and one method per launch, in the env's order."""
+    """The env's task buffers for n worlds (the same structs: StageState, StageEvents, EpisodeEnds,
+    RewardBuffers) and one method per launch, in the env's order, through the kernels' own launchers. A
+    buffer reads by its name: ``task.stage`` is ``task.stages.stage``."""
 
     def __init__(
         self,
@@ -246,213 +263,68 @@ class Task:
         self.weights = rewards.make_reward_weights(reward)
         self.q_limit = wp.array(Q_LIMIT, dtype=wp.float32)
         self.qd_limit = wp.array(QD_LIMIT, dtype=wp.float32)
-
-        def i32(value=0, size=n):
-            return wp.array(np.full(size, value, dtype=np.int32), dtype=wp.int32)
-
-        self.stage = i32()
-        self.hold_steps = i32()
-        self.hover_point = wp.zeros(n, dtype=wp.vec3)
-        self.completed_mask = i32()
-        self.frontier = i32()
-        self.frontier_steps = i32()
-        self.stage_prev = i32()
-        self.completed = i32(-1)
-        self.first_completion = i32()
-        self.reverted = i32()
-        self.throw_result = i32()
-        self.throw_miss = wp.array(np.full(n, -1.0, dtype=np.float32), dtype=wp.float32)
-        self.cause = i32()
-        self.terminated = i32()
-        self.time_out = i32()
-        self.success = i32()
-        self.done = i32()
-        self.end_count = i32(0, terminations.NUM_END_COUNTS)
-        self.reward_terms = wp.zeros((n, rewards.NUM_TERMS), dtype=wp.float32)
-        self.reward = wp.zeros(n, dtype=wp.float32)
-        self.phi = wp.zeros(n, dtype=wp.float32)
-        self.phi_next = wp.zeros(n, dtype=wp.float32)
-        self.qdd = wp.zeros((n, 7), dtype=wp.float32)
+        self.stages = stages.StageState.allocate(n)
+        self.events = stages.StageEvents.allocate(n)
+        self.ends = terminations.EpisodeEnds.allocate(n)
+        self.rewards = rewards.RewardBuffers.allocate(n)
+        self.end_count = wp.zeros(terminations.NUM_END_COUNTS, dtype=wp.int32)
         self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
-        self.noise_counter = i32(0, 1)
+        self.noise_counter = wp.zeros(1, dtype=wp.int32)
         std = observations.noise_std_per_value(obs or ObservationConfig(), Q_LIMIT)
         self.noise_std = wp.array(std, dtype=wp.float32)
 
+    def __getattr__(self, name: str):
+        for part in ("stages", "events", "ends", "rewards"):
+            buffers = self.__dict__.get(part)
+            if buffers is not None and hasattr(buffers, name):
+                return getattr(buffers, name)
+        raise AttributeError(name)
+
     def set_stage(self, stage, hold=None, hover_point=None, completed_mask=None, frontier=None, frontier_steps=0):
         """The stage machine's state; the frontier defaults to the stage, reached ``frontier_steps`` ago."""
-        self.stage.assign(np.broadcast_to(np.asarray(stage, dtype=np.int32), (self.n,)).copy())
-        frontier = stage if frontier is None else frontier
-        self.frontier.assign(np.broadcast_to(np.asarray(frontier, dtype=np.int32), (self.n,)).copy())
-        self.frontier_steps.assign(np.broadcast_to(np.asarray(frontier_steps, dtype=np.int32), (self.n,)).copy())
+
+        def ints(value):
+            return np.broadcast_to(np.asarray(value, dtype=np.int32), (self.n,)).copy()
+
+        st = self.stages
+        st.stage.assign(ints(stage))
+        st.frontier.assign(ints(stage if frontier is None else frontier))
+        st.frontier_steps.assign(ints(frontier_steps))
         if hold is not None:
-            self.hold_steps.assign(np.broadcast_to(np.asarray(hold, dtype=np.int32), (self.n,)).copy())
+            st.hold_steps.assign(ints(hold))
         if hover_point is not None:
             hp = np.broadcast_to(np.asarray(hover_point, dtype=np.float32), (self.n, 3)).copy()
-            self.hover_point.assign(wp.array(hp, dtype=wp.vec3))
+            st.hover_point.assign(wp.array(hp, dtype=wp.vec3))
         if completed_mask is not None:
-            cm = np.broadcast_to(np.asarray(completed_mask, dtype=np.int32), (self.n,)).copy()
-            self.completed_mask.assign(cm)
+            st.completed_mask.assign(ints(completed_mask))
 
     def update_stages(self, d: dict[str, wp.array]):
-        wp.launch(
-            stages.update_stages,
-            dim=self.n,
-            inputs=[
-                self.params,
-                d["tray_pos"],
-                d["tray_quat"],
-                d["tray_vel"],
-                d["ball_pos"],
-                d["ball_vel"],
-                d["target"],
-                d["launch_point"],
-                d["v_req"],
-                d["vreq_capped"],
-                d["gravity"],
-                self.stage,
-                self.hold_steps,
-                self.hover_point,
-                self.completed_mask,
-                self.frontier,
-                self.frontier_steps,
-            ],
-            outputs=[
-                self.stage_prev,
-                self.completed,
-                self.first_completion,
-                self.reverted,
-                self.throw_result,
-                self.throw_miss,
-            ],
-        )
+        stages.launch_update_stages(self.params, kinematics(d), goals(d), d["gravity"], self.stages, self.events)
 
     def reset_stages(self, reset: np.ndarray, d: dict[str, wp.array], start_stage=0):
         start = np.broadcast_to(np.asarray(start_stage, dtype=np.int32), (self.n,)).copy()
-        wp.launch(
-            stages.reset_stages,
-            dim=self.n,
-            inputs=[
-                wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32),
-                d["ball_pos"],
-                wp.array(start, dtype=wp.int32),
-            ],
-            outputs=[
-                self.stage,
-                self.hold_steps,
-                self.hover_point,
-                self.completed_mask,
-                self.frontier,
-                self.frontier_steps,
-                self.throw_miss,
-            ],
-        )
+        stages.launch_reset_stages(wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32), d["ball_pos"],
+                                   wp.array(start, dtype=wp.int32), self.stages, self.events)  # fmt: skip
 
     def evaluate_terminations(self, d: dict[str, wp.array]):
-        wp.launch(
-            terminations.evaluate_terminations,
-            dim=self.n,
-            inputs=[
-                self.params,
-                d["joint_q"],
-                d["joint_qd"],
-                self.q_limit,
-                self.qd_limit,
-                d["tray_pos"],
-                d["tray_quat"],
-                d["tray_vel"],
-                d["ball_pos"],
-                d["ball_vel"],
-                self.stage,
-                self.stage_prev,
-                self.throw_result,
-                self.frontier,
-                self.frontier_steps,
-                d["episode_step"],
-            ],
-            outputs=[self.cause, self.terminated, self.time_out, self.success, self.done, self.end_count],
-        )
+        terminations.launch_evaluate_terminations(self.params, kinematics(d), self.q_limit, self.qd_limit,
+                                                  self.stages, self.events, d["episode_step"], self.ends,
+                                                  self.end_count)  # fmt: skip
 
     def compute_rewards(self, d: dict[str, wp.array]):
-        wp.launch(
-            rewards.compute_rewards,
-            dim=self.n,
-            inputs=[
-                self.params,
-                self.weights,
-                d["joint_q"],
-                d["joint_qd"],
-                d["qd_prev"],
-                d["qdd_prev"],
-                self.q_limit,
-                self.qd_limit,
-                d["action"],
-                d["prev_action"],
-                d["tray_pos"],
-                d["tray_quat"],
-                d["tray_vel"],
-                d["ball_pos"],
-                d["ball_vel"],
-                d["target"],
-                d["v_req"],
-                self.stage,
-                self.hold_steps,
-                self.stage_prev,
-                self.completed,
-                self.first_completion,
-                self.reverted,
-                self.terminated,
-                self.success,
-                self.cause,
-                self.phi,
-            ],
-            outputs=[self.reward_terms, self.reward, self.phi_next, self.qdd],
-        )
+        self.rewards.qd_prev.assign(d["qd_prev"])
+        self.rewards.qdd_prev.assign(d["qdd_prev"])
+        rewards.launch_compute_rewards(self.params, self.weights, kinematics(d), self.q_limit, self.qd_limit,
+                                       d["action"], d["prev_action"], goals(d), self.stages, self.events, self.ends,
+                                       self.rewards)  # fmt: skip
 
     def update_potentials(self, reset: np.ndarray, d: dict[str, wp.array]):
-        wp.launch(
-            rewards.update_potentials,
-            dim=self.n,
-            inputs=[
-                self.params,
-                self.weights,
-                wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32),
-                self.phi_next,
-                d["tray_pos"],
-                d["tray_quat"],
-                d["tray_vel"],
-                d["ball_pos"],
-                d["ball_vel"],
-                d["target"],
-                d["v_req"],
-                self.stage,
-                self.hold_steps,
-            ],
-            outputs=[self.phi],
-        )
+        rewards.launch_update_potentials(self.params, self.weights,
+                                         wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32), kinematics(d),
+                                         goals(d), self.stages, self.rewards)  # fmt: skip
 
     def compute_observations(self, d: dict[str, wp.array]):
-        wp.launch(
-            observations.compute_observations,
-            dim=self.n,
-            inputs=[
-                self.params,
-                d["action"],
-                d["joint_q"],
-                d["joint_qd"],
-                self.q_limit,
-                d["tray_pos"],
-                d["tray_quat"],
-                d["tray_vel"],
-                d["ball_pos"],
-                d["ball_vel"],
-                d["target"],
-                d["v_req"],
-                self.hover_point,
-                self.stage,
-            ],
-            outputs=[self.obs],
-        )
-        if np.any(self.noise_std.numpy() > 0.0):
-            wp.launch(observations.add_observation_noise, dim=self.n,
-                      inputs=[self.params, self.noise_std, self.stage, self.noise_counter],
-                      outputs=[self.obs])  # fmt: skip
+        noisy = bool(np.any(self.noise_std.numpy() > 0.0))
+        observations.launch_observations(self.params, d["action"], kinematics(d), self.q_limit, goals(d),
+                                         self.stages, self.obs, self.noise_std if noisy else None,
+                                         self.noise_counter)  # fmt: skip

@@ -99,7 +99,7 @@ def test_step_in_the_target_is_tracked_with_the_implied_damping(scene, joint):
     for k in range(150):  # 0.6 s
         scene.simulate(hold_target=True)
         ts.append((k + 1) * 0.004)
-        qs.append(float(scene.views.joint_pos[0, joint]) - home[joint])
+        qs.append(float(scene.views.arm_q[0, joint]) - home[joint])
     t, y = np.array(ts), np.array(qs) / step
     w0 = np.sqrt(cfg.stiffness[joint])
     zeta = cfg.damping[joint] / (2 * w0)
@@ -125,7 +125,7 @@ def test_a_full_action_settles_at_the_laws_top_joint_speed(scene):
     scene.views.action.copy_(torch.from_numpy(actions))
     for _ in range(100):  # 0.4 s: more than ten time constants (1/Kd)
         scene.step()
-    qd = scene.views.joint_vel.cpu().numpy()[:3]
+    qd = scene.views.arm_qd.cpu().numpy()[:3]
     top = cfg.top_joint_speed(0.004)
     moving = actions[:3] != 0.0
     np.testing.assert_allclose(qd[moving], (actions[:3] * top)[moving], rtol=0.03)

@@ -206,7 +206,7 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
         thrown = kind == 3
         ball_pos[thrown], ball_vel[thrown] = throw_pos[thrown], throw_vel[thrown]
         state = World(n=n, tray_quat=quat, ball_pos=ball_pos, ball_vel=ball_vel, target=target, launch_point=launch,
-                      v_req=v_req, vreq_capped=capped)  # fmt: skip
+                      v_req=v_req, v_req_capped=capped)  # fmt: skip
         harness.update_stages(state.device())
         k_stage, k_hold = harness.stage.numpy(), harness.hold_steps.numpy()
         k_throw, k_miss = harness.throw_result.numpy(), harness.throw_miss.numpy()
@@ -255,8 +255,8 @@ def test_runner_observation_and_stage_equal_the_simulators_with_ideal_inputs(sim
     exact_parts = np.setdiff1d(np.arange(OBS_DIM), vel_parts)
     for k in range(steps):
         step = env.episode_step_t.numpy()
-        q = v.joint_pos.numpy().astype(np.float64)
-        qd = v.joint_vel.numpy().astype(np.float64)
+        q = v.arm_q.numpy().astype(np.float64)
+        qd = v.arm_qd.numpy().astype(np.float64)
         bp, bv = v.ball_pos.numpy().astype(np.float64), v.ball_vel.numpy().astype(np.float64)
         sim_obs = obs.numpy()
         capped = env.draws.v_req_capped.numpy()

@@ -15,6 +15,7 @@ from test_viz import short_config
 from nonprehensile import evaluate
 from nonprehensile.config import ConfigError
 from nonprehensile.env import make_env
+from nonprehensile.kernels.stages import StageEvents
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
 
@@ -39,18 +40,15 @@ class FakeEnv:
 
     def __init__(self, n: int):
         self.num_envs, self.device = n, torch.device("cpu")
-        i32 = wp.int32
-        self.stage_prev = wp.zeros(n, dtype=i32, device="cpu")
-        self.completed = wp.full(n, -1, dtype=i32, device="cpu")
-        self.throw_result = wp.zeros(n, dtype=i32, device="cpu")
+        self.events = StageEvents.allocate(n, "cpu")
         self.cause_t = torch.zeros(n, dtype=torch.int32)
         self.success_t = torch.zeros(n, dtype=torch.int32)
         self.last_throw_miss_t = torch.full((n,), -1.0)
 
     def set(self, stage_prev, completed, throw_result=(0, 0, 0), cause=(0, 0, 0), success=(0, 0, 0), throws=()):
-        wp.to_torch(self.stage_prev)[:] = torch.tensor(stage_prev)
-        wp.to_torch(self.completed)[:] = torch.tensor(completed)
-        wp.to_torch(self.throw_result)[:] = torch.tensor(throw_result)
+        wp.to_torch(self.events.stage_prev)[:] = torch.tensor(stage_prev)
+        wp.to_torch(self.events.completed)[:] = torch.tensor(completed)
+        wp.to_torch(self.events.throw_result)[:] = torch.tensor(throw_result)
         self.cause_t[:] = torch.tensor(cause)
         self.success_t[:] = torch.tensor(success)
         for w, miss in throws:

@@ -74,8 +74,8 @@ def test_parts_zeroed_by_stage_and_one_hot():
 
 def test_joint_positions_scaled_to_unit_range_by_the_limits():
     w = World(n=2)
-    w.joint_q[0] = Q_LIMIT
-    w.joint_q[1] = -0.5 * Q_LIMIT
+    w.arm_q[0] = Q_LIMIT
+    w.arm_q[1] = -0.5 * Q_LIMIT
     got = _observe(w, Stage.CATCH)
     np.testing.assert_allclose(got[:, OBS["joint_pos"]], [[1.0] * 7, [-0.5] * 7], rtol=1e-6)
 
@@ -161,19 +161,20 @@ def test_gradient_through_the_observation_kernels_matches_finite_differences():
 
     def loss_of(d):
         loss = wp.zeros(1, dtype=float, requires_grad=True)
+        t.noise_counter.zero_()  # the same noise draw every call (the launch moves the counter on)
         t.compute_observations(d)
         wp.launch(_weighted_sum, dim=(n, OBS_DIM), inputs=[t.obs, weight], outputs=[loss])
         return loss
 
     d = w.device()
-    for name in ("ball_pos", "joint_q"):
+    for name in ("ball_pos", "arm_q"):
         d[name].requires_grad = True
     tape = wp.Tape()
     with tape:
         loss = loss_of(d)
     tape.backward(loss)
     h = 1e-2
-    for name in ("ball_pos", "joint_q"):
+    for name in ("ball_pos", "arm_q"):
         grad = d[name].grad.numpy().reshape(n, -1)
         assert np.abs(grad).max() > 0.1, name
         base = getattr(w, name)

@@ -185,7 +185,7 @@ def world(s: State, episode_step: int) -> World:
         ball_vel=s.ball_vel[None],
         target=TARGET[None],
         v_req=V_REQ[None],
-        vreq_capped=np.ones(1, dtype=np.int32),
+        v_req_capped=np.ones(1, dtype=np.int32),
         episode_step=np.array([episode_step], dtype=np.int32),
     )
 

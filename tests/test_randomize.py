@@ -43,7 +43,7 @@ def test_same_seed_same_draw_other_seed_other_draw(draws):
 def test_worlds_differ(draws):
     for name in ("restitution", "friction", "ball_mass_scale", "flight_time"):
         assert len(np.unique(draws[name])) == N, name
-    for name in ("gravity", "catch_point", "launch_nominal", "ball_pos", "ball_vel", "target", "joint_q0"):
+    for name in ("gravity", "catch_point", "launch_nominal", "launch_point", "ball_vel", "target", "joint_q0"):
         assert len(np.unique(draws[name], axis=0)) == N, name
 
 
@@ -83,7 +83,7 @@ def test_draws_lie_in_their_ranges(draws):
     inside("catch_point", draws["catch_point"], thr.catch_lo, thr.catch_hi)
     inside("flight_time", draws["flight_time"], *thr.flight_time)
     inside("launch_nominal", draws["launch_nominal"], thr.launch_lo, thr.launch_hi)
-    dp = draws["ball_pos"] - draws["launch_nominal"]
+    dp = draws["launch_point"] - draws["launch_nominal"]
     inside("launch position perturbation", dp, -np.asarray(rnd.launch_pos_noise), rnd.launch_pos_noise)
     v0 = throws.ballistic_velocity(
         draws["catch_point"], draws["launch_nominal"], draws["flight_time"], draws["gravity"]
@@ -99,7 +99,7 @@ def test_draws_lie_in_their_ranges(draws):
 
 
 def test_v_req_matches_the_numpy_twin(sampler, draws):
-    v_min = throws.min_speed_velocity(TaskConfig().release_point, draws["ball_pos"], draws["gravity"])
+    v_min = throws.min_speed_velocity(TaskConfig().release_point, draws["launch_point"], draws["gravity"])
     jac, qd = sampler.budget.jacobian, sampler.budget.qd_limit
     v_req, capped = throws.cap_velocity(v_min, jac, qd, ThrowConfig().throw_speed_fraction)
     np.testing.assert_allclose(draws["v_req"], v_req, rtol=1e-4, atol=1e-5)
@@ -123,10 +123,12 @@ def test_uncapped_v_req_lands_on_the_launch_point():
     d = draw(sampler)
     assert not np.any(d["v_req_capped"])
     release = np.asarray(task.release_point)
-    flight = np.sqrt(2.0 * np.linalg.norm(d["ball_pos"] - release, axis=1) / np.linalg.norm(d["gravity"], axis=1))
+    flight = np.sqrt(2.0 * np.linalg.norm(d["launch_point"] - release, axis=1) / np.linalg.norm(d["gravity"], axis=1))
     landing = throws.ballistic_position(release, d["v_req"], d["gravity"], flight)
-    np.testing.assert_allclose(landing, d["ball_pos"], atol=2e-5)
-    np.testing.assert_allclose(d["v_req"], throws.min_speed_velocity(release, d["ball_pos"], d["gravity"]), rtol=1e-5)
+    np.testing.assert_allclose(landing, d["launch_point"], atol=2e-5)
+    np.testing.assert_allclose(
+        d["v_req"], throws.min_speed_velocity(release, d["launch_point"], d["gravity"]), rtol=1e-5
+    )
 
 
 def test_target_fallback_keeps_its_distance():

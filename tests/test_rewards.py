@@ -193,8 +193,8 @@ def test_hand_computed_joint_terms():
     w = World(n=1)
     w.action[0] = [0.5, -0.5, 0.04, 0.5, -0.06, 0.0, 0.2]
     w.prev_action[0] = [-0.5, -0.5, -0.5, 0.06, 0.06, 0.5, -0.04]
-    w.joint_qd[0, 0] = 1.0  # from rest in one 4 ms step: 250 rad/s², jerk 62500 rad/s³
-    w.joint_q[0, 2] = -0.975 * Q_LIMIT[2]
+    w.arm_qd[0, 0] = 1.0  # from rest in one 4 ms step: 250 rad/s², jerk 62500 rad/s³
+    w.arm_q[0, 2] = -0.975 * Q_LIMIT[2]
     t = _run(w, ([Stage.HOVER], [-1], [0], [0], [0], [0]))
     got = t.reward_terms.numpy()[0]
     assert got[_col("cost_action_sign_change")] == 2.0  # joints 0 and 4; dead-zone values don't count
@@ -219,7 +219,7 @@ def test_completion_bonus_paid_once_and_by_the_completed_stage_row():
 def test_non_finite_world_gets_only_the_termination_penalty():
     w = World(n=NUM_STAGES)
     w.ball_pos[:, 0] = np.nan
-    w.joint_qd[:, 3] = np.inf
+    w.arm_qd[:, 3] = np.inf
     stages_ = list(range(NUM_STAGES))
     nf = int(Termination.NON_FINITE)
     t = _run(w, (stages_, [-1] * 6, [0] * 6, [1] * 6, [1] * 6, [nf] * 6))
@@ -251,8 +251,8 @@ def test_gradient_wrt_ball_and_tray_position_matches_finite_differences():
         inputs = [
             t.params,
             t.weights,
-            d["joint_q"],
-            d["joint_qd"],
+            d["arm_q"],
+            d["arm_qd"],
             d["qd_prev"],
             d["qdd_prev"],
             t.q_limit,

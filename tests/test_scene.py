@@ -8,7 +8,7 @@ from nonprehensile.scene import Scene
 def test_views_match_the_current_state_after_every_step():
     sc = Scene(3)
     views = sc.views
-    ids = {name: id(getattr(views, name)) for name in ("joint_pos", "ball_pos", "tray_pos")}
+    ids = {name: id(getattr(views, name)) for name in ("arm_q", "ball_pos", "tray_pos")}
     rng = np.random.default_rng(0)
     for _ in range(3):
         views.action.copy_(views.action.new_tensor(rng.uniform(-1, 1, (3, 7))))
@@ -16,8 +16,8 @@ def test_views_match_the_current_state_after_every_step():
         q = sc.state_0.joint_q.numpy().reshape(3, -1)
         qd = sc.state_0.joint_qd.numpy().reshape(3, -1)
         body_q = sc.state_0.body_q.numpy().reshape(3, sc.bodies_per_world, 7)
-        np.testing.assert_allclose(views.joint_pos.cpu().numpy(), q[:, :7])
-        np.testing.assert_allclose(views.joint_vel.cpu().numpy(), qd[:, :7])
+        np.testing.assert_allclose(views.arm_q.cpu().numpy(), q[:, :7])
+        np.testing.assert_allclose(views.arm_qd.cpu().numpy(), qd[:, :7])
         np.testing.assert_allclose(views.ball_pos.cpu().numpy(), q[:, 7:10])
         np.testing.assert_allclose(views.ball_vel.cpu().numpy(), qd[:, 7:10])
         np.testing.assert_allclose(views.tray_pos.cpu().numpy(), body_q[:, sc.tray_body, :3])

@@ -233,7 +233,7 @@ def _throw(ball_pos, ball_vel, capped=0, v_req=V_REQ):
         tray_vel=ball_vel,
         v_req=v_req,
         launch_point=LAUNCH,
-        vreq_capped=capped,
+        v_req_capped=capped,
     )
 
 

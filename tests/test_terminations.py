@@ -29,20 +29,20 @@ def test_cause_constants_mirror_the_enum():
 CASES = [
     ("nothing: ball resting in H", H, H, 0, {}, Termination.NONE),
     ("nothing: ball in flight in C", C, C, 0, {"ball_pos": [2.0, 0, 1.3], "ball_vel": [-4, 0, -1]}, Termination.NONE),
-    ("nothing: joint at 97%", H, H, 0, {"joint_q": 0.97 * Q_LIMIT}, Termination.NONE),
+    ("nothing: joint at 97%", H, H, 0, {"arm_q": 0.97 * Q_LIMIT}, Termination.NONE),
     ("non-finite ball position", H, H, 0, {"ball_pos": [np.nan, 0, 1]}, Termination.NON_FINITE),
-    ("non-finite joint velocity", H, H, 0, {"joint_qd": [0, 0, 0, np.inf, 0, 0, 0]}, Termination.NON_FINITE),
+    ("non-finite joint velocity", H, H, 0, {"arm_qd": [0, 0, 0, np.inf, 0, 0, 0]}, Termination.NON_FINITE),
     ("non-finite tray quaternion", C, C, 0, {"tray_quat": [0, 0, np.nan, 1]}, Termination.NON_FINITE),
     (
         "non-finite outranks a joint limit",
         H,
         H,
         0,
-        {"joint_q": Q_AT_98, "tray_vel": [np.nan] * 3},
+        {"arm_q": Q_AT_98, "tray_vel": [np.nan] * 3},
         Termination.NON_FINITE,
     ),
-    ("joint at 98% of position limit", S, S, 0, {"joint_q": Q_AT_98}, Termination.JOINT_POS_LIMIT),
-    ("joint at 98% of velocity limit", MT, MT, 0, {"joint_qd": QD_AT_98}, Termination.JOINT_VEL_LIMIT),
+    ("joint at 98% of position limit", S, S, 0, {"arm_q": Q_AT_98}, Termination.JOINT_POS_LIMIT),
+    ("joint at 98% of velocity limit", MT, MT, 0, {"arm_qd": QD_AT_98}, Termination.JOINT_VEL_LIMIT),
     (
         "tray below 30 cm",
         H,
@@ -188,14 +188,14 @@ def test_time_out_is_not_a_failure():
 
 
 def test_termination_outranks_time_out():
-    w = World(n=1, joint_q=Q_AT_98[None])
+    w = World(n=1, arm_q=Q_AT_98[None])
     t = _evaluate(H, H, 0, episode_step=2500, w=w)
     assert (t.terminated.numpy()[0], t.time_out.numpy()[0], t.done.numpy()[0]) == (1, 0, 1)
 
 
 def test_success():
     w = World(n=2, ball_pos=np.tile(REST + [0, 0, 0.1], (2, 1)))
-    w.joint_q[1] = Q_AT_98  # a joint limit at the release step: the termination wins
+    w.arm_q[1] = Q_AT_98  # a joint limit at the release step: the termination wins
     t = _evaluate(TB, TB, ThrowResult.SUCCESS, episode_step=2500, w=w)
     assert t.success.numpy().tolist() == [1, 0]
     assert t.terminated.numpy().tolist() == [0, 1]

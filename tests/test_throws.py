@@ -165,7 +165,7 @@ def test_every_sampled_throw_is_catchable():
     sampler.launch(wp.ones(n, dtype=wp.int32), out)
     c, t_catch = out.catch_point.numpy().astype(np.float64), out.flight_time.numpy().astype(np.float64)
     g, p0 = out.gravity.numpy().astype(np.float64), out.launch_nominal.numpy().astype(np.float64)
-    p1, v1 = out.ball_pos.numpy().astype(np.float64), out.ball_vel.numpy().astype(np.float64)
+    p1, v1 = out.launch_point.numpy().astype(np.float64), out.ball_vel.numpy().astype(np.float64)
 
     # Unperturbed: through the catch point, coming down, not faster than the contact is built for (8 m/s).
     v0 = throws.ballistic_velocity(c, p0, t_catch, g)
