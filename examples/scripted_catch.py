@@ -21,7 +21,8 @@ import argparse
 import numpy as np
 import warp as wp
 
-from nonprehensile.env import EnvConfig, make_env
+from nonprehensile.config import EnvConfig
+from nonprehensile.env import make_env
 from nonprehensile.evaluate import EpisodeTracker
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS, Stage

@@ -1,4 +1,4 @@
-"""Computed-torque joint impedance law (SPEC section 2, paper Eq. 1–7), one thread per world.
+"""Computed-torque joint impedance law (paper IV-F, Eq. 1–7), one thread per world.
 
     q_target = clamp(q + Δt·a·k_a, 0.98·q_lower, 0.98·q_upper)       once per control step
     qdd_des  = Ks·(q_target − q) + Kd·(0 − q̇)                        every physics step
@@ -6,7 +6,7 @@
 
 M(q) and g(q) come from a kernel specialised for one serial chain of 7 revolute joints (forward
 kinematics, composite rigid bodies, O(7²) work in registers). Newton's generic
-``eval_mass_matrix`` + ``eval_inverse_dynamics_passive`` cost +70% of a bare physics step (SPEC 10);
+``eval_mass_matrix`` + ``eval_inverse_dynamics_passive`` cost +70% of a bare physics step (docs/performance.md);
 this one costs a few percent (docs/performance.md). M includes the joint armature, as MuJoCo's does;
 the tray, welded to link 7, is folded into link 7's mass properties on the host. Tests compare M and g
 with MuJoCo's own ``qM`` and ``qfrc_bias``.

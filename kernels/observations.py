@@ -1,4 +1,4 @@
-"""The 52-value observation (SPEC section 5), in the order and scales of ``layout.OBS_PARTS``.
+"""The 52-value observation (paper Table I; docs/paper_map.md), in the order and scales of ``layout.OBS_PARTS``.
 
 One thread per world; ``compute_observations`` runs last in the step, after the env has reset the
 done worlds, so a reset world's observation is the first of its new episode (launch order in

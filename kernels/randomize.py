@@ -1,4 +1,4 @@
-"""Per-world draws at reset (SPEC sections 3 and 7, paper Table IV): contact and mass parameters, gravity,
+"""Per-world draws at reset (paper Table IV): contact and mass parameters, gravity,
 initial joint positions, the throw, the move-to-target point and the throw-back velocity.
 
 One thread per world; only worlds whose ``reset_mask`` is non-zero draw. Each draw is seeded by
@@ -17,7 +17,7 @@ TARGET_TRIES = wp.constant(16)
 
 @wp.struct
 class ResetParams:
-    """Ranges of the reset draws (SPEC section 7); built from the configs by ``throws.make_reset_params``."""
+    """Ranges of the reset draws (paper Table IV); built from the configs by ``throws.make_reset_params``."""
 
     restitution: wp.vec2
     """Ball–tray coefficient of restitution range."""

@@ -1,4 +1,5 @@
-"""Rewards (SPEC section 6): every term in one fused kernel, weighted by one stage × term table.
+"""Rewards (paper IV-D, IV-E, Table V; docs/paper_map.md): every term in one fused kernel, weighted by one
+stage × term table.
 
 One thread per world. ``compute_rewards`` runs after ``evaluate_terminations``; ``update_potentials`` and
 ``update_joint_history`` run at the end of the step, after the env has reset the done worlds (launch order
@@ -73,10 +74,10 @@ from nonprehensile.layout import NUM_STAGES
 from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import TaskParams, tray_normal
 from .terminations import CAUSE_NON_FINITE, EpisodeEnds
-from .world import NUM_ARM_JOINTS, WorldKinematics
+from .world import NUM_JOINTS, WorldKinematics
 
-# The stage × term weight table, the only place reward weights are typed (SPEC section 6, as amended by
-# "Progress must pay"). Rows are the terms in the kernel's order (the columns of reward_terms_out); the
+# The stage × term weight table, the only place reward weights are typed (paper Table V, as amended by
+# docs/results.md, "Progress must pay"). Rows are the terms in the kernel's order (the columns of reward_terms_out); the
 # first NUM_STATE_TERMS rows are state terms (the potential Φ, weights per stage summing to 1), the rest
 # step terms. Where this departs from the paper's table, and why (docs/results.md, "Progress must pay"):
 # - the paper's per-step awake reward (0.2 … 1.8) and the constant-1 orientation cells of S…HT are gone:
@@ -442,7 +443,7 @@ class RewardBuffers:
         def f32(*shape):
             return wp.zeros(shape, dtype=wp.float32, device=device)
 
-        n, j = num_worlds, NUM_ARM_JOINTS
+        n, j = num_worlds, NUM_JOINTS
         return cls(reward_terms=f32(n, NUM_TERMS), reward=f32(n), phi=f32(n), phi_next=f32(n), qd_prev=f32(n, j),
                    qdd_prev=f32(n, j), qdd=f32(n, j))  # fmt: skip
 

@@ -1,4 +1,4 @@
-"""The stage machine (SPEC section 4): the only code that writes ``stage``.
+"""The stage machine (paper III-A, IV-A; docs/paper_map.md): the only code that writes ``stage``.
 
 One thread per world. The env launches, in every control step after physics:
 

@@ -1,4 +1,4 @@
-"""Episode ends (SPEC sections 3, 4 and 8): terminations by cause, success, time-out.
+"""Episode ends (paper IV-H; docs/paper_map.md): terminations by cause, success, time-out.
 
 One thread per world; launched after ``update_stages`` and before ``compute_rewards`` (launch order
 in kernels/stages.py). Flags are int32 0/1.

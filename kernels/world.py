@@ -7,8 +7,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-NUM_ARM_JOINTS = 7
-"""Joints of the arm (both iiwa models); the first entries of each world's ``joint_q`` and ``joint_qd``."""
+from nonprehensile.robots import NUM_JOINTS
 
 
 @dataclass
@@ -38,7 +37,7 @@ class WorldKinematics:
     @classmethod
     def allocate(cls, num_worlds: int, device=None) -> WorldKinematics:
         def joints():
-            return wp.zeros((num_worlds, NUM_ARM_JOINTS), dtype=wp.float32, device=device)
+            return wp.zeros((num_worlds, NUM_JOINTS), dtype=wp.float32, device=device)
 
         def vectors():
             return wp.zeros(num_worlds, dtype=wp.vec3, device=device)

@@ -80,7 +80,8 @@ def _time_env(n: int, dev, robot: str, steps: int) -> float:
 
     import torch
 
-    from nonprehensile.env import make_env, training_config
+    from nonprehensile.config import training_config
+    from nonprehensile.env import make_env
 
     cfg = training_config(robot)
     cfg = dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE),))

@@ -7,9 +7,11 @@ naming the field. Units are SI; "control step" is the 4 ms step at which the pol
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
+
+from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS, Stage
 
 
 class NonprehensileError(ValueError):
@@ -41,8 +43,16 @@ def _check_nonnegative(name: str, value: float) -> None:
         raise ConfigError(f"{name}: must be >= 0, got {value}")
 
 
+class _Checked:
+    """A config checks itself when it is made, so a ``dataclasses.replace`` with an impossible value fails at
+    once, naming the field."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+
 @dataclass(frozen=True, kw_only=True)
-class SimConfig:
+class SimConfig(_Checked):
     robot: str = "iiwa7"
     """Robot model: ``iiwa7`` (KUKA LBR iiwa 7 R800, the paper's) or ``iiwa14`` (iiwa 14 R820)."""
     physics_dt: float = 0.002
@@ -85,8 +95,8 @@ class SimConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class ControlConfig:
-    """The computed-torque joint impedance law (SPEC section 2, paper Eq. 1–7)."""
+class ControlConfig(_Checked):
+    """The computed-torque joint impedance law (paper IV-F, Eq. 1–7)."""
 
     action_scale: float = 18.0
     """k_a: an action of 1 moves the joint target by k_a·Δt rad within one control step."""
@@ -120,7 +130,7 @@ class ControlConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class ContactConfig:
+class ContactConfig(_Checked):
     """Ball–tray contact. MuJoCo has no restitution: the bounce comes from the contact's solref,
     calibrated against the coefficient of restitution asked for (docs/physics.md)."""
 
@@ -140,8 +150,8 @@ class ContactConfig:
 
 # === task: stages, terminations, rewards, observations (kernels/stages.py, rewards.py, ...) ===
 @dataclass(frozen=True, kw_only=True)
-class TaskConfig:
-    """The stage machine and the throw-back test (SPEC sections 3 and 4; kernels/stages.py).
+class TaskConfig(_Checked):
+    """The stage machine and the throw-back test (paper III-A and IV-A; kernels/stages.py).
 
     "On the tray" means: the ball's gap to the top face along the tray normal,
     ``dot(p_ball - p_tray, n) - ball_radius``, is at most ``catch_gap``, the ball's centre is not below
@@ -200,8 +210,8 @@ class TaskConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class TerminationConfig:
-    """Episode ends other than success (SPEC sections 3 and 4; kernels/terminations.py)."""
+class TerminationConfig(_Checked):
+    """Episode ends other than success (paper IV-H; kernels/terminations.py)."""
 
     joint_pos_fraction: float = 0.98
     """Terminate when a joint reaches this fraction of its position limit."""
@@ -211,7 +221,7 @@ class TerminationConfig:
     """Terminate when the tray's top-face centre is lower than this, m."""
     drop_depth: float = 0.10
     """After the catch (stage S or later): terminate when the ball centre is this far below the tray
-    centre in world z, m (the paper's "more than 10 cm" reading, SPEC section 4)."""
+    centre in world z, m (the paper's "more than 10 cm", read as in docs/paper_map.md, IV-H)."""
     miss_margin: float = 0.0
     """In C: terminate when the ball is falling and its centre is more than this below the lowest point of
     the tray's rim in world z, m (fallen past the edge; a ball behind the face is missed as well)."""
@@ -239,8 +249,8 @@ class TerminationConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class RewardConfig:
-    """Knobs of the fused reward kernel (SPEC section 6; kernels/rewards.py). The stage × term weight
+class RewardConfig(_Checked):
+    """Knobs of the fused reward kernel (paper IV-D, IV-E, Table V; kernels/rewards.py). The stage × term weight
     table is ``REWARD_TABLE`` in kernels/rewards.py; ``weight_overrides`` replaces rows of it by name."""
 
     weight_overrides: tuple[tuple[str, tuple[float, ...]], ...] = ()
@@ -286,8 +296,8 @@ class RewardConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class ObservationConfig:
-    """The 52-value observation (SPEC section 5; layout in nonprehensile/layout.py) and its noise.
+class ObservationConfig(_Checked):
+    """The 52-value observation (paper Table I; layout in nonprehensile/layout.py) and its noise.
 
     Noise is Gaussian, drawn afresh every step for every world, on the measured parts only: joint positions and
     velocities, ball and tray states, and the task vectors the stage shows (not the previous action, the stage
@@ -341,7 +351,7 @@ _Vec3 = tuple[float, float, float]
 
 _TRAY_BELOW_BALL = 0.05
 """Catch and target points are ball centres; a ball resting on the tray has its centre one radius (0.04 m,
-SPEC section 1) above the tray frame. The configs keep points this far below them inside the workspace."""
+the MJCF in assets/) above the tray frame. The configs keep points this far below them inside the workspace."""
 
 
 def _check_box3(name: str, lo: _Vec3, hi: _Vec3) -> None:
@@ -356,8 +366,8 @@ def _box3_corners(lo: _Vec3, hi: _Vec3) -> list[_Vec3]:
 
 
 @dataclass(frozen=True, kw_only=True)
-class RandomizationConfig:
-    """Per-world draws at reset (SPEC section 7, paper Table IV), made by ``kernels/randomize.py``.
+class RandomizationConfig(_Checked):
+    """Per-world draws at reset (paper Table IV), made by ``kernels/randomize.py``.
     Ball–tray friction and restitution are drawn from the ranges in ``ContactConfig``."""
 
     ball_mass_scale: tuple[float, float] = (0.8, 1.2)
@@ -395,8 +405,8 @@ class RandomizationConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class ThrowConfig:
-    """Where throws come from and go to (SPEC section 3), robot base frame (+x towards the thrower, +z up).
+class ThrowConfig(_Checked):
+    """Where throws come from and go to (paper III-A.1 and IV-C), robot base frame (+x towards the thrower, +z up).
 
     The catch workspace is where the tray frame can be held level with the joints inside 95% of their
     limits and no self-contact: the box ``workspace_lo..hi``, cut by the reach sphere and by the plane
@@ -442,7 +452,7 @@ class ThrowConfig:
     throw_speed_fraction: float = 0.8
     """v_max = this × the tray's top speed along v_req's direction at the release pose: through the Jacobian,
     each joint at the lower of its velocity limit and the impedance law's top speed
-    (``ControlConfig.top_joint_speed``, about half the limits). SPEC 3 says "the velocity limits"; with its
+    (``ControlConfig.top_joint_speed``, about half the limits). Our spec says "the velocity limits"; with its
     k_a and gains the law cannot reach them, and a budget from the limits (1.8 m/s) asked for more than the
     tray can do (1.2 m/s), so no throw-back could pass the speed test."""
 
@@ -499,11 +509,89 @@ class ThrowConfig:
             raise ConfigError(f"throw.throw_speed_fraction: must lie in (0, 1], got {self.throw_speed_fraction}")
 
 
+# === the env: every section of it together (nonprehensile/env.py) ===
+
+
+@dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+    """Every section of one env (``nonprehensile.env.Env``), and the noise and curriculum of training."""
+
+    sim: SimConfig = field(default_factory=SimConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    termination: TerminationConfig = field(default_factory=TerminationConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    throw: ThrowConfig = field(default_factory=ThrowConfig)
+    action_noise_std: float = 0.0
+    """Std of Gaussian noise added to the policy's actions before the clip to [-1, 1]; 0 disables (training
+    uses ``TRAINING_ACTION_NOISE``)."""
+    mid_task_share: float = 0.0
+    """Curriculum: share of episodes that start with the ball resting on the tray in a later stage
+    (``mid_task_stages``) instead of with a throw. Training may use it; ``eval`` always throws (0)."""
+    mid_task_stages: tuple[int, ...] = (int(Stage.STABILIZE), int(Stage.MOVE_TO_TARGET),
+                                         int(Stage.HOVER_AT_TARGET), int(Stage.THROW_BACK))  # fmt: skip
+    """Stages a curriculum start is drawn from, uniformly."""
+
+    def __post_init__(self) -> None:
+        # the sections check themselves; the rule across sections (stage budgets vs holds) waits for validate(),
+        # so that --set can change both one after the other
+        self._check_fields()
+
+    def validate(self) -> None:
+        for part in (self.sim, self.control, self.contact, self.task, self.termination, self.reward,
+                     self.observation, self.randomization, self.throw):  # fmt: skip
+            part.validate()
+        self._check_fields()
+        budget = self.termination.stage_budget_steps
+        for stage, held in (
+            (Stage.HOVER, self.task.hover_steps),
+            (Stage.HOVER_AT_TARGET, self.task.target_hover_steps),
+        ):
+            if budget[stage] <= held:
+                raise ConfigError(
+                    f"terminations.stage_budget_steps: {STAGE_LABELS[stage]} gets {budget[stage]} steps but must be "
+                    f"held for {held}"
+                )
+
+    def _check_fields(self) -> None:
+        if not (np.isfinite(self.action_noise_std) and self.action_noise_std >= 0.0):
+            raise ConfigError(f"action_noise_std: must be >= 0, got {self.action_noise_std}")
+        if self.sim.solver != "mujoco":
+            # Featherstone is there for gradients through short scene rollouts; it has no calibrated ball contact
+            raise ConfigError(f"sim.solver: the task env needs 'mujoco', got {self.sim.solver!r}")
+        if not 0.0 <= self.mid_task_share <= 1.0:
+            raise ConfigError(f"mid_task_share: must lie in [0, 1], got {self.mid_task_share}")
+        if not self.mid_task_stages or any(not 0 < s < NUM_STAGES for s in self.mid_task_stages):
+            raise ConfigError(f"mid_task_stages: need stage ids in 1..{NUM_STAGES - 1}, got {self.mid_task_stages}")
+
+
+TRAINING_ACTION_NOISE = 0.05
+"""Std of the action noise in training, in action units (5% of a full joint-rate command)."""
+
+
+def training_config(robot: str = "iiwa7", *, mid_task_share: float = 0.0, gamma: float = 0.995) -> EnvConfig:
+    """The env config ``train`` (and ``bench``) runs: the defaults for ``robot`` with observation and action noise
+    on (as in the paper, III-C), the curriculum share of mid-task starts, and the reward shaping's γ set
+    to the learner's (it must match for the shaping to leave the best policy unchanged)."""
+    cfg = EnvConfig()
+    return replace(
+        cfg,
+        sim=replace(cfg.sim, robot=robot),
+        observation=replace(cfg.observation, noise_scale=1.0),
+        reward=replace(cfg.reward, gamma=gamma),
+        action_noise_std=TRAINING_ACTION_NOISE,
+        mid_task_share=mid_task_share,
+    )
+
+
 # === deployment (nonprehensile/deploy/, nonprehensile/deploy_sim.py) ===
 
 
 @dataclass(frozen=True, kw_only=True)
-class SensingConfig:
+class SensingConfig(_Checked):
     """What the robot cell measures (the deploy-sim evaluation simulates these sensors) and how the runner
     estimates from it. The runner uses the tracker noise for its filter and the latency to time-stamp samples
     that come without a sample time."""
@@ -565,8 +653,8 @@ class SensingConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class PPOConfig:
-    """PPO and the network (SPEC section 8, paper Table II). The paper's PPO table is blank; the
+class PPOConfig(_Checked):
+    """PPO and the network (paper Tables II and III). The paper's PPO table is blank; the
     defaults are rsl_rl's, except γ."""
 
     steps_per_env: int = 24
@@ -601,13 +689,12 @@ class PPOConfig:
     """Normalize the advantages over the whole rollout (zero mean, unit std)."""
     init_std: float = 0.3
     """Initial action standard deviation (actions span [-1, 1]; an action a moves the joint target by
-    a·k_a·Δt = 0.072 a rad per control step). rsl_rl's 1.0 taught no catch on the CPU (docs/results.md); 0.5
-    did, but let the std grow to its bound."""
+    a·k_a·Δt = 0.072 a rad per control step). Below rsl_rl's 1.0, which moves the tray too much to keep a ball on
+    it: docs/results.md, "The action std", has the runs."""
     std_bounds: tuple[float, float] = (0.05, 0.4)
-    """The action std is clamped to this range (its log-std parameter too). The surrogate and the entropy bonus
-    widen the std early on, to 0.9 and more under a bound of 1.0, where no ball resting on the tray is kept
-    still: from HT starts a policy trained so never reached TB (docs/results.md). Zero-mean noise of 0.4 still
-    lets a held ball complete HT (64 of 64 worlds), and catching was learned as well as at 1.0."""
+    """The action std is clamped to this range (its log-std parameter too): the surrogate and the entropy bonus
+    widen the std early on, and under a bound of 1.0 it grew past what lets a ball rest on the tray
+    (docs/results.md, "The action std")."""
     entropy_coef_min: float = 0.001
     """c_min of the dynamic entropy coefficient (paper IV-G): its value at a large std."""
     entropy_coef_max: float = 0.01
@@ -647,7 +734,33 @@ class PPOConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class RunnerConfig:
+class NetworkSpec:
+    """What a checkpoint must match to be loaded into a network: sizes and the fixed choices of Table II."""
+
+    obs_dim: int = OBS_DIM
+    action_dim: int = ACTION_DIM
+    num_stages: int = NUM_STAGES
+    stage_embedding_size: int = 9
+    hidden_sizes: tuple[int, ...] = (256, 128, 64, 64)
+    activation: str = "elu"
+    actor_output: str = "softsign"
+
+    @classmethod
+    def from_config(cls, cfg: PPOConfig) -> NetworkSpec:
+        return cls(stage_embedding_size=cfg.stage_embedding_size, hidden_sizes=tuple(cfg.hidden_sizes))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> NetworkSpec:
+        d = dict(d)
+        d["hidden_sizes"] = tuple(d["hidden_sizes"])
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunnerConfig(_Checked):
     """The training loop around PPO: length, checkpoints, logging."""
 
     num_iterations: int = 5000
@@ -672,9 +785,12 @@ class RunnerConfig:
             raise ConfigError("runner.log_root: must not be empty")
 
 
-def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, list[tuple[str, str]]]:
+def parse_overrides(
+    items: list[str] | tuple[str, ...], sections: tuple[str, ...] | None = None, why: str = ""
+) -> dict[str, list[tuple[str, str]]]:
     """``section.field=value`` strings (e.g. ``ppo.init_std=0.3``, ``env.reward.potential_scale=5``) by section, in
-    order; ConfigError for one without a section, a field or a value."""
+    order; ConfigError for one without a section, a field or a value, or (``sections`` given) with a section not
+    in ``sections`` (``why``: a reason appended to that message)."""
     out: dict[str, list[tuple[str, str]]] = {}
     for item in items:
         key, sep, value = item.partition("=")
@@ -682,6 +798,10 @@ def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, list[tuple[
         if not sep or not dot or not path or not value.strip():
             raise ConfigError(f"--set {item!r}: use section.field=value, e.g. ppo.init_std=0.3")
         out.setdefault(section, []).append((path, value.strip()))
+    unknown = sorted(set(out) - set(sections or out))
+    if unknown:
+        names = f"only {sections[0]}" if len(sections) == 1 else ", ".join(sections[:-1]) + f" or {sections[-1]}"
+        raise ConfigError(f"--set {unknown[0]}.…: unknown section; use {names}{why}")
     return out
 
 

@@ -18,26 +18,13 @@ per-world physics parameters, MuJoCo buffers), observations. On CUDA it is one c
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-
 import newton
 import numpy as np
 import torch
 import warp as wp
 
 from nonprehensile import throws
-from nonprehensile.config import (
-    ConfigError,
-    ContactConfig,
-    ControlConfig,
-    ObservationConfig,
-    RandomizationConfig,
-    RewardConfig,
-    SimConfig,
-    TaskConfig,
-    TerminationConfig,
-    ThrowConfig,
-)
+from nonprehensile.config import ConfigError, EnvConfig
 from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import observations as obs_k
 from nonprehensile.kernels import reset as reset_k
@@ -46,73 +33,8 @@ from nonprehensile.kernels import stages as stage_k
 from nonprehensile.kernels import task_math
 from nonprehensile.kernels import terminations as term_k
 from nonprehensile.kernels import world as world_k
-from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS, Stage
+from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS
 from nonprehensile.scene import Scene
-
-
-@dataclass(frozen=True, kw_only=True)
-class EnvConfig:
-    sim: SimConfig = field(default_factory=SimConfig)
-    control: ControlConfig = field(default_factory=ControlConfig)
-    contact: ContactConfig = field(default_factory=ContactConfig)
-    task: TaskConfig = field(default_factory=TaskConfig)
-    termination: TerminationConfig = field(default_factory=TerminationConfig)
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    observation: ObservationConfig = field(default_factory=ObservationConfig)
-    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
-    throw: ThrowConfig = field(default_factory=ThrowConfig)
-    action_noise_std: float = 0.0
-    """Std of Gaussian noise added to the policy's actions before the clip to [-1, 1]; 0 disables (training
-    uses ``TRAINING_ACTION_NOISE``)."""
-    mid_task_share: float = 0.0
-    """Curriculum: share of episodes that start with the ball resting on the tray in a later stage
-    (``mid_task_stages``) instead of with a throw. Training may use it; ``eval`` always throws (0)."""
-    mid_task_stages: tuple[int, ...] = (int(Stage.STABILIZE), int(Stage.MOVE_TO_TARGET),
-                                         int(Stage.HOVER_AT_TARGET), int(Stage.THROW_BACK))  # fmt: skip
-    """Stages a curriculum start is drawn from, uniformly."""
-
-    def validate(self) -> None:
-        for part in (self.sim, self.control, self.contact, self.task, self.termination, self.reward,
-                     self.observation, self.randomization, self.throw):  # fmt: skip
-            part.validate()
-        if not (np.isfinite(self.action_noise_std) and self.action_noise_std >= 0.0):
-            raise ConfigError(f"action_noise_std: must be >= 0, got {self.action_noise_std}")
-        if self.sim.solver != "mujoco":
-            # Featherstone is there for gradients through short scene rollouts; it has no calibrated ball contact
-            raise ConfigError(f"sim.solver: the task env needs 'mujoco', got {self.sim.solver!r}")
-        if not 0.0 <= self.mid_task_share <= 1.0:
-            raise ConfigError(f"mid_task_share: must lie in [0, 1], got {self.mid_task_share}")
-        if not self.mid_task_stages or any(not 0 < s < NUM_STAGES for s in self.mid_task_stages):
-            raise ConfigError(f"mid_task_stages: need stage ids in 1..{NUM_STAGES - 1}, got {self.mid_task_stages}")
-        budget = self.termination.stage_budget_steps
-        for stage, held in (
-            (Stage.HOVER, self.task.hover_steps),
-            (Stage.HOVER_AT_TARGET, self.task.target_hover_steps),
-        ):
-            if budget[stage] <= held:
-                raise ConfigError(
-                    f"terminations.stage_budget_steps: {STAGE_LABELS[stage]} gets {budget[stage]} steps but must be "
-                    f"held for {held}"
-                )
-
-
-TRAINING_ACTION_NOISE = 0.05
-"""Std of the action noise in training, in action units (5% of a full joint-rate command)."""
-
-
-def training_config(robot: str = "iiwa7", *, mid_task_share: float = 0.0, gamma: float = 0.995) -> EnvConfig:
-    """The env config ``train`` (and ``bench``) runs: the defaults for ``robot`` with observation and action noise
-    on (SPEC section 5, as in the paper), the curriculum share of mid-task starts, and the reward shaping's γ set
-    to the learner's (it must match for the shaping to leave the best policy unchanged)."""
-    cfg = EnvConfig()
-    return replace(
-        cfg,
-        sim=replace(cfg.sim, robot=robot),
-        observation=replace(cfg.observation, noise_scale=1.0),
-        reward=replace(cfg.reward, gamma=gamma),
-        action_noise_std=TRAINING_ACTION_NOISE,
-        mid_task_share=mid_task_share,
-    )
 
 
 class Env:

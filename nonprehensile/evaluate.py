@@ -120,7 +120,7 @@ def env_config(robot: str, start_stage: Stage = Stage.CATCH, noise: bool = False
     """The env config play and eval run with: the defaults for ``robot`` (no noise, every episode a throw), or with
     every episode starting in ``start_stage`` as the training curriculum starts it (the ball at rest on the tray),
     and with training's observation and action noise if ``noise`` (tests shorten episodes)."""
-    from nonprehensile.env import EnvConfig, training_config
+    from nonprehensile.config import EnvConfig, training_config
 
     cfg = EnvConfig()
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=robot))
@@ -322,10 +322,7 @@ def with_env_overrides(cfg, overrides: tuple[str, ...] | list[str] = ()):
     eval and play run an env, so ``env`` is the only section they take."""
     from nonprehensile.config import ConfigError, apply_overrides, parse_overrides
 
-    sets = parse_overrides(list(overrides))
-    other = sorted(set(sets) - {"env"})
-    if other:
-        raise ConfigError(f"--set {other[0]}.…: eval and play take only env.… overrides (the env they run)")
+    sets = parse_overrides(list(overrides), ("env",), " (eval and play run an env; the policy is the checkpoint's)")
     if any(path == "sim.robot" for path, _ in sets.get("env", [])):
         raise ConfigError("--set env.sim.robot: the robot is the checkpoint's (a policy runs on the robot it learned)")
     return apply_overrides(cfg, "env", sets.get("env", [])) if sets else cfg

@@ -1,6 +1,6 @@
 """PPO for the six-stage task: the network of paper Table II, rollout storage on the env's device, GAE with
 time-out bootstrapping, the clipped surrogate and value losses, the KL-adaptive learning rate and the dynamic
-entropy coefficient of paper IV-G (SPEC section 8).
+entropy coefficient of paper IV-G.
 
 The rollout (``act`` / ``record``) never reads a device value back to the host; ``update`` syncs once per
 minibatch (the KL decides the learning rate, a non-finite loss skips the step).
@@ -13,42 +13,15 @@ averaged over the ranks in one all-reduce before clipping, so every rank takes t
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
 
-from nonprehensile.config import PPOConfig
+from nonprehensile.config import NetworkSpec, PPOConfig
 from nonprehensile.distributed import Distributed
-from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS, OBS_DIM
+from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
-
-
-@dataclass(frozen=True, kw_only=True)
-class NetworkSpec:
-    """What a checkpoint must match to be loaded into a network: sizes and the fixed choices of Table II."""
-
-    obs_dim: int = OBS_DIM
-    action_dim: int = ACTION_DIM
-    num_stages: int = NUM_STAGES
-    stage_embedding_size: int = 9
-    hidden_sizes: tuple[int, ...] = (256, 128, 64, 64)
-    activation: str = "elu"
-    actor_output: str = "softsign"
-
-    @classmethod
-    def from_config(cls, cfg: PPOConfig) -> NetworkSpec:
-        return cls(stage_embedding_size=cfg.stage_embedding_size, hidden_sizes=tuple(cfg.hidden_sizes))
-
-    @classmethod
-    def from_dict(cls, d: dict) -> NetworkSpec:
-        d = dict(d)
-        d["hidden_sizes"] = tuple(d["hidden_sizes"])
-        return cls(**d)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 class StageMLP(nn.Module):

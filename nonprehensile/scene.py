@@ -21,7 +21,7 @@ from nonprehensile.config import ContactConfig, ControlConfig, SimConfig
 from nonprehensile.kernels import contact as contact_k
 from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import world as world_k
-from nonprehensile.robots import RobotSpec, get_robot
+from nonprehensile.robots import NUM_JOINTS, RobotSpec, get_robot
 
 MIN_IMPACT_SPEED = 0.15
 """Closing speeds (m/s) below which the ball–tray contact is left to MuJoCo (inelastic)."""
@@ -136,9 +136,9 @@ class Scene:
 
     def _allocate(self, n: int) -> None:
         f32 = wp.float32
-        self.action = wp.zeros((n, 7), dtype=f32)
+        self.action = wp.zeros((n, NUM_JOINTS), dtype=f32)
         self.joint_target = wp.array(np.tile(np.asarray(self.robot.home, np.float32), (n, 1)), dtype=f32)
-        self.joint_torque = wp.zeros((n, 7), dtype=f32)
+        self.joint_torque = wp.zeros((n, NUM_JOINTS), dtype=f32)
         self.kin = world_k.WorldKinematics.allocate(n)
         """Arm, tray and ball of every world after the last control step (``read_state``)."""
         # per-world physics parameters (the randomization writes them at reset)

@@ -1,4 +1,4 @@
-"""Throws and throw-backs (SPEC section 3), on the host, once at start.
+"""Throws and throw-backs (paper III-A.1 and IV-C), on the host, once at start.
 
 - The catch workspace: where a level tray can be put (``ThrowConfig``: a box cut by a reach sphere and a
   plane; ``in_workspace``), checked by inverse kinematics on the robot's MJCF (``solve_tray_ik``).

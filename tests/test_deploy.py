@@ -231,7 +231,8 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
 
 @pytest.fixture(scope="module")
 def sim():
-    from nonprehensile.env import EnvConfig, make_env
+    from nonprehensile.config import EnvConfig
+    from nonprehensile.env import make_env
 
     cfg = EnvConfig(termination=replace(TerminationConfig(), time_out_steps=400))
     return make_env(4, device="cpu", seed=1, config=cfg)
@@ -359,8 +360,8 @@ def test_policy_files_are_checked(tmp_path, policy):
 
 def test_deploy_sim_evaluation_reports_both_runs(tmp_path):
     """From a training checkpoint (exported to ONNX on the fly), 2 worlds, short episodes."""
-    from nonprehensile.env import EnvConfig
-    from nonprehensile.ppo import ActorCritic, NetworkSpec
+    from nonprehensile.config import EnvConfig, NetworkSpec
+    from nonprehensile.ppo import ActorCritic
     from nonprehensile.train import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_atomic
 
     spec = NetworkSpec()

@@ -10,13 +10,15 @@ from typer.testing import CliRunner
 from nonprehensile.config import (
     ConfigError,
     ContactConfig,
+    EnvConfig,
     ObservationConfig,
     RandomizationConfig,
     SimConfig,
     TaskConfig,
     TerminationConfig,
+    training_config,
 )
-from nonprehensile.env import EnvConfig, make_env, training_config
+from nonprehensile.env import make_env
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, Stage
 from nonprehensile.scene import Scene
@@ -89,20 +91,23 @@ def test_same_seed_same_throws_and_worlds_differ():
 
 
 @pytest.mark.parametrize(
-    "config, field",
+    "make, field",
     [
-        (EnvConfig(contact=replace(ContactConfig(), restitution=(0.4, 0.2))), "contact.restitution"),
-        (EnvConfig(contact=replace(ContactConfig(), restitution=(0.2, 1.5))), "contact.restitution"),
-        (EnvConfig(randomization=replace(RandomizationConfig(), ball_mass_scale=(-1.0, 1.0))), "ball_mass_scale"),
-        (EnvConfig(task=replace(TaskConfig(), stable_speed=0.0)), "stable_speed"),
-        (EnvConfig(action_noise_std=-0.1), "action_noise_std"),
-        (EnvConfig(sim=SimConfig(solver="featherstone")), "sim.solver"),
-        (EnvConfig(task=replace(TaskConfig(), ball_radius=0.05)), "task.ball_radius"),
+        (lambda: EnvConfig(contact=replace(ContactConfig(), restitution=(0.4, 0.2))), "contact.restitution"),
+        (lambda: EnvConfig(contact=replace(ContactConfig(), restitution=(0.2, 1.5))), "contact.restitution"),
+        (
+            lambda: EnvConfig(randomization=replace(RandomizationConfig(), ball_mass_scale=(-1.0, 1.0))),
+            "ball_mass_scale",
+        ),
+        (lambda: EnvConfig(task=replace(TaskConfig(), stable_speed=0.0)), "stable_speed"),
+        (lambda: EnvConfig(action_noise_std=-0.1), "action_noise_std"),
+        (lambda: EnvConfig(sim=SimConfig(solver="featherstone")), "sim.solver"),
+        (lambda: EnvConfig(task=replace(TaskConfig(), ball_radius=0.05)), "task.ball_radius"),
     ],
 )
-def test_impossible_configs_are_refused_naming_the_field(config, field):
+def test_impossible_configs_are_refused_naming_the_field(make, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
-        make_env(2, device="cpu", config=config)
+        make_env(2, device="cpu", config=make())
 
 
 def test_bad_world_count_robot_and_device_are_one_clear_error():
@@ -183,7 +188,7 @@ def test_observation_noise_reaches_the_env_observations():
 
 
 def test_training_config_turns_the_noise_on_and_eval_keeps_it_off():
-    from nonprehensile.env import TRAINING_ACTION_NOISE, training_config
+    from nonprehensile.config import TRAINING_ACTION_NOISE, training_config
     from nonprehensile.evaluate import env_config
 
     train = training_config("iiwa7", mid_task_share=0.3, gamma=0.99)

@@ -150,7 +150,7 @@ def _weighted_sum(obs: wp.array2d(dtype=wp.float32), weight: wp.array2d(dtype=wp
 
 
 def test_gradient_through_the_observation_kernels_matches_finite_differences():
-    """wp.Tape through compute_observations and the additive noise (SPEC 3.7: differentiable observations)."""
+    """wp.Tape through compute_observations and the additive noise (differentiable observations)."""
     n = 6
     rng = np.random.default_rng(5)
     w = random_world(n, rng)

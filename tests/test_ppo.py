@@ -10,9 +10,9 @@ import pytest
 import torch
 from test_runner import ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse fixture)
 
-from nonprehensile.config import ConfigError, PPOConfig
+from nonprehensile.config import ConfigError, NetworkSpec, PPOConfig
 from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS, OBS_DIM
-from nonprehensile.ppo import PPO, ActorCritic, NetworkSpec, compute_gae, entropy_coefficient
+from nonprehensile.ppo import PPO, ActorCritic, compute_gae, entropy_coefficient
 
 
 def test_gae_hand_computed_with_time_out():

@@ -1,4 +1,5 @@
-"""Progress must pay (SPEC section 6): the reward of the kernels, measured along scripted episodes.
+"""Progress must pay (docs/results.md, "Progress must pay"): the reward of the kernels, measured along scripted
+episodes.
 
 Every trajectory is a sequence of world states s_0, s_1, … fed through the task kernels in the env's order
 (update_stages → evaluate_terminations → compute_rewards → update_potentials) with the default configs and the

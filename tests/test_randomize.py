@@ -104,8 +104,8 @@ def test_v_req_matches_the_numpy_twin(sampler, draws):
     v_req, capped = throws.cap_velocity(v_min, jac, qd, ThrowConfig().throw_speed_fraction)
     np.testing.assert_allclose(draws["v_req"], v_req, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(draws["v_req_capped"], capped.astype(np.int32))
-    # The default launch box is out of the arm's range (SPEC section 3): every v_req is capped, pointing
-    # along the slowest throw with the budget's speed.
+    # The default launch box is out of the arm's range (docs/results.md, "The throw-back speed budget"): every
+    # v_req is capped, pointing along the slowest throw with the budget's speed.
     assert np.all(capped)
     u = v_min / np.linalg.norm(v_min, axis=1, keepdims=True)
     np.testing.assert_allclose(np.sum(u * draws["v_req"], axis=1), sampler.budget.v_max(u), rtol=1e-4)
@@ -195,34 +195,42 @@ def test_kernel_funcs_match_their_numpy_twins():
 
 
 @pytest.mark.parametrize(
-    ("cfg", "field"),
+    ("make", "field"),
     [
-        (RandomizationConfig(ball_mass_scale=(1.2, 0.8)), "randomization.ball_mass_scale"),
-        (RandomizationConfig(ball_mass_scale=(-0.5, 1.0)), "randomization.ball_mass_scale"),
-        (RandomizationConfig(ball_mass_scale=(0.0, 1.0)), "randomization.ball_mass_scale"),
-        (RandomizationConfig(gravity_noise=-0.1), "randomization.gravity_noise"),
-        (RandomizationConfig(gravity=(0.0, 0.0, 0.0)), "randomization.gravity"),
-        (RandomizationConfig(joint_q_noise=float("nan")), "randomization.joint_q_noise"),
-        (RandomizationConfig(launch_vel_noise=(0.1, -0.1, 0.1)), "randomization.launch_vel_noise y"),
-        (ContactConfig(restitution=(0.2, 1.4)), "contact.restitution"),
-        (ContactConfig(restitution=(-0.1, 0.4)), "contact.restitution"),
-        (ThrowConfig(flight_time=(0.9, 0.6)), "throw.flight_time"),
-        (ThrowConfig(flight_time=(0.0, 0.6)), "throw.flight_time min"),
-        (ThrowConfig(launch_lo=(2.5, -0.25, 0.2), flight_time=(0.3, 0.9)), "throw.flight_time"),  # arrives rising
-        (ThrowConfig(catch_lo=(0.7, -0.12, 0.84)), "throw.catch x"),
-        (ThrowConfig(catch_hi=(0.64, 0.12, 1.2)), "throw.catch_lo/hi"),  # outside the workspace
-        (ThrowConfig(target_lo=(0.30, -0.20, 0.94)), "throw.target_lo/hi"),
-        (ThrowConfig(target_min_distance=0.0), "throw.target_min_distance"),
-        (ThrowConfig(target_min_distance=1.0), "throw.target_min_distance"),
-        (ThrowConfig(workspace_reach=-1.0), "throw.workspace_reach"),
-        (ThrowConfig(launch_lo=(0.5, -0.25, 1.0)), "throw.launch_lo"),
-        (ThrowConfig(throw_speed_fraction=0.0), "throw.throw_speed_fraction"),
-        (ThrowConfig(throw_speed_fraction=1.5), "throw.throw_speed_fraction"),
+        (lambda: RandomizationConfig(ball_mass_scale=(1.2, 0.8)), "randomization.ball_mass_scale"),
+        (lambda: RandomizationConfig(ball_mass_scale=(-0.5, 1.0)), "randomization.ball_mass_scale"),
+        (lambda: RandomizationConfig(ball_mass_scale=(0.0, 1.0)), "randomization.ball_mass_scale"),
+        (lambda: RandomizationConfig(gravity_noise=-0.1), "randomization.gravity_noise"),
+        (lambda: RandomizationConfig(gravity=(0.0, 0.0, 0.0)), "randomization.gravity"),
+        (lambda: RandomizationConfig(joint_q_noise=float("nan")), "randomization.joint_q_noise"),
+        (lambda: RandomizationConfig(launch_vel_noise=(0.1, -0.1, 0.1)), "randomization.launch_vel_noise y"),
+        (lambda: ContactConfig(restitution=(0.2, 1.4)), "contact.restitution"),
+        (lambda: ContactConfig(restitution=(-0.1, 0.4)), "contact.restitution"),
+        (lambda: ThrowConfig(flight_time=(0.9, 0.6)), "throw.flight_time"),
+        (lambda: ThrowConfig(flight_time=(0.0, 0.6)), "throw.flight_time min"),
+        (
+            lambda: ThrowConfig(launch_lo=(2.5, -0.25, 0.2), flight_time=(0.3, 0.9)),
+            "throw.flight_time",
+        ),  # arrives rising
+        (lambda: ThrowConfig(catch_lo=(0.7, -0.12, 0.84)), "throw.catch x"),
+        (lambda: ThrowConfig(catch_hi=(0.64, 0.12, 1.2)), "throw.catch_lo/hi"),  # outside the workspace
+        (lambda: ThrowConfig(target_lo=(0.30, -0.20, 0.94)), "throw.target_lo/hi"),
+        (lambda: ThrowConfig(target_min_distance=0.0), "throw.target_min_distance"),
+        (lambda: ThrowConfig(target_min_distance=1.0), "throw.target_min_distance"),
+        (lambda: ThrowConfig(workspace_reach=-1.0), "throw.workspace_reach"),
+        (lambda: ThrowConfig(launch_lo=(0.5, -0.25, 1.0)), "throw.launch_lo"),
+        (lambda: ThrowConfig(throw_speed_fraction=0.0), "throw.throw_speed_fraction"),
+        (lambda: ThrowConfig(throw_speed_fraction=1.5), "throw.throw_speed_fraction"),
     ],
 )
-def test_validate_refuses_impossible_values_naming_the_field(cfg, field):
+def test_configs_refuse_impossible_values_when_made_naming_the_field(make, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
-        cfg.validate()
+        make()
+
+
+def test_replace_is_checked_too():
+    with pytest.raises(ConfigError, match=r"randomization\.ball_mass_scale"):
+        dataclasses.replace(RandomizationConfig(), ball_mass_scale=(1.2, 0.8))
 
 
 def test_default_configs_validate():

@@ -71,8 +71,9 @@ def test_table_matches_the_spec():
     assert rewards.STATE_TERM_NAMES[n_quality:] == rewards.PROGRESS_TERM_NAMES
     for name in rewards.PROGRESS_TERM_NAMES:
         assert np.all(table[:, _col(name)] == table[0, _col(name)]) and table[0, _col(name)] > 0, name
-    # SPEC's table: which term is on in which stage (orientation only while catching, target from MT, the
-    # throw terms in TB only, stability and gravity on while holding but not during the throw)
+    # The reward table (docs/paper_map.md, IV-D/IV-E): which term is on in which stage (orientation only while
+    # catching, target from MT, the throw terms in TB only, stability and gravity on while holding but not during
+    # the throw)
     on = {name: (table[:, _col(name)] != 0).tolist() for name in rewards.STATE_TERM_NAMES[:n_quality]}
     assert on["reward_orientation"] == [True] + [False] * 5
     assert on["reward_target"] == [False] * 3 + [True, True, False]

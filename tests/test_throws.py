@@ -1,4 +1,4 @@
-"""Throws (SPEC section 3): ballistics, the throw-back budget, the catch workspace on the MJCF, and that
+"""Throws (paper III-A.1, IV-C): ballistics, the throw-back budget, the catch workspace on the MJCF, and that
 every sampled throw can be caught."""
 
 import numpy as np
@@ -10,7 +10,7 @@ from nonprehensile.config import ControlConfig, SimConfig, TaskConfig, ThrowConf
 from nonprehensile.robots import IIWA7, IIWA14
 
 G = np.array([0.0, 0.0, -9.81])
-BALL_RADIUS = 0.04  # SPEC section 1: the tray frame sits this far below the centre of a ball lying on it
+BALL_RADIUS = 0.04  # the MJCF: the tray frame sits this far below the centre of a ball lying on it
 TRAY_RADIUS = 0.15
 
 
@@ -140,7 +140,9 @@ def test_throw_back_budget(robot):
         cfg.throw_speed_fraction * throws.top_speed(u, budget.jacobian, budget.qd_limit)
     )
     assert 1.0 < throws.top_speed(u, budget.jacobian, budget.qd_limit) < 4.0
-    assert budget.v_max(u) < np.linalg.norm(v)  # SPEC section 3: the default throw-back is capped
+    assert budget.v_max(u) < np.linalg.norm(
+        v
+    )  # the default throw-back is capped (docs/results.md, "The throw-back speed budget")
 
 
 def test_the_budget_counts_the_laws_top_joint_speed():

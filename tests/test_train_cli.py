@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from nonprehensile import train
 from nonprehensile.cli import app
-from nonprehensile.env import training_config
+from nonprehensile.config import training_config
 from nonprehensile.layout import LAYOUT_VERSION
 from nonprehensile.train import launch
 

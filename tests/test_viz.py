@@ -12,8 +12,7 @@ import pytest
 from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
 
 from nonprehensile import evaluate, viz
-from nonprehensile.config import TerminationConfig
-from nonprehensile.env import EnvConfig
+from nonprehensile.config import EnvConfig, TerminationConfig
 
 TIME_OUT = 40
 

@@ -78,7 +78,8 @@ def export_untrained_policy(out: str | Path, seed: int = 0, robot: str = "iiwa7"
     import torch
 
     from nonprehensile import export
-    from nonprehensile.ppo import ActorCritic, NetworkSpec
+    from nonprehensile.config import NetworkSpec
+    from nonprehensile.ppo import ActorCritic
 
     out = Path(out)
     spec = NetworkSpec()

@@ -15,10 +15,11 @@ import numpy as np
 import torch
 
 from nonprehensile.config import (
+    NetworkSpec,
     NonprehensileError,
 )
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
-from nonprehensile.ppo import ActorCritic, NetworkSpec, StageMLP
+from nonprehensile.ppo import ActorCritic, StageMLP
 
 CHECKPOINT_FORMAT = "nonprehensile-ppo"
 CHECKPOINT_VERSION = 1

@@ -17,6 +17,7 @@ from rich.console import Console
 from nonprehensile import __version__
 from nonprehensile.config import (
     ConfigError,
+    NetworkSpec,
     NonprehensileError,
     PPOConfig,
     RunnerConfig,
@@ -25,7 +26,6 @@ from nonprehensile.config import (
 )
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
-from nonprehensile.ppo import NetworkSpec
 from nonprehensile.train.checkpoint import (
     CheckpointError,
     check_compatible,
@@ -82,9 +82,10 @@ def create_env(
     gamma: float = 0.995,
     env_overrides: tuple[tuple[str, str], ...] = (),
 ):
-    """The task env for ``robot`` as training runs it (``env.training_config``: noise on, the curriculum, the
+    """The task env for ``robot`` as training runs it (``config.training_config``: noise on, the curriculum, the
     shaping discount ``gamma`` = the learner's), with ``--set env.…`` overrides; tests replace this function."""
-    from nonprehensile.env import make_env, training_config
+    from nonprehensile.config import training_config
+    from nonprehensile.env import make_env
 
     cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)
     cfg = apply_overrides(cfg, "env", list(env_overrides))
@@ -298,15 +299,12 @@ def _plan_run(
         )
         runner_cfg.validate()
         ppo_cfg.validate()
-        sets = parse_overrides(overrides)
-        unknown = sorted(set(sets) - {"ppo", "runner", "env"})
-        if unknown:
-            raise ConfigError(f"--set {unknown[0]}.…: unknown section; use ppo, runner or env")
+        sets = parse_overrides(overrides, ("ppo", "runner", "env"))
         ppo_cfg = apply_overrides(ppo_cfg, "ppo", sets.get("ppo", []))
         runner_cfg = apply_overrides(runner_cfg, "runner", sets.get("runner", []))
         env_overrides = tuple(sets.get("env", []))
         if env_overrides:  # checked now against the training config, so that a typo fails before anything runs
-            from nonprehensile.env import training_config
+            from nonprehensile.config import training_config
 
             apply_overrides(training_config(), "env", list(env_overrides))
     except ConfigError as e:
