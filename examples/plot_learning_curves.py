@@ -6,7 +6,7 @@ Needs matplotlib (``pip install -e .[plots]``). The panels: mean episode return 
 of finished episodes that reached each stage (C…TB) and the full sequence, episode ends by cause, the dynamic
 entropy coefficient, the mean action std, the learning rate and env steps per second; against env steps (default),
 iterations or wall-clock minutes (``--x``). During training a share of episodes starts mid-task
-(``RunnerConfig.mid_task_share``), so the training reach rates are not the evaluation's: ``nonprehensile eval``
+(``EnvConfig.mid_task_share``), so the training reach rates are not the evaluation's: ``nonprehensile eval``
 measures those on episodes that start with a throw (or, with ``--start-stage``, in one stage).
 """
 

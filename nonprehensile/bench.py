@@ -111,11 +111,11 @@ def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dic
     update's share of the time."""
     import torch
 
-    from nonprehensile.config import PPOConfig, RunnerConfig
+    from nonprehensile.config import TRAINING_MID_TASK_SHARE, PPOConfig
     from nonprehensile.ppo import PPO
     from nonprehensile.train.logger import EnvCounters, EpisodeStats
 
-    env = create_env(n, str(dev), 0, robot, mid_task_share=RunnerConfig().mid_task_share)
+    env = create_env(n, str(dev), 0, robot, mid_task_share=TRAINING_MID_TASK_SHARE)
     cfg = PPOConfig()
     algo = PPO(cfg, n, env.device)
     episode = EpisodeStats(n, env.device, getattr(env, "info_vector_names", None))

@@ -570,6 +570,9 @@ class EnvConfig:
 
 TRAINING_ACTION_NOISE = 0.05
 """Std of the action noise in training, in action units (5% of a full joint-rate command)."""
+TRAINING_MID_TASK_SHARE = 0.3
+"""``train``'s curriculum share (``EnvConfig.mid_task_share``) when neither ``--mid-task-share`` nor a resumed run
+gives one."""
 
 
 def training_config(robot: str = "iiwa7", *, mid_task_share: float = 0.0, gamma: float = 0.995) -> EnvConfig:
@@ -771,16 +774,11 @@ class RunnerConfig(_Checked):
     """Folder holding one folder per run (``<log_root>/<run-name>/``)."""
     print_interval: int = 10
     """When the console is not a terminal (a log file), one progress line every this many iterations."""
-    mid_task_share: float = 0.3
-    """Curriculum during training: share of episodes that start mid-task with the ball resting on the tray
-    (``EnvConfig.mid_task_share``). Evaluation always starts with a throw."""
 
     def validate(self) -> None:
         for name in ("num_iterations", "save_interval", "print_interval"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"runner.{name}: must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.mid_task_share <= 1.0:
-            raise ConfigError(f"runner.mid_task_share: must lie in [0, 1], got {self.mid_task_share}")
         if not self.log_root:
             raise ConfigError("runner.log_root: must not be empty")
 

@@ -4,6 +4,7 @@ stderr, a non-zero exit, nothing written). The last test runs the real env once 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -161,10 +162,25 @@ def test_train_curriculum_share_and_env_config_are_recorded(tmp_path, toy_env):
     assert result.exit_code == 0, result.output
     assert made[0].mid_task_share == 0.6 and made[0].gamma == 0.995  # the shaping's γ is the learner's
     config = json.loads((tmp_path / "m" / "config.json").read_text())
-    assert config["runner"]["mid_task_share"] == 0.6
+    assert config["run"]["mid_task_share"] == 0.6 and config["env"]["mid_task_share"] == 0.6
     assert config["env"]["reward"]["gamma"] == 0.995 and config["env"]["observation"]["noise_scale"] == 1.0
     assert invoke(*common, "--resume", "m", "--iterations", "2").exit_code == 0
     assert made[1].mid_task_share == 0.6  # a resumed run keeps its curriculum
+    result = invoke(*common, "--iterations", "1", "--run-name", "s", "--mid-task-share", "0.6",
+                    "--set", "env.mid_task_share=0.4")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert made[2].mid_task_share == 0.4  # --set is applied last, and what runs is recorded
+    assert json.loads((tmp_path / "s" / "config.json").read_text())["run"]["mid_task_share"] == 0.4
+
+
+def test_a_checkpoint_from_before_session_5_resumes_with_its_curriculum(tmp_path, toy_env):
+    """The committed CPU checkpoint keeps its share (0.7) in runner_config, where runs before session 5 did."""
+    ckpt = Path(__file__).resolve().parents[1] / "docs" / "checkpoints" / "cpu9_share70_model_004761.pt"
+    assert train.read_checkpoint(ckpt)["runner_config"]["mid_task_share"] == 0.7
+    result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--resume", str(ckpt),
+                    "--run-name", "old", "--iterations", "4762")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert made[-1].mid_task_share == 0.7
 
 
 def test_train_refuses_a_curriculum_share_outside_0_1(tmp_path, toy_env):

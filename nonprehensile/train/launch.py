@@ -16,6 +16,7 @@ from rich.console import Console
 
 from nonprehensile import __version__
 from nonprehensile.config import (
+    TRAINING_MID_TASK_SHARE,
     ConfigError,
     NetworkSpec,
     NonprehensileError,
@@ -23,6 +24,7 @@ from nonprehensile.config import (
     RunnerConfig,
     apply_overrides,
     parse_overrides,
+    training_config,
 )
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
@@ -84,7 +86,6 @@ def create_env(
 ):
     """The task env for ``robot`` as training runs it (``config.training_config``: noise on, the curriculum, the
     shaping discount ``gamma`` = the learner's), with ``--set env.…`` overrides; tests replace this function."""
-    from nonprehensile.config import training_config
     from nonprehensile.env import make_env
 
     cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)
@@ -127,6 +128,8 @@ class _RunPlan:
     target: int | None
     ckpt: dict | None
     ckpt_path: Path | None
+    mid_task_share: float
+    """The env's curriculum share: the flag's, else a resumed run's, else TRAINING_MID_TASK_SHARE; then --set."""
     env_overrides: tuple[tuple[str, str], ...] = ()
 
 
@@ -189,10 +192,10 @@ def train(
         make_env = env_factory or create_env
         extra = {"env_overrides": plan.env_overrides} if plan.env_overrides else {}
         env = make_env(envs, device, rank_seed + plan.done_iterations, robot,
-                       mid_task_share=plan.runner_cfg.mid_task_share, gamma=plan.ppo_cfg.gamma, **extra)  # fmt: skip
+                       mid_task_share=plan.mid_task_share, gamma=plan.ppo_cfg.gamma, **extra)  # fmt: skip
         try:
             run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
-                        "robot": robot, "ranks": dist.world_size}  # fmt: skip
+                        "robot": robot, "ranks": dist.world_size, "mid_task_share": plan.mid_task_share}  # fmt: skip
             runner = Runner(env, plan.ppo_cfg, plan.runner_cfg, plan.run_dir, run_info=run_info, console=console,
                             dist=dist)  # fmt: skip
             if plan.ckpt is not None:
@@ -289,13 +292,15 @@ def _plan_run(
     try:
         defaults = RunnerConfig()
         if mid_task_share is None:
-            resumed = (ckpt or {}).get("runner_config", {})
-            mid_task_share = float(resumed.get("mid_task_share", defaults.mid_task_share))
+            # a resumed run keeps its curriculum (checkpoints before session 5 kept it in runner_config)
+            resumed = (ckpt or {}).get("run", {}).get("mid_task_share")
+            if resumed is None:
+                resumed = (ckpt or {}).get("runner_config", {}).get("mid_task_share", TRAINING_MID_TASK_SHARE)
+            mid_task_share = float(resumed)
         runner_cfg = RunnerConfig(
             num_iterations=target or defaults.num_iterations,
             save_interval=save_interval or defaults.save_interval,
             log_root=str(log_root),
-            mid_task_share=mid_task_share,
         )
         runner_cfg.validate()
         ppo_cfg.validate()
@@ -303,10 +308,9 @@ def _plan_run(
         ppo_cfg = apply_overrides(ppo_cfg, "ppo", sets.get("ppo", []))
         runner_cfg = apply_overrides(runner_cfg, "runner", sets.get("runner", []))
         env_overrides = tuple(sets.get("env", []))
-        if env_overrides:  # checked now against the training config, so that a typo fails before anything runs
-            from nonprehensile.config import training_config
-
-            apply_overrides(training_config(), "env", list(env_overrides))
+        # checked now against the training config, so that a typo or a bad share fails before anything runs
+        env_cfg = apply_overrides(training_config(mid_task_share=mid_task_share), "env", list(env_overrides))
+        mid_task_share = env_cfg.mid_task_share
     except ConfigError as e:
         raise TrainSetupError(str(e)) from None
 
@@ -327,6 +331,7 @@ def _plan_run(
         target=target,
         ckpt=ckpt,
         ckpt_path=ckpt_path,
+        mid_task_share=mid_task_share,
         env_overrides=env_overrides,
     )
 
