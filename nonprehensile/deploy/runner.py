@@ -86,7 +86,8 @@ class Estimates:
 
 
 class PolicyRunner:
-    """The policy on deployment inputs, for one robot (module docstring). Not thread-safe: one control loop.
+    """The policy on deployment inputs, for one robot (``nonprehensile.deploy``'s docstring shows the loop). Not
+    thread-safe: one control loop.
 
     ``policy``: an ``OnnxPolicy`` (may be shared by several runners) or the path of an exported ``.onnx``.
     ``target``, ``launch_point`` (the thrower's position: the throw-back goal), ``v_req`` and ``v_req_capped``:

@@ -14,10 +14,7 @@ import torch
 from rich.console import Console
 
 from nonprehensile import __version__
-from nonprehensile.config import (
-    PPOConfig,
-    RunnerConfig,
-)
+from nonprehensile.config import PPOConfig, RunnerConfig
 from nonprehensile.distributed import Distributed, merge_rank_stats
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.ppo import PPO
@@ -48,9 +45,9 @@ class TrainResult:
 
 
 class Runner:
-    """Runs PPO on an env that follows the contract in this module's docstring: rollouts, updates, logging and
-    checkpoints for one run folder. With several ranks (``dist``), each runs one on its own env; rank 0 alone
-    writes and prints, and ``env_steps`` counts the worlds of all ranks."""
+    """Runs PPO on an env that follows the contract in ``nonprehensile.train``'s docstring: rollouts, updates,
+    logging and checkpoints for one run folder. With several ranks (``dist``), each runs one on its own env; rank 0
+    alone writes and prints, and ``env_steps`` counts the worlds of all ranks."""
 
     def __init__(
         self,
