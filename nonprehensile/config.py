@@ -541,10 +541,7 @@ class EnvConfig:
         self._check_fields()
 
     def validate(self) -> None:
-        for part in (self.sim, self.control, self.contact, self.task, self.termination, self.reward,
-                     self.observation, self.randomization, self.throw):  # fmt: skip
-            part.validate()
-        self._check_fields()
+        """The rule across sections; the sections and this config's own fields were checked when made."""
         budget = self.termination.stage_budget_steps
         for stage, held in (
             (Stage.HOVER, self.task.hover_steps),
@@ -851,21 +848,10 @@ def _replace_path(cfg, prefix: str, parts: list[str], text: str):
     return replace(cfg, **{parts[0]: _coerce(name, text, current)})
 
 
-def validate_all(*configs) -> None:
-    """Run ``validate()`` of each config (and of nested configs) so that a bad value fails at start."""
-    for cfg in configs:
-        cfg.validate()
-        for f in fields(cfg):
-            value = getattr(cfg, f.name)
-            if hasattr(value, "validate") and f.name != "validate":
-                value.validate()
-
-
 __all__ = [
     "ConfigError",
     "ContactConfig",
     "ControlConfig",
     "SimConfig",
     "field",
-    "validate_all",
 ]

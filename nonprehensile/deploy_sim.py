@@ -214,7 +214,6 @@ def evaluate_deploy_sim(
 
     console = console or Console()
     sensing = sensing or SensingConfig()
-    sensing.validate()
     if episodes < 1:
         raise DeployError(f"--episodes must be at least 1, got {episodes}")
     if num_envs is not None and num_envs < 1:

@@ -169,7 +169,6 @@ class PPO:
     """The algorithm: ``act`` and ``record`` each control step, then ``compute_returns`` and ``update``."""
 
     def __init__(self, cfg: PPOConfig, num_envs: int, device: torch.device | str, dist: Distributed | None = None):
-        cfg.validate()
         self.cfg = cfg
         self.device = torch.device(device)
         self.dist = dist or Distributed()

@@ -70,8 +70,6 @@ class Scene:
         self.sim_cfg = sim or SimConfig()
         self.control_cfg = control or ControlConfig()
         self.contact_cfg = contact or ContactConfig()
-        for cfg in (self.sim_cfg, self.control_cfg, self.contact_cfg):
-            cfg.validate()
         if int(num_worlds) < 1:
             raise ValueError(f"the number of worlds must be at least 1, got {num_worlds}")
         self.num_worlds = n = int(num_worlds)

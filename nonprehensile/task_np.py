@@ -157,8 +157,8 @@ class StageTracker:
 
 def observation_goal(stage, target, hover_point):
     """The point the ``target_minus_ball`` part measures from: the hover point in H, the target from MT on
-    (layout v2); None before H, where the part is zero. Batched: ``stage`` (N,) gives (N, 3) with zero rows
-    before H."""
+    (layout v2); None before H, where the part is zero. Batched: ``stage`` (N,) gives (N, 3), the rows before H
+    left for the caller to mask."""
     stage = np.asarray(stage)
     if stage.ndim == 0:
         if stage < Stage.HOVER:
@@ -168,8 +168,7 @@ def observation_goal(stage, target, hover_point):
             raise ValueError("build_observation: stage H needs the hover point")
         return np.asarray(goal, dtype=np.float64)
     hover_point = np.zeros((len(stage), 3)) if hover_point is None else np.asarray(hover_point, dtype=np.float64)
-    goal = np.where((stage >= Stage.MOVE_TO_TARGET)[:, None], np.asarray(target, dtype=np.float64), hover_point)
-    return np.where((stage >= Stage.HOVER)[:, None], goal, 0.0)
+    return np.where((stage >= Stage.MOVE_TO_TARGET)[:, None], np.asarray(target, dtype=np.float64), hover_point)
 
 
 def build_observation(

@@ -334,8 +334,6 @@ def make_reset_params(
     contact: ContactConfig, randomization: RandomizationConfig, throw: ThrowConfig, task: TaskConfig
 ) -> ResetParams:
     """The ``ResetParams`` struct of kernels/randomize.py from the validated configs."""
-    for cfg in (contact, randomization, throw):
-        cfg.validate()
     p = ResetParams()
     p.restitution = wp.vec2(*contact.restitution)
     p.friction = wp.vec2(*contact.friction)

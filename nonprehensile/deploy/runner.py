@@ -112,9 +112,7 @@ class PolicyRunner:
     ):
         self.policy = policy if isinstance(policy, OnnxPolicy) else OnnxPolicy(policy)
         self.sensing = sensing or SensingConfig()
-        self.sensing.validate()
         self.task = task or TaskConfig()
-        self.task.validate()
         controller = self.policy.metadata.get("controller") or {}
         self.control = control or ControlConfig(
             action_scale=self.policy.action_scale,

@@ -302,8 +302,6 @@ def _plan_run(
             save_interval=save_interval or defaults.save_interval,
             log_root=str(log_root),
         )
-        runner_cfg.validate()
-        ppo_cfg.validate()
         sets = parse_overrides(overrides, ("ppo", "runner", "env"))
         ppo_cfg = apply_overrides(ppo_cfg, "ppo", sets.get("ppo", []))
         runner_cfg = apply_overrides(runner_cfg, "runner", sets.get("runner", []))

@@ -60,7 +60,6 @@ class Runner:
         console: Console | None = None,
         dist: Distributed | None = None,
     ):
-        runner_cfg.validate()
         self.env = env
         self.device = torch.device(env.device)
         self.ppo_cfg, self.cfg = ppo_cfg, runner_cfg
