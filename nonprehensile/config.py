@@ -7,7 +7,7 @@ naming the field. Units are SI; "control step" is the 4 ms step at which the pol
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 
 import numpy as np
 
@@ -846,6 +846,28 @@ def _replace_path(cfg, prefix: str, parts: list[str], text: str):
     if is_dataclass(current):
         raise ConfigError(f"--set {name}: a section; set one of its fields, e.g. {name}.{fields(current)[0].name}")
     return replace(cfg, **{parts[0]: _coerce(name, text, current)})
+
+
+def config_from_dict(cls, d: dict):
+    """A config dataclass back from its ``asdict`` (a checkpoint's record, an exported policy's metadata): nested
+    configs rebuilt, lists turned back into tuples at every depth. A field the record lacks keeps its default (the
+    record predates the field); a key with no field here is dropped (a record from later code). The config checks
+    itself as it is made (ConfigError)."""
+    default = cls()
+    kwargs = {}
+    for f in fields(cls):
+        if f.name not in d:
+            continue
+        value, current = d[f.name], getattr(default, f.name)
+        if is_dataclass(current) and isinstance(value, dict):
+            kwargs[f.name] = config_from_dict(type(current), value)
+        else:
+            kwargs[f.name] = _as_tuples(value)
+    return cls(**kwargs)
+
+
+def _as_tuples(value):
+    return tuple(_as_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
 
 
 __all__ = [

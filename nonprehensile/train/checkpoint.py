@@ -7,7 +7,6 @@ import json
 import os
 import random
 import re
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -15,8 +14,14 @@ import numpy as np
 import torch
 
 from nonprehensile.config import (
+    TRAINING_MID_TASK_SHARE,
+    ConfigError,
+    EnvConfig,
     NetworkSpec,
     NonprehensileError,
+    PPOConfig,
+    config_from_dict,
+    training_config,
 )
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
 from nonprehensile.ppo import ActorCritic, StageMLP
@@ -162,11 +167,29 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def config_from_dict(cls, d: dict):
-    """A config dataclass from a checkpoint's dict; tuples come back as tuples, unknown keys are dropped."""
-    kwargs = {}
-    for f in fields(cls):
-        if f.name in d:
-            v = d[f.name]
-            kwargs[f.name] = tuple(v) if isinstance(v, list) else v
-    return cls(**kwargs)
+def checkpoint_robot(ckpt: dict) -> str:
+    """The robot a checkpoint was trained for (its run record; iiwa7 where it says nothing)."""
+    run = ckpt.get("run") or {}
+    return str(run.get("robot") or "iiwa7")
+
+
+def trained_env_config(ckpt: dict, source: str = "checkpoint") -> EnvConfig:
+    """The env config the checkpoint was trained with, noise and curriculum included: its ``env_config`` record, or
+    for a checkpoint from before that record (format 1 without it) what ``train`` ran then: ``training_config`` for
+    its robot, its curriculum share and its learner's γ, without the ``--set env.…`` overrides it may have had.
+    CheckpointError if the record does not make a valid config."""
+    record = ckpt.get("env_config")
+    try:
+        if isinstance(record, dict):
+            cfg = config_from_dict(EnvConfig, record)
+        else:
+            run = ckpt.get("run") or {}
+            share = run.get("mid_task_share")
+            if share is None:  # checkpoints before session 5 kept the share in runner_config
+                share = (ckpt.get("runner_config") or {}).get("mid_task_share", TRAINING_MID_TASK_SHARE)
+            gamma = (ckpt.get("ppo_config") or {}).get("gamma", PPOConfig().gamma)
+            cfg = training_config(checkpoint_robot(ckpt), mid_task_share=float(share), gamma=float(gamma))
+        cfg.validate()
+    except (ConfigError, TypeError) as e:
+        raise CheckpointError(f"{source}: its env config is not one this code can build ({e})") from None
+    return cfg

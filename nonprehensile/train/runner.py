@@ -57,6 +57,7 @@ class Runner:
         run_dir: str | Path,
         *,
         run_info: dict | None = None,
+        env_config=None,
         console: Console | None = None,
         dist: Distributed | None = None,
     ):
@@ -65,6 +66,9 @@ class Runner:
         self.ppo_cfg, self.cfg = ppo_cfg, runner_cfg
         self.run_dir = Path(run_dir)
         self.run_info = dict(run_info or {})
+        self.env_config = env_config
+        """The EnvConfig the env runs, stored in every checkpoint so that resume, eval, play and export build it
+        again (None: an env outside the task, e.g. a test's)."""
         self.dist = dist or Distributed()
         self.console = console or Console(quiet=not self.dist.is_main)
         self.algo = PPO(ppo_cfg, env.num_envs, self.device, self.dist)
@@ -93,6 +97,7 @@ class Runner:
             "env_steps": self.env_steps,
             "ppo_config": asdict(self.ppo_cfg),
             "runner_config": asdict(self.cfg),
+            **({"env_config": asdict(self.env_config)} if self.env_config is not None else {}),
             "run": self.run_info,
             "rng": rng_state(),
             "saved_at": datetime.now().isoformat(timespec="seconds"),
