@@ -197,7 +197,7 @@ def test_corrupt_or_missing_checkpoint_raises_checkpoint_error(tmp_path):
 def test_keyboard_interrupt_writes_a_checkpoint_and_returns(tmp_path):
     runner = make_runner(tmp_path, interrupt_at=8 + 3)  # in the second iteration's rollout
     result = runner.learn(5)
-    assert result.interrupted and result.iteration == 1
+    assert result.interrupted and result.iteration == 1 and result.stop_signal == signal.SIGINT
     assert result.checkpoint.name == "model_000001.pt" and result.checkpoint.is_file()
     assert read_checkpoint(result.checkpoint)["iteration"] == 1
     assert not list((tmp_path / "run" / "checkpoints").glob(".*tmp"))  # no temporary file left behind
@@ -217,7 +217,7 @@ def test_sigterm_writes_a_checkpoint_and_returns(tmp_path, monkeypatch):
 
     monkeypatch.setattr(runner.algo, "update", update_then_terminated)
     result = runner.learn(5)
-    assert result.interrupted and result.iteration == 2
+    assert result.interrupted and result.iteration == 2 and result.stop_signal == signal.SIGTERM  # exit code 143
     assert read_checkpoint(result.checkpoint)["iteration"] == 2
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
 

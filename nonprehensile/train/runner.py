@@ -29,7 +29,8 @@ from nonprehensile.train.checkpoint import (
     set_rng_state,
 )
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
-from nonprehensile.train.signals import defer_sigint, sigint_sets_flag, sigterm_interrupts
+from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
+from nonprehensile.train.signals import stop_signal as stop_signal_of
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,6 +43,8 @@ class TrainResult:
     interrupted: bool
     stats: dict
     """The statistics of the last iteration."""
+    stop_signal: int | None = None
+    """What interrupted it: signal.SIGINT (Ctrl-C) or signal.SIGTERM; None when it ran to the end."""
 
 
 class Runner:
@@ -148,7 +151,7 @@ class Runner:
             writer = SummaryWriter(log_dir=str(self.run_dir), purge_step=start if self.resumed else None)
         episode = EpisodeStats(env.num_envs, self.device, getattr(env, "info_vector_names", None))
         counters = EnvCounters(env)
-        interrupted, last_saved, stats = False, None, {}
+        interrupted, last_saved, stats, stop_signal = False, None, {}, None
         t_start = time.perf_counter()
         sigint = sigint_sets_flag() if dist.enabled else contextlib.nullcontext([False])
         try:
@@ -191,7 +194,10 @@ class Runner:
                     if dist.enabled:
                         gathered = dist.all_gather((stats, stop[0]))
                         stats = merge_rank_stats([s for s, _ in gathered])
-                        interrupted = any(flag for _, flag in gathered)
+                        signums = [flag for _, flag in gathered if flag]
+                        interrupted = bool(signums)
+                        if interrupted:
+                            stop_signal = stop_signal_of(interrupt_for(signums))
                     if writer is not None:
                         for key, value in stats.items():
                             if math.isfinite(value):
@@ -207,8 +213,8 @@ class Runner:
                         last_saved = self.save()
                     if interrupted:
                         break
-        except KeyboardInterrupt:
-            interrupted = True
+        except KeyboardInterrupt as e:
+            interrupted, stop_signal = True, stop_signal_of(e)
             last_saved = self.save()
         finally:
             if writer is not None:
@@ -222,6 +228,5 @@ class Runner:
             )
         if last_saved is None:  # nothing to do (already at the target)
             last_saved = self.save()
-        return TrainResult(
-            run_dir=self.run_dir, checkpoint=last_saved, iteration=self.iteration, interrupted=interrupted, stats=stats
-        )
+        return TrainResult(run_dir=self.run_dir, checkpoint=last_saved, iteration=self.iteration,
+                           interrupted=interrupted, stats=stats, stop_signal=stop_signal)  # fmt: skip
