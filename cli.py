@@ -4,6 +4,7 @@ each command parses its flags and calls into the package."""
 from __future__ import annotations
 
 import functools
+import signal
 import sys
 
 import typer
@@ -81,7 +82,10 @@ def bench(
 @command()
 def train(
     ctx: typer.Context,
-    envs: int = typer.Option(None, help="Simulated worlds per GPU / process (default: 4096 on a GPU, 16 on the CPU)."),
+    envs: int = typer.Option(
+        None,
+        help="Simulated worlds per GPU / process (default: 4096 on a GPU, 16 on the CPU, or a resumed run's).",
+    ),
     device: str = typer.Option(
         None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu; under torchrun cuda:LOCAL_RANK)."
     ),
@@ -95,9 +99,11 @@ def train(
     resume: str = typer.Option(
         None, help="Continue from a run name, a run folder or a checkpoint file (model, optimizer, schedules, RNG)."
     ),
-    robot: str = typer.Option("iiwa7", help="iiwa7 or iiwa14."),
+    robot: str = typer.Option(
+        None, help="iiwa7 or iiwa14 (default: iiwa7, or a resumed run's; a resumed run refuses another)."
+    ),
     log_dir: str = typer.Option("runs", help="Folder that holds one folder per run."),
-    save_interval: int = typer.Option(None, help="Iterations between checkpoints (default: 100)."),
+    save_interval: int = typer.Option(None, help="Iterations between checkpoints (default: 100, or a resumed run's)."),
     mid_task_share: float = typer.Option(
         None,
         help="Curriculum: share of episodes that start mid-task (S, MT, HT or TB, the ball at rest on the tray) "
@@ -116,9 +122,11 @@ def train(
     ),
 ) -> None:
     """Train the policy with PPO: a run folder with config.json, checkpoints/ and TensorBoard events, a live view
-    of the per-stage progress, Ctrl-C (or SIGTERM) to stop with a checkpoint, --resume to go on. Under torchrun
-    (`torchrun --nproc-per-node K -m nonprehensile.cli train ...`) each process trains on its own GPU and worlds
-    with gradients averaged; rank 0 logs and writes."""
+    of the per-stage progress, Ctrl-C (exit 130) or SIGTERM (exit 143) to stop with a checkpoint, --resume to go on
+    as the run was configured (every config travels in its checkpoint; --envs, --iterations, --save-interval and
+    --set may change and are printed; another robot is refused). One train writes to a run folder at a time. Under
+    torchrun (`torchrun --nproc-per-node K -m nonprehensile.cli train ...`) each process trains on its own GPU and
+    worlds with gradients averaged; rank 0 logs and writes."""
     from nonprehensile import distributed
     from nonprehensile.train import launch
 
@@ -132,24 +140,47 @@ def train(
         except ValueError as e:
             fail(str(e))
         raise typer.Exit(code=distributed.launch(gpus, ["train", *distributed.forwarded_options(ctx)]))
+    from nonprehensile.train import signals
+
     try:
         result = launch.train(**options)
     except distributed.QuietExit as e:  # a rank other than 0: rank 0 prints the error
         raise typer.Exit(code=e.code) from None
+    except KeyboardInterrupt as e:  # before the training loop (the env was being built): no checkpoint to write
+        signum = signals.stop_signal(e)
+        typer.echo(f"stopped by {signal.Signals(signum).name} before training started; nothing saved", err=True)
+        raise typer.Exit(code=signals.exit_code(signum)) from None
     if result.interrupted:
-        raise typer.Exit(code=130)
+        raise typer.Exit(code=signals.exit_code(result.stop_signal or signal.SIGINT))
 
 
 _SET_ENV_HELP = (
-    "Override an env config field, repeatable: env.field=value (nested with dots), e.g. --set env.task.hover_steps=100"
-    " --set env.termination.time_out_steps=5000; eval records them in its JSON."
+    "Override a field of the env config, repeatable: env.field=value (nested with dots), e.g. --set "
+    "env.task.hover_steps=100 --set env.termination.time_out_steps=5000; on top of the env the checkpoint was trained "
+    "in (its --set included, training's noise off); eval records them in its JSON."
 )
-_CHECKPOINT_HELP = "Checkpoint file (default: the policy shipped in nonprehensile/assets/policy.pt)."
+
+
+def _checkpoint_help() -> str:
+    # the help says what happens without the flag in this install: a policy may ship later, none does yet
+    from importlib import resources
+
+    if resources.files("nonprehensile.assets").joinpath("policy.pt").is_file():
+        return (
+            "Checkpoint file (runs/<run>/checkpoints/model_*.pt; default: the policy shipped in nonprehensile/assets)."
+        )
+    return (
+        "Checkpoint file (runs/<run>/checkpoints/model_*.pt). Needed: no policy ships with this install yet, so "
+        "leaving it out stops with an error that asks for it."
+    )
+
+
+_CHECKPOINT_HELP = _checkpoint_help()
 
 
 @command()
 def play(
-    checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
+    checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP + " Not with --policy scripted."),
     policy: str = typer.Option(
         "checkpoint",
         help="checkpoint (the trained policy of --checkpoint) or scripted (the scripted catcher of "

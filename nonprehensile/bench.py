@@ -23,8 +23,10 @@ import warp as wp
 from rich.console import Console
 from rich.table import Table
 
-from nonprehensile.config import NonprehensileError, SimConfig
+from nonprehensile.config import NonprehensileError, PPOConfig, SimConfig
+from nonprehensile.evaluate import check_writable
 from nonprehensile.layout import Stage
+from nonprehensile.memory import check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.robots import get_robot
 from nonprehensile.scene import Scene, resolve_device
 from nonprehensile.train.launch import create_env
@@ -111,11 +113,11 @@ def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dic
     update's share of the time."""
     import torch
 
-    from nonprehensile.config import TRAINING_MID_TASK_SHARE, PPOConfig
+    from nonprehensile.config import TRAINING_MID_TASK_SHARE, PPOConfig, training_config
     from nonprehensile.ppo import PPO
     from nonprehensile.train.logger import EnvCounters, EpisodeStats
 
-    env = create_env(n, str(dev), 0, robot, mid_task_share=TRAINING_MID_TASK_SHARE)
+    env = create_env(n, str(dev), 0, training_config(robot, mid_task_share=TRAINING_MID_TASK_SHARE))
     cfg = PPOConfig()
     algo = PPO(cfg, n, env.device)
     episode = EpisodeStats(n, env.device, getattr(env, "info_vector_names", None))
@@ -177,7 +179,13 @@ def run(
     if steps < 1:
         raise NonprehensileError(f"--steps must be at least 1, got {steps}")
     get_robot(robot)  # an unknown name fails here, before anything is printed
+    if json_out:
+        check_writable(json_out, "--json")
     dev = resolve_device(resolve_cli_device(device))  # the same device rules and messages as train/eval
+    check_worlds_fit(max(counts), str(dev))
+    if train_worlds:
+        rollout = rollout_bytes_per_world(PPOConfig().steps_per_env)
+        check_worlds_fit(train_worlds, str(dev), extra_bytes_per_world=rollout, flag="--train-envs")
     console = Console()
     name = wp.get_device(dev).name if dev.is_cuda else "CPU"
     console.print(f"[bold]nonprehensile bench[/] on {dev} ({name}), robot {robot}, {steps} timed control steps each")

@@ -59,7 +59,7 @@ def _become_rank(rank: int, world_size: int, port: int) -> None:
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
 
 
-def toy_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995):
+def toy_env(num_envs, device, seed, cfg=None):
     env = ToyReachEnv(num_envs, device=device, seed=seed)
     env.seed = seed
     return env
@@ -76,7 +76,7 @@ class CtrlCEnv(ToyReachEnv):
         return super().step(actions)
 
 
-def ctrl_c_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995, sigint_at=0):
+def ctrl_c_env(num_envs, device, seed, cfg=None, sigint_at=0):
     env = CtrlCEnv(num_envs, device=device, seed=seed)
     env.sigint_at = sigint_at
     return env
@@ -273,7 +273,7 @@ def test_gpus_launches_torchrun_with_the_same_flags(fake_launch, tmp_path):
     ((cmd, env),) = fake_launch.calls
     assert cmd == [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
                    "-m", "nonprehensile.cli", "train", "--envs", "4096", "--iterations", "10", "--run-name", "r",
-                   "--robot", "iiwa7", "--log-dir", str(tmp_path)]  # fmt: skip
+                   "--log-dir", str(tmp_path)]  # fmt: skip
     assert env["NCCL_NVLS_ENABLE"] == "0" and env["TORCH_SYMM_MEM_DISABLE_MULTICAST"] == "1"
     assert not tmp_path.exists() or not any(tmp_path.iterdir())  # the launcher itself writes nothing
 

@@ -3,7 +3,13 @@ stderr, a non-zero exit, nothing written). The last test runs the real env once 
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import signal
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,9 +19,8 @@ from typer.testing import CliRunner
 
 from nonprehensile import train
 from nonprehensile.cli import app
-from nonprehensile.config import training_config
 from nonprehensile.layout import LAYOUT_VERSION
-from nonprehensile.train import launch
+from nonprehensile.train import launch, lock
 
 made: list[ToyReachEnv] = []
 
@@ -25,11 +30,10 @@ def toy_env(monkeypatch):
     """Replace the task env with the toy env; record what the command asked for."""
     made.clear()
 
-    def create_env(num_envs, device, seed, robot, mid_task_share=0.0, gamma=0.995, env_overrides=(), **kw):
+    def create_env(num_envs, device, seed, cfg, **kw):
         env = ToyReachEnv(num_envs, device=device, seed=seed, **kw)
-        env.env_overrides = env_overrides
-        env.robot, env.seed, env.mid_task_share, env.gamma = robot, seed, mid_task_share, gamma
-        env.cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)  # what config.json records
+        env.cfg, env.seed = cfg, seed
+        env.robot, env.mid_task_share, env.gamma = cfg.sim.robot, cfg.mid_task_share, cfg.reward.gamma
         made.append(env)
         return env
 
@@ -110,6 +114,7 @@ def test_train_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, toy_env, m
         (("--robot", "ur5"), ("ur5", "iiwa7")),
         (("--run-name", "a/b"), ("--run-name",)),
         (("--resume", "no-such-run"), ("no-such-run",)),
+        (("--envs", "999999999999", "--device", "cpu"), ("--envs 999,999,999,999", "memory", "free")),
     ],
 )
 def test_train_bad_input_is_one_line_and_writes_nothing(tmp_path, toy_env, args, words):
@@ -207,7 +212,7 @@ def test_train_set_overrides_configs_and_records_them(tmp_path, toy_env):
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "s" / "config.json").read_text())
     assert config["ppo"]["init_std"] == 0.2 and config["ppo"]["std_bounds"] == [0.05, 0.3]
-    assert made[0].env_overrides == (("reward.potential_scale", "5"),)
+    assert made[0].cfg.reward.potential_scale == 5.0 and config["env"]["reward"]["potential_scale"] == 5.0
     for bad, words in (
         ("ppo.init_stdd=0.3", "unknown field"),
         ("ppo.init_std=abc", "not a valid float"),
@@ -218,3 +223,178 @@ def test_train_set_overrides_configs_and_records_them(tmp_path, toy_env):
         ("init_std=0.3", "section.field=value"),
     ):
         assert_one_line_error(invoke(*common, "--set", bad), words)
+
+
+def test_resume_keeps_the_runs_configuration_and_records_what_changes(tmp_path, toy_env):
+    """Robot, worlds, overrides, save interval and runner fields come from the checkpoint; --envs, --save-interval,
+    --iterations and --set may change and are printed and recorded; another robot is refused."""
+    common = ("--device", "cpu", "--log-dir", str(tmp_path))
+    sets = ("--set", "env.reward.potential_scale=5", "--set", "runner.print_interval=3")
+    first = invoke(*common, "--run-name", "r14", "--robot", "iiwa14", "--envs", "8", "--iterations", "2",
+                   "--save-interval", "1", *sets)  # fmt: skip
+    assert first.exit_code == 0, first.output
+    result = invoke(*common, "--resume", "r14", "--iterations", "3")
+    assert result.exit_code == 0, result.output
+    env = made[1]
+    assert env.robot == "iiwa14" and env.num_envs == 8 and env.cfg.reward.potential_scale == 5.0
+    assert env.cfg.observation.noise_scale == 1.0 and env.cfg.mid_task_share == 0.3  # still training's env
+    names = sorted(p.name for p in (tmp_path / "r14" / "checkpoints").iterdir())
+    assert names == ["model_000001.pt", "model_000002.pt", "model_000003.pt"]  # save interval 1 kept
+    ckpt = train.read_checkpoint(tmp_path / "r14" / "checkpoints" / "model_000003.pt")
+    assert ckpt["runner_config"]["save_interval"] == 1 and ckpt["runner_config"]["print_interval"] == 3
+    assert ckpt["run"]["robot"] == "iiwa14" and ckpt["run"]["num_envs"] == 8
+    assert ckpt["env_config"]["sim"]["robot"] == "iiwa14" and ckpt["env_config"]["reward"]["potential_scale"] == 5.0
+    assert ckpt["run"]["overrides"] == ["env.reward.potential_scale=5", "runner.print_interval=3"]
+    assert "configured as it was" not in result.output and "target_iterations 2 → 3" in result.output
+    config = json.loads((tmp_path / "r14" / "config.json").read_text())
+    assert config["resumed"][0]["changes"] == {"target_iterations": {"from": 2, "to": 3}}
+
+    result = invoke(*common, "--resume", "r14", "--iterations", "4", "--envs", "4", "--save-interval", "2",
+                    "--set", "env.reward.potential_scale=7")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert made[2].num_envs == 4 and made[2].cfg.reward.potential_scale == 7.0 and made[2].robot == "iiwa14"
+    for said in ("num_envs 8 → 4", "runner.save_interval 1 → 2", "env.reward.potential_scale 5.0 → 7.0"):
+        assert said in result.output, result.output
+    changes = json.loads((tmp_path / "r14" / "config.json").read_text())["resumed"][1]["changes"]
+    assert changes["num_envs"] == {"from": 8, "to": 4} and changes["runner.save_interval"] == {"from": 1, "to": 2}
+    assert changes["env.reward.potential_scale"] == {"from": 5.0, "to": 7.0}
+    ckpt = train.read_checkpoint(tmp_path / "r14" / "checkpoints" / "model_000004.pt")
+    assert ckpt["run"]["overrides"][-1] == "env.reward.potential_scale=7"
+
+    before = sorted(p.name for p in (tmp_path / "r14" / "checkpoints").iterdir())
+    for refused, words in (
+        (("--robot", "iiwa7"), ("--robot iiwa7", "iiwa14")),
+        (("--set", "env.sim.robot=iiwa7"), ("env.sim.robot", "keeps its robot")),
+        (("--set", "ppo.hidden_sizes=32,32"), ("another network",)),
+    ):
+        assert_one_line_error(invoke(*common, "--resume", "r14", "--iterations", "5", *refused), *words)
+    assert sorted(p.name for p in (tmp_path / "r14" / "checkpoints").iterdir()) == before
+    assert len(made) == 3  # nothing was built for the refused ones
+
+
+def test_a_new_run_refuses_a_robot_override_that_contradicts_robot(tmp_path, toy_env):
+    result = invoke("--device", "cpu", "--log-dir", str(tmp_path), "--robot", "iiwa7", "--set", "env.sim.robot=iiwa14")
+    assert_one_line_error(result, "env.sim.robot=iiwa14", "--robot")
+    result = invoke("--device", "cpu", "--envs", "8", "--iterations", "1", "--log-dir", str(tmp_path),
+                    "--run-name", "s", "--set", "env.sim.robot=iiwa14")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert made[-1].robot == "iiwa14"
+    assert train.read_checkpoint(tmp_path / "s" / "checkpoints" / "model_000001.pt")["run"]["robot"] == "iiwa14"
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="/proc is Linux's")
+def test_train_log_dir_that_cannot_hold_runs_is_one_line(tmp_path, toy_env):
+    a_file = tmp_path / "afile"
+    a_file.write_text("")
+    for log_dir, words in ((a_file, ("--log-dir", "is a file")), (a_file / "sub", ("is a file",)),
+                           (Path("/proc/nonprehensile-runs"), ("--log-dir", "cannot write in /proc"))):  # fmt: skip
+        assert_one_line_error(invoke("--device", "cpu", "--log-dir", str(log_dir)), *words)
+    assert not made and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_a_second_writer_of_a_run_folder_is_refused(tmp_path, toy_env):
+    common = ("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path))
+    assert invoke(*common, "--iterations", "1", "--run-name", "r").exit_code == 0
+    assert not (tmp_path / "r" / lock.LOCK_NAME).exists()  # released at the end
+    with lock.RunLock.acquire(tmp_path / "r", create=False):  # a train of this run still going
+        result = invoke(*common, "--resume", "r", "--iterations", "2")
+        assert_one_line_error(result, "in use by PID", str(os.getpid()), "one train writes to a run folder")
+    assert len(made) == 1 and train.latest_checkpoint(tmp_path / "r").name == "model_000001.pt"
+    # Two new runs of one name: the second finds the folder taken before it builds anything.
+    with lock.RunLock.acquire(tmp_path / "n", create=True):
+        assert_one_line_error(invoke(*common, "--iterations", "1", "--run-name", "n"), "already exists")
+    assert len(made) == 1 and not (tmp_path / "n").exists()  # the holder made nothing, and left nothing
+
+
+def test_a_lock_left_by_a_killed_run_is_taken_over(tmp_path, toy_env):
+    run_dir = tmp_path / "r"
+    assert invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--iterations", "1",
+                  "--run-name", "r").exit_code == 0  # fmt: skip
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from nonprehensile.train.lock import RunLock; "
+                               "RunLock.acquire(sys.argv[1], create=False); print('held', flush=True); "
+                               "time.sleep(60)", str(run_dir)], stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert_one_line_error(invoke("--log-dir", str(tmp_path), "--resume", "r", "--iterations", "2"),
+                              f"PID {holder.pid}")  # fmt: skip
+    finally:
+        holder.kill()  # kill -9: no release, the lock file stays
+        holder.wait()
+    assert json.loads((run_dir / lock.LOCK_NAME).read_text())["pid"] == holder.pid
+    result = invoke("--log-dir", str(tmp_path), "--resume", "r", "--iterations", "2")
+    assert result.exit_code == 0, result.output
+    assert "locked by a run that is gone" in result.output and str(holder.pid) in result.output
+    assert train.latest_checkpoint(run_dir).name == "model_000002.pt" and not (run_dir / lock.LOCK_NAME).exists()
+
+
+def test_without_flock_the_pid_tells_a_stale_lock(tmp_path, monkeypatch):
+    """File systems without flock (some network ones): the holder's PID on this host decides."""
+
+    def no_flock(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(lock.fcntl, "flock", no_flock)
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    record = {"pid": os.getpid(), "host": socket.gethostname(), "started": "now"}
+    (run_dir / lock.LOCK_NAME).write_text(json.dumps(record))
+    with pytest.raises(lock.RunFolderBusyError, match=f"PID {os.getpid()}"):
+        lock.RunLock.acquire(run_dir, create=False)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (run_dir / lock.LOCK_NAME).write_text(json.dumps({**record, "pid": dead.pid}))
+    with lock.RunLock.acquire(run_dir, create=False) as held:
+        assert held.stale["pid"] == dead.pid
+        assert json.loads((run_dir / lock.LOCK_NAME).read_text())["pid"] == os.getpid()
+    (run_dir / lock.LOCK_NAME).write_text(json.dumps({**record, "host": "elsewhere"}))
+    with pytest.raises(lock.RunFolderBusyError, match="on elsewhere"):  # another host's PID cannot be told
+        lock.RunLock.acquire(run_dir, create=False)
+
+
+def test_the_lock_is_released_and_a_new_folder_removed_when_the_env_fails(tmp_path, monkeypatch):
+    from nonprehensile.config import ConfigError
+
+    def bad_env(*args, **kwargs):
+        assert (tmp_path / "x" / lock.LOCK_NAME).is_file()  # taken before the env is built
+        raise ConfigError("task.ball_radius: 0.05 differs from the robot model's 0.04")
+
+    monkeypatch.setattr(launch, "create_env", bad_env)
+    result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "x")
+    assert_one_line_error(result, "task.ball_radius")
+    assert not (tmp_path / "x").exists()
+
+
+class SigtermEnv(ToyReachEnv):
+    """Sends its process a SIGTERM (a scheduler's kill) at step ``sigterm_at``."""
+
+    sigterm_at = 0
+
+    def step(self, actions):
+        if self.steps_taken + 1 == self.sigterm_at:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return super().step(actions)
+
+
+def test_sigterm_exits_143_inside_the_loop_and_before_it(tmp_path, monkeypatch):
+    def sigterm_env(num_envs, device, seed, cfg):
+        env = SigtermEnv(num_envs, device=device, seed=seed)
+        env.sigterm_at = 30  # in the second iteration
+        return env
+
+    monkeypatch.setattr(launch, "create_env", sigterm_env)
+    result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "t")
+    assert result.exit_code == 143, result.output
+    assert "interrupted at iteration 1" in result.output and "Traceback" not in result.output
+    assert (tmp_path / "t" / "checkpoints" / "model_000001.pt").is_file()
+    assert not (tmp_path / "t" / lock.LOCK_NAME).exists()
+
+    def killed_while_building(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)  # compiling kernels, say
+        raise AssertionError("SIGTERM did not stop the build")
+
+    monkeypatch.setattr(launch, "create_env", killed_while_building)
+    result = invoke("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "b")
+    assert result.exit_code == 143, result.output
+    assert "SIGTERM before training started" in result.stderr and "Traceback" not in result.output
+    assert not (tmp_path / "b").exists()  # the lock released, the empty folder gone
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

@@ -1,9 +1,9 @@
 """Training runs: the rollout loop around ``PPO``, run folders, checkpoints, resume, TensorBoard and the live
 progress view; ``train`` is what ``nonprehensile train`` calls, ``load_policy`` what play / eval / export use.
 
-Modules: ``runner`` (the loop), ``checkpoint`` (format, atomic writes, compatibility, RNG state), ``logger``
-(episode statistics, counters, the live view), ``signals`` (Ctrl-C and SIGTERM save), ``launch`` (flags, device,
-run folder, ranks: ``train``).
+Modules: ``runner`` (the loop), ``checkpoint`` (format, atomic writes, compatibility, the trained env config, RNG
+state), ``logger`` (episode statistics, counters, the live view), ``signals`` (Ctrl-C and SIGTERM save; exit codes
+130 and 143), ``lock`` (one writer per run folder), ``launch`` (flags, device, run folder, ranks: ``train``).
 
 The env contract (``nonprehensile.env.make_env(num_envs, device, seed, config)``; the tests' ``ToyReachEnv``)::
 
@@ -16,7 +16,8 @@ The env contract (``nonprehensile.env.make_env(num_envs, device, seed, config)``
         optional info["final_obs"] (N, 52) bootstraps the time-outs from where they were cut off.
     env.close()                                optional
 
-A run lives in ``<log_root>/<run-name>/``: ``config.json`` (everything the run was started with), the
+A run lives in ``<log_root>/<run-name>/``: ``config.json`` (everything the run was started with, and each resume's
+changes), ``train.lock`` while a ``train`` writes there, the
 TensorBoard event files, and ``checkpoints/model_<iteration>.pt`` (``iteration`` = iterations completed).
 Checkpoint format (a dict, ``torch.save``; loads with ``weights_only=True``)::
 
@@ -27,7 +28,10 @@ Checkpoint format (a dict, ``torch.save``; loads with ``weights_only=True``)::
     learning_rate, entropy_coef, skipped_updates           schedule and robustness state
     iteration, target_iterations, env_steps             env_steps: the worlds of all ranks
     ppo_config, runner_config                              the dataclasses as dicts
-    run                {name, seed, num_envs (per rank), device (rank 0's), robot, ranks}
+    env_config         the EnvConfig the run trains on, as a dict (noise, curriculum, γ, every --set env.… in);
+                       absent in checkpoints before it: ``trained_env_config`` then rebuilds ``training_config``
+    run                {name, seed, num_envs (per rank), device (rank 0's), robot, ranks, mid_task_share,
+                        overrides: every --set of the run, a resumed run's first}
     rng                {torch, cuda (list), numpy (tuple, keys as a tensor), python}
     saved_at           ISO time
 """
@@ -38,10 +42,12 @@ from nonprehensile.train.checkpoint import (
     CheckpointError,
     IncompatibleCheckpointError,
     check_compatible,
+    checkpoint_robot,
     latest_checkpoint,
     load_policy,
     read_checkpoint,
     save_atomic,
+    trained_env_config,
 )
 from nonprehensile.train.launch import (
     CPU_DEFAULT_ENVS,
@@ -70,6 +76,7 @@ __all__ = [
     "TrainSetupError",
     "check_compatible",
     "check_train",
+    "checkpoint_robot",
     "create_env",
     "latest_checkpoint",
     "load_policy",
@@ -78,4 +85,5 @@ __all__ = [
     "resolve_resume",
     "save_atomic",
     "train",
+    "trained_env_config",
 ]

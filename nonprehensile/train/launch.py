@@ -1,12 +1,14 @@
-"""``nonprehensile train``: flags, the device, the run folder (new or resumed), the env, ranks, and the run's
-``config.json``; then ``Runner.learn``."""
+"""``nonprehensile train``: flags, the device, the run folder (new or resumed, locked), the env, ranks, and the
+run's ``config.json``; then ``Runner.learn``."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import sys
+import tempfile
 from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
@@ -18,6 +20,7 @@ from nonprehensile import __version__
 from nonprehensile.config import (
     TRAINING_MID_TASK_SHARE,
     ConfigError,
+    EnvConfig,
     NetworkSpec,
     NonprehensileError,
     PPOConfig,
@@ -28,16 +31,22 @@ from nonprehensile.config import (
 )
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
+from nonprehensile.memory import OutOfMemoryError, check_worlds_fit, rollout_bytes_per_world
+from nonprehensile.startup import announce_compile
 from nonprehensile.train.checkpoint import (
     CheckpointError,
     check_compatible,
+    checkpoint_robot,
     config_from_dict,
     latest_checkpoint,
     read_checkpoint,
     seed_everything,
+    trained_env_config,
     write_json_atomic,
 )
+from nonprehensile.train.lock import RunFolderBusyError, RunLock
 from nonprehensile.train.runner import Runner, TrainResult
+from nonprehensile.train.signals import sigterm_interrupts
 
 CPU_DEFAULT_ENVS = 16
 """Worlds trained on the CPU when ``--envs`` is not given (the CPU is for smoke runs, not for learning)."""
@@ -51,22 +60,36 @@ class TrainSetupError(NonprehensileError):
 _DEVICE_RE = re.compile(r"cuda(?::(\d+))?")
 
 
+def cuda_missing() -> str | None:
+    """Why there is no CUDA device for training here (Warp's or PyTorch's side), or None where there is one. Warp
+    starts here, its own missing-driver line kept off the terminal (``startup.init_warp``)."""
+    import warp as wp
+
+    from nonprehensile.startup import init_warp
+
+    init_warp()
+    if not wp.is_cuda_available():
+        return "Warp finds no NVIDIA CUDA driver"
+    if not torch.cuda.is_available():
+        return "this PyTorch build has no CUDA"
+    return None
+
+
 def resolve_device(device: str | None, local_rank: int = 0) -> str:
     """``cpu`` or ``cuda:N``; None picks ``cuda:<local_rank>`` where Warp and PyTorch both see a CUDA device, else
     the CPU, and ``cuda`` alone means ``cuda:<local_rank>`` (the GPU torchrun gives the rank; 0 without it)."""
     import warp as wp
 
-    cuda_ok = wp.is_cuda_available() and torch.cuda.is_available()
+    why = cuda_missing()
     if device is None:
-        device = "cuda" if cuda_ok else "cpu"
+        device = "cuda" if why is None else "cpu"
     d = device.strip().lower()
     if d == "cpu":
         return "cpu"
     m = _DEVICE_RE.fullmatch(d)
     if m is None:
         raise TrainSetupError(f"unknown device {device!r}; use cpu, cuda or cuda:N")
-    if not cuda_ok:
-        why = "Warp finds no CUDA driver" if not wp.is_cuda_available() else "this PyTorch build has no CUDA"
+    if why is not None:
         raise TrainSetupError(f"device {device!r} is not available here ({why}); use --device cpu")
     index = int(m.group(1)) if m.group(1) is not None else local_rank
     count = min(wp.get_cuda_device_count(), torch.cuda.device_count())
@@ -75,21 +98,14 @@ def resolve_device(device: str | None, local_rank: int = 0) -> str:
     return f"cuda:{index}"
 
 
-def create_env(
-    num_envs: int,
-    device: str,
-    seed: int,
-    robot: str,
-    mid_task_share: float = 0.0,
-    gamma: float = 0.995,
-    env_overrides: tuple[tuple[str, str], ...] = (),
-):
-    """The task env for ``robot`` as training runs it (``config.training_config``: noise on, the curriculum, the
-    shaping discount ``gamma`` = the learner's), with ``--set env.…`` overrides; tests replace this function."""
+def create_env(num_envs: int, device: str, seed: int, cfg: EnvConfig):
+    """The task env of ``cfg`` (the plan's: ``training_config`` with the run's robot, curriculum and γ and its
+    ``--set env.…`` overrides, or a resumed checkpoint's), after saying so where its kernels compile first (rank 0);
+    tests replace this function."""
     from nonprehensile.env import make_env
 
-    cfg = training_config(robot, mid_task_share=mid_task_share, gamma=gamma)
-    cfg = apply_overrides(cfg, "env", list(env_overrides))
+    if Distributed.from_environment().is_main:
+        announce_compile(device)
     return make_env(num_envs, device, seed, cfg)
 
 
@@ -116,21 +132,45 @@ def _check_run_name(name: str) -> None:
         raise TrainSetupError(f"--run-name {name!r}: use letters, digits and . _ - + = @ only (no spaces or /)")
 
 
+def _check_folder_writable(folder: Path, flag: str) -> None:
+    """``folder`` (or, where it does not exist yet, the nearest folder above it) is a folder this process can write
+    in, found by making and removing a folder there (``os.access`` says yes to root even on a read-only mount or
+    in /proc)."""
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise TrainSetupError(f"{flag} {folder}: {probe} is a file, not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".nonprehensile-probe-", dir=probe))
+    except OSError as e:
+        raise TrainSetupError(f"{flag} {folder}: cannot write in {probe} ({e.strerror or e})") from None
+
+
 @dataclass(frozen=True, kw_only=True)
 class _RunPlan:
     """What rank 0 makes of the flags and the file system, the same for every rank."""
 
     run_dir: Path
+    new_folder: bool
+    """The run folder is made by this run (not a resumed run's own)."""
     ppo_cfg: PPOConfig
     runner_cfg: RunnerConfig
+    env_cfg: EnvConfig
+    """The env the run trains on: noise, curriculum, γ and every ``--set env.…`` included."""
     seed: int
+    envs: int | None
+    """Worlds per rank: the flag's, else a resumed run's; None: the device's default."""
     done_iterations: int
     target: int | None
     ckpt: dict | None
     ckpt_path: Path | None
-    mid_task_share: float
-    """The env's curriculum share: the flag's, else a resumed run's, else TRAINING_MID_TASK_SHARE; then --set."""
-    env_overrides: tuple[tuple[str, str], ...] = ()
+    overrides: tuple[str, ...] = ()
+    """Every ``--set`` of the run: a resumed run's own, then this launch's."""
+
+    @property
+    def robot(self) -> str:
+        return self.env_cfg.sim.robot
 
 
 def train(
@@ -141,7 +181,7 @@ def train(
     seed: int | None = None,
     run_name: str | None = None,
     resume: str | None = None,
-    robot: str = "iiwa7",
+    robot: str | None = None,
     log_root: str | Path = "runs",
     save_interval: int | None = None,
     mid_task_share: float | None = None,
@@ -151,72 +191,92 @@ def train(
     err_console: Console | None = None,
     env_factory=None,
 ) -> TrainResult:
-    """``nonprehensile train``: check every input (TrainSetupError / CheckpointError, nothing written yet), make
-    or reuse the run folder, train. ``iterations`` is the total the run should reach (a resumed run keeps its
-    target unless given). On resume the PPO config is the checkpoint's; the env seed is offset by the
-    iterations done so the resumed run does not replay its first throws. ``env_factory`` (default
-    ``create_env``) makes the env.
+    """``nonprehensile train``: check every input (TrainSetupError / CheckpointError, nothing written yet), take the
+    run folder (its lock, ``nonprehensile.train.lock``), build the env, train. ``iterations`` is the total the run
+    should reach (a resumed run keeps its target unless given). A resumed run goes on as it was configured, from its
+    checkpoint: robot, env (every ``--set env.…``), PPO and runner configs, worlds, seed, curriculum; a flag that
+    changes what the policy learns on (``--robot``, ``--set env.sim.robot``, a network size) is refused, and the
+    flags and ``--set`` that may change are applied and printed, and recorded in ``config.json``. The env seed is
+    offset by the iterations done so the resumed run does not replay its first throws. ``env_factory`` (default
+    ``create_env``) makes the env from ``(num_envs, device, seed, env config)``.
 
     Under torchrun (WORLD_SIZE > 1) every rank calls this with the same arguments: ``envs`` worlds per rank on
     ``cuda:LOCAL_RANK`` (or the CPU), seeds offset by ``RANK_SEED_STRIDE * rank``; rank 0 reads the checkpoint,
-    decides and writes the run folder, the other ranks get its decisions and print nothing (an error there is
-    ``QuietExit``; rank 0 reports it)."""
+    decides, takes the lock and writes the run folder, the other ranks get its decisions and print nothing (an error
+    there is ``QuietExit``; rank 0 reports it). SIGTERM before the training loop stops like one inside it
+    (``Terminated``), so that the lock is released either way."""
     dist = Distributed.from_environment()
     if not dist.is_main:
         console, err_console = Console(quiet=True), Console(stderr=True, quiet=True)
     console = console or Console()
     err_console = err_console or Console(stderr=True)
+    locks: list[RunLock] = []
     try:
-        _check_flags(envs, iterations, save_interval, robot, device, run_name, dist)
-        if dist.enabled:
+        with sigterm_interrupts():
+            _check_flags(envs, iterations, save_interval, robot, device, run_name, dist)
+            if dist.enabled:
+                device = resolve_device(device, dist.local_rank)
+                dist.init_process_group(device)
+            plan = dist.run_on_main(
+                lambda: _plan_run(iterations=iterations, seed=seed, run_name=run_name, resume=resume,
+                                  log_root=log_root, save_interval=save_interval, ppo_cfg=ppo_cfg,
+                                  mid_task_share=mid_task_share, overrides=overrides, robot=robot, envs=envs)
+            )  # fmt: skip
+            asked = device  # Warp starts only now, after the checks that need none
             device = resolve_device(device, dist.local_rank)
-            dist.init_process_group(device)
-        plan = dist.run_on_main(
-            lambda: _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share,
-                              overrides)
-        )  # fmt: skip
-        device = resolve_device(device, dist.local_rank)  # after the checks that need no Warp (it prints a banner)
-
-        if envs is None:
-            envs = GPU_DEFAULT_ENVS if device.startswith("cuda") else CPU_DEFAULT_ENVS
-            if not device.startswith("cuda"):
-                err_console.print(
-                    f"warning: no CUDA device; training on the CPU with {envs} worlds (a smoke run; pass --envs to "
-                    "change)",
-                    highlight=False,
-                    soft_wrap=True,
-                )
-
-        rank_seed = plan.seed + RANK_SEED_STRIDE * dist.rank
-        seed_everything(rank_seed + plan.done_iterations)  # rank 0 of a resumed run then restores its RNG state
-        make_env = env_factory or create_env
-        extra = {"env_overrides": plan.env_overrides} if plan.env_overrides else {}
-        env = make_env(envs, device, rank_seed + plan.done_iterations, robot,
-                       mid_task_share=plan.mid_task_share, gamma=plan.ppo_cfg.gamma, **extra)  # fmt: skip
-        try:
+            envs = plan.envs
+            if envs is None:
+                envs = GPU_DEFAULT_ENVS if device.startswith("cuda") else CPU_DEFAULT_ENVS
+                if not device.startswith("cuda"):
+                    why = "" if asked is not None else f"no CUDA device ({cuda_missing()}); "
+                    err_console.print(f"warning: {why}training on the CPU with {envs} worlds (a smoke run; pass "
+                                      "--envs to change)", highlight=False, soft_wrap=True)  # fmt: skip
+            check_worlds_fit(envs, device, extra_bytes_per_world=rollout_bytes_per_world(plan.ppo_cfg.steps_per_env))
             run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
-                        "robot": robot, "ranks": dist.world_size, "mid_task_share": plan.mid_task_share}  # fmt: skip
-            runner = Runner(env, plan.ppo_cfg, plan.runner_cfg, plan.run_dir, run_info=run_info, console=console,
-                            dist=dist)  # fmt: skip
-            if plan.ckpt is not None:
-                runner.load(plan.ckpt, restore_rng=dist.is_main)
-                runner.target_iterations = plan.target
-            if dist.is_main:
-                _write_run_config(runner, plan.ckpt_path)
-            where = f"{envs} worlds on {device}" + (
-                f", the same on each of {dist.world_size} ranks" if dist.enabled else ""
-            )
-            console.print(f"run folder {plan.run_dir} ({where})", highlight=False, soft_wrap=True)
-            return runner.learn(runner.target_iterations)
-        finally:
-            close = getattr(env, "close", None)
-            if callable(close):
-                close()
-    except (TrainSetupError, CheckpointError):
+                        "robot": plan.robot, "ranks": dist.world_size, "mid_task_share": plan.env_cfg.mid_task_share,
+                        "overrides": list(plan.overrides)}  # fmt: skip
+            changes = _resume_changes(plan, run_info) if plan.ckpt is not None else {}
+
+            def take_folder() -> None:
+                lock = RunLock.acquire(plan.run_dir, create=plan.new_folder)
+                locks.append(lock)
+                if lock.stale:
+                    console.print(f"note: {plan.run_dir} was locked by a run that is gone "
+                                  f"(PID {lock.stale.get('pid')} on {lock.stale.get('host')}); taking it over",
+                                  highlight=False, soft_wrap=True)  # fmt: skip
+
+            dist.run_on_main(take_folder)
+            if plan.ckpt is not None and dist.is_main:
+                _print_resume(console, plan, changes)
+
+            rank_seed = plan.seed + RANK_SEED_STRIDE * dist.rank
+            seed_everything(rank_seed + plan.done_iterations)  # rank 0 of a resumed run then restores its RNG state
+            make_env = env_factory or create_env
+            env = make_env(envs, device, rank_seed + plan.done_iterations, plan.env_cfg)
+            try:
+                runner = Runner(env, plan.ppo_cfg, plan.runner_cfg, plan.run_dir, run_info=run_info,
+                                env_config=plan.env_cfg, console=console, dist=dist)  # fmt: skip
+                if plan.ckpt is not None:
+                    runner.load(plan.ckpt, restore_rng=dist.is_main)
+                    runner.target_iterations = plan.target
+                if dist.is_main:
+                    _write_run_config(runner, plan.ckpt_path, changes, overrides)
+                where = f"{envs} worlds on {device}" + (
+                    f", the same on each of {dist.world_size} ranks" if dist.enabled else ""
+                )
+                console.print(f"run folder {plan.run_dir} ({where})", highlight=False, soft_wrap=True)
+                return runner.learn(runner.target_iterations)
+            finally:
+                close = getattr(env, "close", None)
+                if callable(close):
+                    close()
+    except (TrainSetupError, CheckpointError, ConfigError, RunFolderBusyError, OutOfMemoryError):
         if dist.is_main:
             raise
         raise QuietExit(2) from None
     finally:
+        for lock in locks:
+            lock.release()
         dist.close()
 
 
@@ -228,7 +288,7 @@ def check_train(
     seed: int | None = None,
     run_name: str | None = None,
     resume: str | None = None,
-    robot: str = "iiwa7",
+    robot: str | None = None,
     log_root: str | Path = "runs",
     save_interval: int | None = None,
     mid_task_share: float | None = None,
@@ -238,7 +298,9 @@ def check_train(
     """The checks of ``train`` that need neither Warp nor the other ranks, writing nothing: ``--gpus`` runs them
     before it starts torchrun, so that a bad flag is one line rather than a failure report of every process."""
     _check_flags(envs, iterations, save_interval, robot, device, run_name, Distributed())
-    _plan_run(iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share, overrides)
+    _plan_run(iterations=iterations, seed=seed, run_name=run_name, resume=resume, log_root=log_root,
+              save_interval=save_interval, ppo_cfg=ppo_cfg, mid_task_share=mid_task_share, overrides=overrides,
+              robot=robot, envs=envs)  # fmt: skip
 
 
 def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist: Distributed) -> None:
@@ -251,10 +313,11 @@ def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist:
         raise TrainSetupError(f"--iterations must be at least 1, got {iterations}")
     if save_interval is not None and save_interval < 1:
         raise TrainSetupError(f"--save-interval must be at least 1, got {save_interval}")
-    try:
-        get_robot(robot)
-    except ValueError as e:
-        raise TrainSetupError(str(e)) from None
+    if robot is not None:
+        try:
+            get_robot(robot)
+        except ValueError as e:
+            raise TrainSetupError(str(e)) from None
     d = None if device is None else device.strip().lower()
     if d is not None and d != "cpu" and not _DEVICE_RE.fullmatch(d):
         raise TrainSetupError(f"unknown device {device!r}; use cpu, cuda or cuda:N")
@@ -265,76 +328,140 @@ def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist:
 
 
 def _plan_run(
-    iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share=None, overrides=()
+    *, iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share, overrides, robot, envs
 ) -> _RunPlan:
-    """The run folder, the checkpoint to resume and the configs; raises before anything is written. A resumed run
-    keeps its curriculum share unless given. ``overrides``: ``--set section.field=value`` strings for the sections
-    ``ppo``, ``runner`` and ``env`` (the env's, applied by the env factory), applied last."""
+    """The run folder, the checkpoint to resume and the configs; raises before anything is written. A new run: the
+    defaults (``training_config`` for ``robot``) with the flags. A resumed run: the checkpoint's configs with the
+    flags given now (``--robot`` only if it is the run's). ``overrides``: ``--set section.field=value`` strings for
+    the sections ``ppo``, ``runner`` and ``env``, applied last."""
     log_root = Path(log_root)
-    ckpt, ckpt_path = None, None
+    if log_root.exists() and not log_root.is_dir():
+        raise TrainSetupError(f"--log-dir {log_root}: is a file, not a folder")
+    ckpt, ckpt_path, run = None, None, {}
     if resume is not None:
         ckpt_path = resolve_resume(resume, log_root)
         ckpt = read_checkpoint(ckpt_path)
-        ppo_cfg = config_from_dict(PPOConfig, ckpt.get("ppo_config", {}))
-        check_compatible(ckpt, NetworkSpec.from_config(ppo_cfg), source=str(ckpt_path))
+        run = ckpt.get("run") or {}
         done_iterations = int(ckpt["iteration"])
         target = iterations if iterations is not None else int(ckpt.get("target_iterations", 0))
         if target <= done_iterations:
             raise TrainSetupError(
                 f"{ckpt_path} has already completed {done_iterations} iterations; pass --iterations above that"
             )
-        if seed is None:
-            seed = int(ckpt.get("run", {}).get("seed", 1))
+        trained_robot = checkpoint_robot(ckpt)
+        if robot is not None and robot != trained_robot:
+            raise TrainSetupError(
+                f"--robot {robot}: {ckpt_path} was trained on the {trained_robot}, and a resumed run keeps its robot "
+                f"(leave --robot out, or start a new run for the {robot})"
+            )
+        robot = trained_robot
+        seed = seed if seed is not None else int(run.get("seed", 1))
+        envs = envs if envs is not None else (int(run["num_envs"]) if run.get("num_envs") else None)
     else:
-        done_iterations = 0
-        target = iterations
-    ppo_cfg = ppo_cfg or PPOConfig()
+        done_iterations, target = 0, iterations
     try:
-        defaults = RunnerConfig()
-        if mid_task_share is None:
-            # a resumed run keeps its curriculum (checkpoints before session 5 kept it in runner_config)
-            resumed = (ckpt or {}).get("run", {}).get("mid_task_share")
-            if resumed is None:
-                resumed = (ckpt or {}).get("runner_config", {}).get("mid_task_share", TRAINING_MID_TASK_SHARE)
-            mid_task_share = float(resumed)
-        runner_cfg = RunnerConfig(
-            num_iterations=target or defaults.num_iterations,
-            save_interval=save_interval or defaults.save_interval,
+        sets = parse_overrides(overrides, ("ppo", "runner", "env"))
+        if ckpt is None:
+            ppo_cfg = apply_overrides(ppo_cfg or PPOConfig(), "ppo", sets.get("ppo", []))
+            runner_base = RunnerConfig()
+            share = TRAINING_MID_TASK_SHARE if mid_task_share is None else mid_task_share
+            env_cfg = training_config(robot or "iiwa7", mid_task_share=share, gamma=ppo_cfg.gamma)
+        else:
+            trained_ppo = config_from_dict(PPOConfig, ckpt.get("ppo_config") or {})
+            ppo_cfg = apply_overrides(trained_ppo, "ppo", sets.get("ppo", []))
+            runner_base = config_from_dict(RunnerConfig, ckpt.get("runner_config") or {})
+            env_cfg = trained_env_config(ckpt, str(ckpt_path))
+            if mid_task_share is not None:
+                env_cfg = dataclasses.replace(env_cfg, mid_task_share=mid_task_share)
+            if ppo_cfg.gamma != trained_ppo.gamma:  # the shaping's γ follows the learner's, as in a new run
+                env_cfg = dataclasses.replace(env_cfg, reward=dataclasses.replace(env_cfg.reward, gamma=ppo_cfg.gamma))
+        runner_cfg = dataclasses.replace(
+            runner_base,
+            num_iterations=target or runner_base.num_iterations,
+            save_interval=save_interval or runner_base.save_interval,
             log_root=str(log_root),
         )
-        sets = parse_overrides(overrides, ("ppo", "runner", "env"))
-        ppo_cfg = apply_overrides(ppo_cfg, "ppo", sets.get("ppo", []))
         runner_cfg = apply_overrides(runner_cfg, "runner", sets.get("runner", []))
-        env_overrides = tuple(sets.get("env", []))
-        # checked now against the training config, so that a typo or a bad share fails before anything runs
-        env_cfg = apply_overrides(training_config(mid_task_share=mid_task_share), "env", list(env_overrides))
-        mid_task_share = env_cfg.mid_task_share
+        env_cfg = apply_overrides(env_cfg, "env", sets.get("env", []))
     except ConfigError as e:
         raise TrainSetupError(str(e)) from None
+    if robot is not None and env_cfg.sim.robot != robot:
+        why = "a resumed run keeps its robot" if ckpt is not None else f"--robot says {robot}"
+        raise TrainSetupError(f"--set env.sim.robot={env_cfg.sim.robot}: {why}")
+    if ckpt is not None:
+        check_compatible(ckpt, NetworkSpec.from_config(ppo_cfg), source=str(ckpt_path))
 
     # Resuming a run's own checkpoint continues in its folder; otherwise a new folder that must not exist yet.
-    if ckpt_path is not None and run_name is None and ckpt_path.parent.name == "checkpoints":
+    new_folder = not (ckpt_path is not None and run_name is None and ckpt_path.parent.name == "checkpoints")
+    if not new_folder:
         run_dir = ckpt_path.parent.parent
+        _check_folder_writable(run_dir, "--resume")
     else:
         run_name = run_name or datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
         run_dir = log_root / run_name
         if run_dir.exists():
             raise TrainSetupError(f"run folder {run_dir} already exists; pick another --run-name or --resume it")
+        _check_folder_writable(log_root, "--log-dir")
     return _RunPlan(
         run_dir=run_dir,
+        new_folder=new_folder,
         ppo_cfg=ppo_cfg,
         runner_cfg=runner_cfg,
+        env_cfg=env_cfg,
         seed=1 if seed is None else seed,
+        envs=envs,
         done_iterations=done_iterations,
         target=target,
         ckpt=ckpt,
         ckpt_path=ckpt_path,
-        mid_task_share=mid_task_share,
-        env_overrides=env_overrides,
+        overrides=(*(run.get("overrides") or ()), *overrides),
     )
 
 
-def _write_run_config(runner: Runner, resumed_from: Path | None) -> None:
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.loads(json.dumps(v, default=str))  # tuples and lists compare alike
+    return out
+
+
+def _resume_changes(plan: _RunPlan, run_info: dict) -> dict[str, dict]:
+    """What this launch changes in the resumed run: ``{name: {"from": value, "to": value}}`` over the worlds, the
+    device, the ranks, the target and every field of the env, PPO and runner configs (``env.reward.gamma``,
+    ``runner.save_interval``, …); fields the checkpoint does not record are left out."""
+    ckpt = plan.ckpt
+    run = ckpt.get("run") or {}
+    before = _flat({
+        "num_envs": run.get("num_envs"), "device": run.get("device"), "ranks": run.get("ranks"),
+        "target_iterations": ckpt.get("target_iterations"),
+        "env": asdict(trained_env_config(ckpt)), "ppo": ckpt.get("ppo_config") or {},
+        "runner": {k: v for k, v in (ckpt.get("runner_config") or {}).items() if k != "num_iterations"},
+    })  # fmt: skip
+    after = _flat({
+        "num_envs": run_info["num_envs"], "device": run_info["device"], "ranks": run_info["ranks"],
+        "target_iterations": plan.target, "env": asdict(plan.env_cfg), "ppo": asdict(plan.ppo_cfg),
+        "runner": {k: v for k, v in asdict(plan.runner_cfg).items() if k != "num_iterations"},
+    })  # fmt: skip
+    return {
+        k: {"from": before[k], "to": v}
+        for k, v in after.items()
+        if k in before and before[k] is not None and before[k] != v
+    }
+
+
+def _print_resume(console: Console, plan: _RunPlan, changes: dict) -> None:
+    head = f"resuming {plan.ckpt_path} at iteration {plan.done_iterations} ({plan.robot})"
+    if changes:
+        said = ", ".join(f"{k} {v['from']} → {v['to']}" for k, v in changes.items())
+        console.print(f"{head}; changed: {said}", highlight=False, soft_wrap=True)
+    else:
+        console.print(f"{head}, configured as it was", highlight=False, soft_wrap=True)
+
+
+def _write_run_config(runner: Runner, resumed_from: Path | None, changes: dict, new_overrides) -> None:
     runner.run_dir.mkdir(parents=True, exist_ok=True)
     path = runner.run_dir / "config.json"
     session = {
@@ -344,17 +471,20 @@ def _write_run_config(runner: Runner, resumed_from: Path | None) -> None:
         "from_iteration": runner.iteration,
         "target_iterations": runner.target_iterations,
     }
+    env_cfg = runner.env_config
     if resumed_from is not None and path.is_file():
         try:
             config = json.loads(path.read_text())
         except (OSError, ValueError):
             config = {}
-        config.setdefault("resumed", []).append({**session, "checkpoint": str(resumed_from)})
+        config.setdefault("resumed", []).append(
+            {**session, "checkpoint": str(resumed_from), "overrides_added": list(new_overrides), "changes": changes}
+        )
     else:
-        env_cfg = getattr(runner.env, "cfg", None)  # Env.cfg; a test env may have none
         config = {
             "run": session,
             "resumed_from": None if resumed_from is None else str(resumed_from),
+            "changes": changes,
             "layout_version": LAYOUT_VERSION,
             "obs_dim": OBS_DIM,
             "action_dim": ACTION_DIM,
