@@ -6,7 +6,6 @@ what sensing and estimation cost."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections import deque
@@ -188,7 +187,8 @@ def evaluate_deploy_sim(
     console=None,
 ) -> dict:
     """Closed-loop deploy-sim evaluation of ``policy`` (an exported ``.onnx``, a training checkpoint exported on
-    the fly, or None: the shipped policy): ``episodes`` episodes with one ``PolicyRunner`` per world on simulated
+    the fly, or None: the shipped policy) in the env it was trained in (its metadata's ``env_config``, noise off,
+    every episode a throw): ``episodes`` episodes with one ``PolicyRunner`` per world on simulated
     sensors (``DeploySimActor``), and the same episodes (same env seed: world w's k-th throw is the same in both)
     with the simulator's own observations; both through the same ONNX network. Episode ends and success are the
     simulator's (ground truth), not the runners' stage estimates.
@@ -209,7 +209,10 @@ def evaluate_deploy_sim(
     from rich.console import Console
 
     from nonprehensile import evaluate
+    from nonprehensile.config import training_config
     from nonprehensile.env import make_env
+    from nonprehensile.memory import check_worlds_fit
+    from nonprehensile.startup import announce_compile
     from nonprehensile.train.launch import resolve_device
 
     console = console or Console()
@@ -223,10 +226,13 @@ def evaluate_deploy_sim(
     path = evaluate.resolve_checkpoint(policy)
     onnx_policy, tmp = load_policy_file(path)
     robot = onnx_policy.robot.name
+    trained = onnx_policy.env_config or training_config(robot)  # a file exported before it held its env config
+    cfg = config if config is not None else evaluate.env_config(trained)
     device = resolve_device(device)
     n = min(num_envs or evaluate.default_envs(device), episodes)
-    cfg = config if config is not None else evaluate.env_config(robot)
+    check_worlds_fit(n, device)
     env_seed = seed + evaluate.EVAL_SEED_OFFSET
+    announce_compile(device)
     try:
         runs, deploy_actor = {}, None
         for name in ("ideal", "deploy"):
@@ -267,7 +273,7 @@ def evaluate_deploy_sim(
     evaluate.print_report(result, console)
     print_comparison(result, console)
     if json_out is not None:
-        Path(json_out).write_text(json.dumps(result, indent=2) + "\n")
+        evaluate.write_results(result, json_out)
     return result
 
 

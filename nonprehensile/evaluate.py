@@ -40,6 +40,7 @@ import dataclasses
 import json
 import math
 import os
+import tempfile
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -55,7 +56,9 @@ from rich.table import Table
 from nonprehensile.config import NonprehensileError
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
-from nonprehensile.train.checkpoint import load_policy, read_checkpoint
+from nonprehensile.memory import check_fits, check_worlds_fit
+from nonprehensile.startup import announce_compile
+from nonprehensile.train.checkpoint import load_policy, read_checkpoint, trained_env_config
 from nonprehensile.train.launch import resolve_device
 
 EVAL_SEED_OFFSET = 10**6
@@ -64,6 +67,9 @@ SHIPPED_POLICY = "policy.pt"
 """File name of the policy shipped in ``nonprehensile/assets``."""
 CPU_DEFAULT_ENVS = 16
 GPU_DEFAULT_ENVS = 1024
+EPISODE_RECORD_BYTES = 60
+"""What ``run_episodes`` keeps of one episode: three int64, a float32 and two flags (30 bytes), and as much again
+when the records are copied out at the end."""
 
 
 class EvalError(NonprehensileError):
@@ -92,56 +98,94 @@ def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
     return path
 
 
-def checkpoint_robot(ckpt: dict) -> str:
-    """The robot a checkpoint was trained for (its run record; iiwa7 where it says nothing)."""
-    run = ckpt.get("run") or {}
-    return str(run.get("robot") or "iiwa7")
-
-
 def check_writable(path: str | Path, flag: str) -> Path:
-    """``path`` can be written (an existing file we may overwrite, or a new file in an existing, writable
-    folder); EvalError naming ``flag`` otherwise. Checked before any simulation starts."""
+    """``path`` can be written: an existing file opened for appending (nothing changes in it), or a new file made
+    and removed again in its folder; EvalError naming ``flag`` otherwise. Checked before anything is built, by
+    trying: ``os.access`` says yes to root in /proc or on a read-only mount."""
     path = Path(path)
     if path.is_dir():
         raise EvalError(f"{flag} {path}: is a folder, not a file")
-    if path.exists():
-        if not os.access(path, os.W_OK):
-            raise EvalError(f"{flag} {path}: the file is not writable")
-        return path
     parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise EvalError(f"{flag} {path}: the folder {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise EvalError(f"{flag} {path}: the folder {parent} is not writable")
+    if not path.exists() and not parent.is_dir():
+        what = "is a file, not a folder" if parent.exists() else "does not exist"
+        raise EvalError(f"{flag} {path}: the folder {parent} {what}")
+    try:
+        if path.exists():
+            with open(path, "ab"):
+                pass
+        else:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            os.close(fd)
+            path.unlink()
+    except OSError as e:
+        raise EvalError(f"{flag} {path}: cannot write there ({e.strerror or e})") from None
     return path
 
 
-def env_config(robot: str, start_stage: Stage = Stage.CATCH, noise: bool = False):
-    """The env config play and eval run with: the defaults for ``robot`` (no noise, every episode a throw), or with
-    every episode starting in ``start_stage`` as the training curriculum starts it (the ball at rest on the tray),
-    and with training's observation and action noise if ``noise`` (tests shorten episodes)."""
-    from nonprehensile.config import EnvConfig, training_config
+def write_results(result: dict, path: str | Path, flag: str = "--json") -> Path:
+    """Write ``result`` as JSON to ``path``; where that fails after the work (the disk filled, the folder went), to
+    a file in the temporary folder instead, and EvalError naming both, so that no result is lost."""
+    text = json.dumps(result, indent=2) + "\n"
+    path = Path(path)
+    try:
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_text(text)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return path
+    except OSError as e:
+        try:
+            fd, spare = tempfile.mkstemp(prefix="nonprehensile-results-", suffix=".json")
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+        except OSError:
+            raise EvalError(f"{flag} {path}: could not be written ({e.strerror or e}), nor a temporary file; the "
+                            "tables above hold the results") from None  # fmt: skip
+        raise EvalError(
+            f"{flag} {path}: could not be written ({e.strerror or e}); the results are in {spare}"
+        ) from None
 
-    cfg = EnvConfig()
-    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, robot=robot))
-    if start_stage != Stage.CATCH:
-        cfg = dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(start_stage),))
-    if noise:
-        train = training_config(robot)
-        cfg = dataclasses.replace(cfg, observation=train.observation, action_noise_std=train.action_noise_std)
-    return cfg
+
+def env_config(trained, start_stage: Stage = Stage.CATCH, noise: bool = False):
+    """The env config play and eval run a policy in: ``trained`` (the EnvConfig it was trained with, every
+    ``--set env.…`` of the run included) without training's observation and action noise unless ``noise``, and
+    with every episode a throw, or with ``start_stage`` every episode starting there as the training curriculum
+    starts it (the ball at rest on the tray). Tests replace it to shorten episodes."""
+    cfg = trained
+    if not noise:
+        cfg = dataclasses.replace(cfg, observation=dataclasses.replace(cfg.observation, noise_scale=0.0),
+                                  action_noise_std=0.0)  # fmt: skip
+    if start_stage == Stage.CATCH:
+        return dataclasses.replace(cfg, mid_task_share=0.0)
+    return dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(start_stage),))
+
+
+def checkpoint_env_config(ckpt: dict, start_stage: Stage = Stage.CATCH, noise: bool = False, source: str = ""):
+    """The env config of a checkpoint for play, eval, export and deploy-sim: what it was trained with
+    (``trained_env_config``; a checkpoint from before that record: ``training_config`` for its robot) made an
+    evaluation by ``env_config``."""
+    return env_config(trained_env_config(ckpt, source or "checkpoint"), start_stage, noise)
+
+
+START_STAGES = tuple(label for label in STAGE_LABELS if label != STAGE_LABELS[Stage.HOVER])
+"""What ``--start-stage`` takes: H is not one (its hover point is where S ends)."""
 
 
 def parse_stage(label: str) -> Stage:
-    """A stage from its label (C, S, H, MT, HT, TB; any case); EvalError naming the choices otherwise."""
+    """A stage an episode can start in from its label (C, S, MT, HT, TB; any case); EvalError naming them
+    otherwise."""
     key = label.strip().upper()
-    if key not in STAGE_LABELS:
-        raise EvalError(f"--start-stage {label!r}: use one of {', '.join(STAGE_LABELS)}")
-    stage = Stage(STAGE_LABELS.index(key))
-    if stage == Stage.HOVER:
+    if key == STAGE_LABELS[Stage.HOVER]:
         # the curriculum has no H start: H needs the hover point where S ended
-        raise EvalError("--start-stage H: episodes cannot start in H (its hover point is where S ends); use S")
-    return stage
+        raise EvalError(
+            f"--start-stage H: episodes cannot start in H (its hover point is where S ends); use S, or one of "
+            f"{', '.join(START_STAGES)}"
+        )
+    if key not in START_STAGES:
+        raise EvalError(f"--start-stage {label!r}: use one of {', '.join(START_STAGES)}")
+    return Stage(STAGE_LABELS.index(key))
 
 
 def default_envs(device: str) -> int:
@@ -356,15 +400,19 @@ def evaluate(
         check_writable(json_out, "--json")
     path = resolve_checkpoint(checkpoint)
     ckpt = read_checkpoint(path)
-    robot = checkpoint_robot(ckpt)
+    cfg = config if config is not None else checkpoint_env_config(ckpt, stage, noise, str(path))
+    cfg = with_env_overrides(cfg, overrides)
+    robot = cfg.sim.robot
     device = resolve_device(device)
     actor = load_policy(path, device)
     num_envs = min(envs or default_envs(device), episodes)
-    cfg = with_env_overrides(config if config is not None else env_config(robot, stage, noise), overrides)
+    check_worlds_fit(num_envs, device)
+    check_fits(episodes * EPISODE_RECORD_BYTES, device, f"--episodes {episodes:,}: the records of that many episodes")
 
     from nonprehensile.env import make_env
 
     env_seed = seed + EVAL_SEED_OFFSET
+    announce_compile(device)
     env = make_env(num_envs, device, env_seed, cfg)
     t0 = time.perf_counter()
     records, steps = run_episodes(env, actor, episodes, progress=console)
@@ -387,7 +435,7 @@ def evaluate(
     }
     print_report(result, console)
     if json_out is not None:
-        Path(json_out).write_text(json.dumps(result, indent=2) + "\n")
+        write_results(result, json_out)
     return result
 
 
@@ -396,7 +444,8 @@ def print_report(r: dict, console: Console) -> None:
     start = "from a throw" if start == "C" else f"from {start} starts"
     noise = ", noise on" if r.get("noise") else ""
     title = (
-        f"{r['episodes']} episodes {start} of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds{noise})"
+        f"{r['episodes']} episodes {start} of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds"
+        f"{' on ' + r['device'] if r.get('device') else ''}{noise})"
     )
     table = Table(title=title, title_justify="left")
     table.add_column("stage reached")

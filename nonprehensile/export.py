@@ -6,7 +6,8 @@ ONNX: input ``obs`` (batch, 52) float32, output ``action`` (batch, 7); the metad
 ``robot``, ``control_rate_hz``, ``action_scale``). TorchScript: ``module(obs) -> action``, the metadata JSON as
 the extra file ``metadata.json`` (``torch.jit.load(path, _extra_files={"metadata.json": ""})``).
 
-The metadata (``policy_metadata``)::
+The metadata (``policy_metadata``; action, controller and robot are those of the env the checkpoint was trained
+in, ``trained_env_config``)::
 
     format "nonprehensile-policy", format_version 1, layout_version, obs_dim, action_dim
     observation   {frame, quaternion, parts: [{name, start, stop, size, scale}], stage_labels}: obs[start:stop]
@@ -14,12 +15,15 @@ The metadata (``policy_metadata``)::
     action        {meaning, clip, action_scale, control_dt, control_rate_hz, target_limit_fraction, law}
     controller    {stiffness, damping, law}: the joint impedance law the simulator ran
     robot         {name, joint_pos_limit, joint_vel_limit, joint_torque_limit} (rad, rad/s, N·m; symmetric)
+    env_config    the EnvConfig the policy was trained with, as a dict (training's noise and curriculum included):
+                  the stage machine's thresholds (``task``) for the runner, the env for ``eval --deploy-sim``
     network       the checkpoint's NetworkSpec
     source        {checkpoint, iteration, run, saved_at}
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import warnings
@@ -28,10 +32,9 @@ from pathlib import Path
 import torch
 
 from nonprehensile import __version__, evaluate
-from nonprehensile.config import ControlConfig, SimConfig
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, OBS_PARTS, STAGE_LABELS
 from nonprehensile.robots import get_robot
-from nonprehensile.train.checkpoint import load_policy, read_checkpoint
+from nonprehensile.train.checkpoint import load_policy, read_checkpoint, trained_env_config
 
 FORMATS = ("onnx", "torchscript")
 SUFFIX = {"onnx": ".onnx", "torchscript": ".torchscript.pt"}
@@ -46,12 +49,12 @@ class ExportError(evaluate.EvalError):
 
 def policy_metadata(ckpt: dict, checkpoint: Path) -> dict:
     """The metadata stored with an exported policy (module docstring)."""
-    robot_name = evaluate.checkpoint_robot(ckpt)
+    cfg = trained_env_config(ckpt, str(checkpoint))
     try:
-        robot = get_robot(robot_name)
+        robot = get_robot(cfg.sim.robot)
     except ValueError as e:
         raise ExportError(f"{checkpoint}: {e}") from None
-    control, sim = ControlConfig(), SimConfig()
+    control, sim = cfg.control, cfg.sim
     q_lim, qd_lim, tau_lim = robot.limits()
     parts = [
         {"name": name, "start": OBS[name].start, "stop": OBS[name].stop, "size": size, "scale": scale}
@@ -96,6 +99,7 @@ def policy_metadata(ckpt: dict, checkpoint: Path) -> dict:
             "joint_vel_limit": [float(x) for x in qd_lim],
             "joint_torque_limit": [float(x) for x in tau_lim],
         },
+        "env_config": dataclasses.asdict(cfg),
         "network": ckpt.get("network"),
         "source": {
             "checkpoint": str(checkpoint),

@@ -27,6 +27,7 @@ step, ``timeCodesPerSecond`` = the control rate); capsules, cylinders, cubes and
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import sys
@@ -39,9 +40,12 @@ import warp as wp
 from rich.console import Console
 
 from nonprehensile import evaluate
+from nonprehensile.config import training_config
 from nonprehensile.evaluate import EvalError, check_writable
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS
+from nonprehensile.memory import check_worlds_fit
+from nonprehensile.startup import announce_compile
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 from nonprehensile.train.launch import resolve_device
 
@@ -489,6 +493,12 @@ def _end_caption(ended: dict[str, np.ndarray], w: int) -> str:
     return f"{_end_cause(ended, w).replace('_', ' ')}, reached {STAGE_LABELS[int(ended['reached'][w])]}"
 
 
+def _require(module: str, package: str, flag: str) -> None:
+    """The package behind a viewer flag (the extra ``viewer``), found before anything is built."""
+    if importlib.util.find_spec(module) is None:
+        raise PlayError(f"{flag} needs {package}, which is not installed: pip install 'nonprehensile[viewer]'")
+
+
 POLICIES = ("checkpoint", "scripted")
 """``--policy``: the checkpoint's deterministic actor, or the scripted catcher (``nonprehensile.scripted``)."""
 
@@ -532,6 +542,8 @@ def play(
         raise PlayError(f"--episodes must be at least 1, got {episodes}")
     if envs is not None and envs < 1:
         raise PlayError(f"--envs must be at least 1, got {envs}")
+    if max_steps is not None and max_steps < 1:
+        raise PlayError(f"--max-steps must be at least 1, got {max_steps}")
     num_envs = envs if envs is not None else max(worlds) + 1
     bad = [w for w in worlds if not 0 <= w < num_envs]
     if bad:
@@ -539,6 +551,10 @@ def play(
             f"--worlds {','.join(map(str, bad))}: outside the {num_envs} simulated worlds (0–{num_envs - 1}); "
             "pass --envs to simulate more"
         )
+    if log_rerun or rrd is not None:
+        _require("rerun", "rerun-sdk", "--log-rerun" if log_rerun else "--rrd")
+    if usd is not None:
+        _require("pxr", "usd-core", "--usd")
     spawn = bool(log_rerun) and viewer_available()
     rrd_path = Path(rrd) if rrd is not None else None
     if log_rerun and not spawn and rrd_path is None:
@@ -555,18 +571,18 @@ def play(
         if usd_path.suffix.lower() not in USD_SUFFIXES:
             raise PlayError(f"--usd {usd_path}: the file name must end in {', '.join(USD_SUFFIXES)}")
         check_writable(usd_path, "--usd")
+    path, cfg = None, config
     if policy == "checkpoint":
         path = evaluate.resolve_checkpoint(checkpoint)
         ckpt = read_checkpoint(path)
-        robot = evaluate.checkpoint_robot(ckpt)
-    else:
-        path, robot = None, "iiwa7"
-    cfg = evaluate.with_env_overrides(config if config is not None else evaluate.env_config(robot), overrides)
+        cfg = cfg or evaluate.checkpoint_env_config(ckpt, source=str(path))
+    cfg = evaluate.with_env_overrides(cfg or evaluate.env_config(training_config("iiwa7")), overrides)
     video_path = None
     fps = video_mod.DEFAULT_FPS if fps is None else float(fps)
     if video is not None:
         video_path = video_mod.check_video(video, fps, cfg.sim.control_dt)
     device = resolve_device(device)
+    check_worlds_fit(num_envs, device)
     actor = load_policy(path, device) if path is not None else None
 
     from nonprehensile.env import make_env
@@ -578,6 +594,7 @@ def play(
         filmer = video_mod.VideoRecorder(video_path, worlds, get_robot(cfg.sim.robot).mjcf_path, cfg.sim.control_dt,
                                          cfg.task.release_point, fps=fps,
                                          size=video_size or video_mod.DEFAULT_SIZE)  # fmt: skip
+    announce_compile(device)
     try:
         env = make_env(num_envs, device, seed + evaluate.EVAL_SEED_OFFSET, cfg)
     except BaseException:

@@ -194,8 +194,9 @@ def test_training_config_turns_the_noise_on_and_eval_keeps_it_off():
     train = training_config("iiwa7", mid_task_share=0.3, gamma=0.99)
     assert train.observation.noise_scale == 1.0 and train.action_noise_std == TRAINING_ACTION_NOISE > 0.0
     assert train.reward.gamma == 0.99 and train.mid_task_share == 0.3
-    assert env_config("iiwa7").observation.noise_scale == 0.0 and env_config("iiwa7").action_noise_std == 0.0
-    noisy_eval = env_config("iiwa7", noise=True)
+    quiet = env_config(train)
+    assert quiet.observation.noise_scale == 0.0 and quiet.action_noise_std == 0.0 and quiet.mid_task_share == 0.0
+    noisy_eval = env_config(train, noise=True)
     assert noisy_eval.observation == train.observation and noisy_eval.action_noise_std == train.action_noise_std
 
 

@@ -4,6 +4,8 @@ JSON fields, and bad input as one line with a non-zero exit."""
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoin
 from test_viz import short_config
 
 from nonprehensile import evaluate
-from nonprehensile.config import ConfigError
+from nonprehensile.config import ConfigError, training_config
 from nonprehensile.env import make_env
 from nonprehensile.kernels.stages import StageEvents
 from nonprehensile.kernels.terminations import Termination
@@ -150,7 +152,7 @@ def test_eval_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
 
 
 def test_env_overrides_are_applied_and_checked():
-    cfg = evaluate.with_env_overrides(evaluate.env_config("iiwa7"), ("env.task.hover_steps=100",))
+    cfg = evaluate.with_env_overrides(evaluate.env_config(training_config("iiwa7")), ("env.task.hover_steps=100",))
     assert cfg.task.hover_steps == 100
     assert evaluate.with_env_overrides(cfg, ()) is cfg
     refused = {
@@ -177,12 +179,14 @@ def test_eval_set_changes_the_env_and_is_recorded(checkpoint, tmp_path, monkeypa
 
 
 def test_start_stage_config_and_bad_stages():
-    cfg = evaluate.env_config("iiwa7", evaluate.parse_stage("ht"))
+    trained = training_config("iiwa7", mid_task_share=0.3)
+    cfg = evaluate.env_config(trained, evaluate.parse_stage("ht"))
     assert cfg.mid_task_share == 1.0 and cfg.mid_task_stages == (int(Stage.HOVER_AT_TARGET),)
-    assert evaluate.env_config("iiwa7", evaluate.parse_stage("C")).mid_task_share == 0.0
-    for bad, words in (("X", "C, S, H, MT, HT, TB"), ("H", "hover point")):
-        with pytest.raises(evaluate.EvalError, match=words.split(",")[0]):
+    assert evaluate.env_config(trained, evaluate.parse_stage("C")).mid_task_share == 0.0
+    for bad in ("X", "H", "h"):
+        with pytest.raises(evaluate.EvalError, match="C, S, MT, HT, TB") as e:
             evaluate.parse_stage(bad)
+        assert "H," not in str(e.value)  # H is not offered as a start (it cannot be one)
 
 
 def test_eval_refuses_an_unknown_start_stage(checkpoint):
@@ -205,3 +209,55 @@ def test_run_episodes_shows_progress_on_a_terminal():
     evaluate.run_episodes(make_env(2, "cpu", 3, short_config(40)), lambda obs: torch.zeros(obs.shape[0], 7), 2,
                           progress=Console(file=quiet))  # fmt: skip
     assert quiet.getvalue() == ""
+
+
+def test_the_committed_old_checkpoint_still_evaluates(tmp_path):
+    """docs/checkpoints/cpu9_share70_model_004761.pt predates the env_config record: it loads and runs as before."""
+    path = Path(__file__).resolve().parents[1] / "docs" / "checkpoints" / "cpu9_share70_model_004761.pt"
+    out = tmp_path / "old.json"
+    result = invoke("eval", "--checkpoint", str(path), "--episodes", "2", "--envs", "2", "--device", "cpu",
+                    "--set", "env.termination.time_out_steps=30", "--json", str(out))  # fmt: skip
+    assert result.exit_code == 0, result.output
+    r = json.loads(out.read_text())
+    assert r["robot"] == "iiwa7" and r["episodes"] == 2 and sum(e["count"] for e in r["ends"].values()) == 2
+
+
+def _no_env(*args, **kwargs):
+    raise AssertionError("an env was built before the bad input was found")
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="/proc is Linux's")
+def test_eval_refuses_unwritable_outputs_and_absurd_sizes_before_any_work(checkpoint, monkeypatch):
+    import nonprehensile.env
+
+    monkeypatch.setattr(nonprehensile.env, "make_env", _no_env)
+    ck = ("eval", "--checkpoint", str(checkpoint), "--device", "cpu")
+    assert_one_line_error(invoke(*ck, "--json", "/proc/x.json"), "--json /proc/x.json", "cannot write there")
+    assert_one_line_error(invoke(*ck, "--episodes", "999999999999"), "--episodes 999,999,999,999", "memory")
+    assert_one_line_error(invoke(*ck, "--deploy-sim", "--json", "/proc/x.json"), "--json /proc/x.json")
+
+
+def test_eval_results_are_never_lost(checkpoint, tmp_path, monkeypatch):
+    """The --json folder goes away during the run: the results land in a temporary file, and the one line says
+    where."""
+    import shutil
+
+    import nonprehensile.env
+
+    real = nonprehensile.env.make_env
+    folder = tmp_path / "gone"
+    folder.mkdir()
+
+    def make_env_then_lose_the_folder(*args, **kwargs):
+        shutil.rmtree(folder)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(nonprehensile.env, "make_env", make_env_then_lose_the_folder)
+    monkeypatch.setattr(evaluate, "env_config", lambda trained, *_: short_config(30))
+    result = invoke("eval", "--checkpoint", str(checkpoint), "--episodes", "2", "--envs", "2", "--device", "cpu",
+                    "--json", str(folder / "e.json"))  # fmt: skip
+    assert_one_line_error(result, "--json", "could not be written", "the results are in")
+    spare = result.stderr.strip().rsplit("the results are in ", 1)[1]
+    r = json.loads(Path(spare).read_text())
+    assert r["episodes"] == 2 and r["checkpoint"] == str(checkpoint)
+    Path(spare).unlink()

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from nonprehensile import train
 from nonprehensile.cli import app
 from nonprehensile.config import PPOConfig, RunnerConfig
-from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM, OBS_PARTS
+from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM, OBS_PARTS, Stage
 from nonprehensile.robots import IIWA7
 
 
@@ -129,3 +129,109 @@ def test_export_bad_input_is_one_line(checkpoint, tmp_path):
         "does not exist",
     )
     assert not unwritable.parent.exists()
+
+
+# --- the configuration travels with the policy ---------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained_12(tmp_path_factory) -> Path:
+    """The checkpoint of a `train` run on the iiwa 14 with --set env.control.action_scale=12 and a longer hover (the
+    toy env stands in for the task's: what is checked is the config that travels, not the physics)."""
+    from test_runner import ToyReachEnv
+
+    from nonprehensile.train import launch
+
+    out = tmp_path_factory.mktemp("runs")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(launch, "create_env", lambda n, device, seed, cfg: ToyReachEnv(n, device=device, seed=seed))
+        result = invoke("train", "--envs", "4", "--iterations", "1", "--device", "cpu", "--log-dir", str(out),
+                        "--run-name", "a12", "--robot", "iiwa14", "--set", "env.control.action_scale=12",
+                        "--set", "env.task.hover_steps=200")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    return out / "a12" / "checkpoints" / "model_000001.pt"
+
+
+def test_export_writes_the_trained_env_into_the_metadata(trained_12, tmp_path):
+    import onnx
+
+    out = tmp_path / "a12.onnx"
+    assert invoke("export", "--checkpoint", str(trained_12), "--format", "onnx", "--out", str(out)).exit_code == 0
+    props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    meta = json.loads(props["nonprehensile"])
+    assert float(props["action_scale"]) == 12.0 and meta["action"]["action_scale"] == 12.0
+    assert props["robot"] == "iiwa14" and meta["robot"]["name"] == "iiwa14"
+    assert meta["env_config"]["control"]["action_scale"] == 12.0 and meta["env_config"]["task"]["hover_steps"] == 200
+    from nonprehensile import deploy
+
+    policy = deploy.OnnxPolicy(out)
+    assert policy.action_scale == 12.0 and policy.env_config.task.hover_steps == 200
+    runner = deploy.PolicyRunner(policy, target=np.zeros(3), launch_point=np.zeros(3), v_req=np.zeros(3))
+    assert runner.task.hover_steps == 200 and runner.control.action_scale == 12.0  # the stage machine it learned
+
+
+class Built(Exception):
+    """Raised by the test's make_env once it has seen the config."""
+
+
+def test_eval_play_and_deploy_sim_build_the_env_the_checkpoint_trained_in(trained_12, monkeypatch):
+    import nonprehensile.env
+
+    built = []
+
+    def make_env(num_envs, device, seed, cfg):
+        built.append(cfg)
+        raise Built
+
+    monkeypatch.setattr(nonprehensile.env, "make_env", make_env)
+    ck = str(trained_12)
+    commands = (
+        ("eval", "--checkpoint", ck),
+        ("eval", "--checkpoint", ck, "--noise", "--start-stage", "HT"),
+        ("play", "--checkpoint", ck),
+        ("eval", "--deploy-sim", "--checkpoint", ck, "--episodes", "1"),
+    )
+    for args in commands:
+        result = invoke(*args, "--device", "cpu")
+        assert isinstance(result.exception, Built), result.output
+    plain, noisy, played, deploy_sim = built
+    for cfg in built:
+        assert cfg.control.action_scale == 12.0 and cfg.task.hover_steps == 200 and cfg.sim.robot == "iiwa14"
+    for cfg in (plain, played, deploy_sim):  # training's noise off, every episode a throw
+        assert cfg.observation.noise_scale == 0.0 and cfg.action_noise_std == 0.0 and cfg.mid_task_share == 0.0
+    assert noisy.observation.noise_scale == 1.0 and noisy.action_noise_std > 0.0
+    assert noisy.mid_task_share == 1.0 and noisy.mid_task_stages == (int(Stage.HOVER_AT_TARGET),)
+
+
+def test_config_survives_the_checkpoint_round_trip(tmp_path):
+    """Nested configs, tuples of tuples (the reward's weight overrides) and every changed field come back as they
+    went in; a record without a field keeps its default, an unknown key is dropped."""
+    from dataclasses import asdict, replace
+
+    from nonprehensile.config import EnvConfig, config_from_dict, training_config
+
+    cfg = training_config("iiwa14", mid_task_share=0.4, gamma=0.99)
+    rows = (("catch", (1.0, 2.0, 0.0, 0.0, 0.0, 0.0)),)
+    cfg = replace(cfg, control=replace(cfg.control, action_scale=12.0),
+                  reward=replace(cfg.reward, weight_overrides=rows))  # fmt: skip
+    train.save_atomic({"env_config": asdict(cfg)}, tmp_path / "c.pt")
+    record = torch.load(tmp_path / "c.pt", weights_only=True)["env_config"]
+    assert config_from_dict(EnvConfig, record) == cfg
+    record = json.loads(json.dumps(record))  # lists where tuples were, as in a JSON file
+    assert config_from_dict(EnvConfig, record) == cfg
+    del record["task"]["hover_steps"]
+    record["task"]["from_later_code"] = 1
+    assert config_from_dict(EnvConfig, record).task == replace(cfg.task, hover_steps=EnvConfig().task.hover_steps)
+
+
+def test_a_checkpoint_without_an_env_record_gets_what_train_ran_then():
+    """The committed CPU checkpoint (format 1 before the env_config record): training_config for its robot and
+    share; eval and play make that an evaluation."""
+    from nonprehensile import evaluate
+    from nonprehensile.config import training_config
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "checkpoints" / "cpu9_share70_model_004761.pt"
+    ckpt = train.read_checkpoint(path)
+    assert "env_config" not in ckpt
+    assert train.trained_env_config(ckpt) == training_config("iiwa7", mid_task_share=0.7, gamma=0.995)
+    assert evaluate.checkpoint_env_config(ckpt) == evaluate.env_config(training_config("iiwa7"))

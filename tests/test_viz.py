@@ -4,6 +4,7 @@ holds the expected prims with time samples, and bad input is one line and a non-
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -121,3 +122,22 @@ def test_play_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
     assert_one_line_error(invoke("play", "--checkpoint", ck, "--usd", str(tmp_path / "a.obj")), ".usda")
     monkeypatch.setattr(evaluate, "shipped_policy", lambda: None)
     assert_one_line_error(invoke("play"), "--checkpoint runs/<run>/checkpoints/model_XXXXXX.pt")
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="/proc is Linux's")
+def test_play_refuses_unwritable_outputs_and_absurd_sizes_before_any_work(checkpoint, monkeypatch):
+    import nonprehensile.env
+
+    def no_env(*args, **kwargs):
+        raise AssertionError("an env was built before the bad input was found")
+
+    monkeypatch.setattr(nonprehensile.env, "make_env", no_env)
+    ck = ("play", "--checkpoint", str(checkpoint), "--device", "cpu")
+    for flag, path in (("--video", "/proc/x.mp4"), ("--rrd", "/proc/x.rrd"), ("--usd", "/proc/x.usd")):
+        assert_one_line_error(invoke(*ck, flag, path), f"{flag} {path}", "cannot write there")
+    assert_one_line_error(invoke(*ck, "--max-steps", "0"), "--max-steps", "at least 1")
+    assert_one_line_error(invoke(*ck, "--envs", "999999999999"), "--envs 999,999,999,999", "memory", "fit")
+    monkeypatch.setattr(viz.importlib.util, "find_spec", lambda name: None)  # an install without the viewer extra
+    for flag in (("--rrd", "a.rrd"), ("--log-rerun",)):
+        assert_one_line_error(invoke(*ck, *flag), flag[0], "rerun-sdk", "nonprehensile[viewer]")
+    assert_one_line_error(invoke(*ck, "--usd", "a.usda"), "--usd", "usd-core")

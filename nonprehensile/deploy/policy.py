@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nonprehensile.config import NonprehensileError
+from nonprehensile.config import EnvConfig, NonprehensileError, config_from_dict
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
 from nonprehensile.robots import RobotSpec, get_robot
 
@@ -64,6 +64,13 @@ class OnnxPolicy:
         self.control_dt = float(action["control_dt"])
         self.target_limit_fraction = float(action["target_limit_fraction"])
         self.q_limit = np.asarray(meta["robot"]["joint_pos_limit"], dtype=np.float64)
+        self.env_config: EnvConfig | None = None
+        """The env the policy was trained in (the metadata's ``env_config``); None in a file exported before it."""
+        if isinstance(meta.get("env_config"), dict):
+            try:
+                self.env_config = config_from_dict(EnvConfig, meta["env_config"])
+            except (ValueError, TypeError) as e:
+                raise DeployError(f"{self.path}: its env_config is not one this code can build ({e})") from None
         self.input_name = self.session.get_inputs()[0].name
         self.output_name = self.session.get_outputs()[0].name
 

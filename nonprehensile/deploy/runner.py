@@ -94,7 +94,8 @@ class PolicyRunner:
     the task, base frame (``throw_back_velocity`` computes v_req as the simulator does). ``gravity``: the ball
     filter's and the throw test's, m/s². The control step, action scale and limits come from the policy's
     metadata (``control``: to override them, e.g. with the simulator's ControlConfig); ``task`` must be the
-    TaskConfig the policy was trained with (the thresholds of the stage machine)."""
+    TaskConfig the policy was trained with (the thresholds of the stage machine): by default the metadata's, or
+    TaskConfig() for a file exported before the metadata held it."""
 
     def __init__(
         self,
@@ -112,7 +113,8 @@ class PolicyRunner:
     ):
         self.policy = policy if isinstance(policy, OnnxPolicy) else OnnxPolicy(policy)
         self.sensing = sensing or SensingConfig()
-        self.task = task or TaskConfig()
+        trained = self.policy.env_config
+        self.task = task or (trained.task if trained is not None else TaskConfig())
         controller = self.policy.metadata.get("controller") or {}
         self.control = control or ControlConfig(
             action_scale=self.policy.action_scale,
