@@ -13,7 +13,9 @@ measures those on episodes that start with a throw (or, with ``--start-stage``, 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+from typing import NoReturn
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -34,13 +36,19 @@ PANELS = (
 X_AXES = {"iteration": "iteration", "env_steps": "env steps", "minutes": "wall-clock minutes"}
 
 
+def fail(message: str) -> NoReturn:
+    """One line on stderr and exit code 2, as the nonprehensile command line does."""
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def load_scalars(run_dir: Path) -> dict[str, dict[int, tuple[float, float]]]:
     """Every scalar of every event file under ``run_dir`` as {tag: {iteration: (value, wall time)}}, merged by step
     (a resumed run adds files)."""
     series: dict[str, dict[int, tuple[float, float]]] = {}
     files = sorted(run_dir.rglob("events.out.tfevents.*"))
     if not files:
-        raise SystemExit(f"error: no TensorBoard event files under {run_dir}")
+        fail(f"no TensorBoard event files under {run_dir}")
     for f in files:
         acc = EventAccumulator(str(f), size_guidance={"scalars": 0})
         acc.Reload()
@@ -86,8 +94,10 @@ def main() -> None:
     parser.add_argument("--x", choices=sorted(X_AXES), default="env_steps", help="x axis (default: env steps)")
     args = parser.parse_args()
 
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError:
+        fail("this example needs matplotlib, which is not installed: pip install -e '.[plots]'")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
