@@ -56,9 +56,7 @@ from rich.table import Table
 from nonprehensile.config import NonprehensileError
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
-from nonprehensile.memory import check_fits, check_worlds_fit
-from nonprehensile.startup import announce_compile
-from nonprehensile.train.checkpoint import load_policy, read_checkpoint, trained_env_config
+from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 from nonprehensile.train.launch import resolve_device
 
 EVAL_SEED_OFFSET = 10**6
@@ -166,6 +164,8 @@ def checkpoint_env_config(ckpt: dict, start_stage: Stage = Stage.CATCH, noise: b
     """The env config of a checkpoint for play, eval, export and deploy-sim: what it was trained with
     (``trained_env_config``; a checkpoint from before that record: ``training_config`` for its robot) made an
     evaluation by ``env_config``."""
+    from nonprehensile.train.checkpoint import trained_env_config
+
     return env_config(trained_env_config(ckpt, source or "checkpoint"), start_stage, noise)
 
 
@@ -406,11 +406,13 @@ def evaluate(
     device = resolve_device(device)
     actor = load_policy(path, device)
     num_envs = min(envs or default_envs(device), episodes)
-    check_worlds_fit(num_envs, device)
-    check_fits(episodes * EPISODE_RECORD_BYTES, device, f"--episodes {episodes:,}: the records of that many episodes")
 
     from nonprehensile.env import make_env
+    from nonprehensile.memory import check_fits, check_worlds_fit
+    from nonprehensile.startup import announce_compile
 
+    check_worlds_fit(num_envs, device)
+    check_fits(episodes * EPISODE_RECORD_BYTES, device, f"--episodes {episodes:,}: the records of that many episodes")
     env_seed = seed + EVAL_SEED_OFFSET
     announce_compile(device)
     env = make_env(num_envs, device, env_seed, cfg)
@@ -444,8 +446,7 @@ def print_report(r: dict, console: Console) -> None:
     start = "from a throw" if start == "C" else f"from {start} starts"
     noise = ", noise on" if r.get("noise") else ""
     title = (
-        f"{r['episodes']} episodes {start} of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds"
-        f"{' on ' + r['device'] if r.get('device') else ''}{noise})"
+        f"{r['episodes']} episodes {start} of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds{noise})"
     )
     table = Table(title=title, title_justify="left")
     table.add_column("stage reached")

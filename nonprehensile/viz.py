@@ -44,8 +44,6 @@ from nonprehensile.config import training_config
 from nonprehensile.evaluate import EvalError, check_writable
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS
-from nonprehensile.memory import check_worlds_fit
-from nonprehensile.startup import announce_compile
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 from nonprehensile.train.launch import resolve_device
 
@@ -237,6 +235,12 @@ def viewer_available() -> bool:
         os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     )
     return has_display and viewer_executable() is not None
+
+
+def _require(module: str, package: str, flag: str) -> None:
+    """The package behind a viewer flag (the extra ``viewer``), found before anything is built."""
+    if importlib.util.find_spec(module) is None:
+        raise PlayError(f"{flag} needs {package}, which is not installed: pip install 'nonprehensile[viewer]'")
 
 
 class RerunLogger:
@@ -493,12 +497,6 @@ def _end_caption(ended: dict[str, np.ndarray], w: int) -> str:
     return f"{_end_cause(ended, w).replace('_', ' ')}, reached {STAGE_LABELS[int(ended['reached'][w])]}"
 
 
-def _require(module: str, package: str, flag: str) -> None:
-    """The package behind a viewer flag (the extra ``viewer``), found before anything is built."""
-    if importlib.util.find_spec(module) is None:
-        raise PlayError(f"{flag} needs {package}, which is not installed: pip install 'nonprehensile[viewer]'")
-
-
 POLICIES = ("checkpoint", "scripted")
 """``--policy``: the checkpoint's deterministic actor, or the scripted catcher (``nonprehensile.scripted``)."""
 
@@ -529,6 +527,8 @@ def play(
     steps), logging them to Rerun, USD and/or a video file. Throws come from ``seed`` + EVAL_SEED_OFFSET (never seen
     in training)."""
     from nonprehensile import video as video_mod
+    from nonprehensile.memory import check_worlds_fit
+    from nonprehensile.startup import announce_compile
 
     console = console or Console()
     worlds = list(dict.fromkeys(int(w) for w in worlds))
