@@ -39,7 +39,10 @@
                 <body name="link6" pos="0 0 0.2155" quat="0.707107 0.707107 0 0">
                   <joint name="joint6" axis="0 0 1" range="-2.09440 2.09440" actuatorfrcrange="-40 40" armature="1.16" damping="0.12"/>
                   <inertial pos="0 0.0006 0.0004" mass="1.8" diaginertia="0.0049 0.0047 0.0036"/>
-                  <geom name="link6_cap" type="capsule" fromto="0 -0.031 -0.005 0 0.101 -0.005" size="0.076"/>
+                  <!-- The published envelope runs to y = 0.101 (+ 0.076): its cap would stand 3 cm above the tray's top
+                       face (y = 0.146 here) and lift a ball resting at the tray's centre. Shortened to end under the
+                       tray (y 0.045 + 0.076 < 0.126, its underside); link 7's cylinder covers the flange between. -->
+                  <geom name="link6_cap" type="capsule" fromto="0 -0.031 -0.005 0 0.045 -0.005" size="0.076"/>
                   <body name="link7" pos="0 0.081 0" quat="0 0 0.707107 0.707107">
                     <joint name="joint7" axis="0 0 1" range="-3.05433 3.05433" actuatorfrcrange="-40 40" armature="1.16" damping="0.10"/>
                     <inertial pos="0 0 0.02" mass="1.2" diaginertia="0.001 0.001 0.001"/>

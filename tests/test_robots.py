@@ -2,12 +2,13 @@
 
 import math
 
+import mujoco
 import newton
 import numpy as np
 import pytest
 import warp as wp
 
-from nonprehensile.robots import ROBOTS, get_robot
+from nonprehensile.robots import IIWA7, IIWA14, ROBOTS, get_robot
 
 # datasheet tables (shared/robots/iiwa7.md, iiwa14.md)
 DEG = math.pi / 180
@@ -97,3 +98,26 @@ def test_home_pose_holds_the_tray_level_in_front():
 def test_unknown_robot_names_the_known_ones():
     with pytest.raises(ValueError, match="iiwa7, iiwa14"):
         get_robot("ur5")
+
+
+@pytest.mark.parametrize("robot", [IIWA7, IIWA14], ids=lambda r: r.name)
+def test_a_ball_resting_on_the_tray_touches_nothing_else(robot):
+    """A ball at rest anywhere on the tray's face (within 0.11 m of its centre) is clear of every other geom of the
+    arm: the iiwa 14's published link-6 envelope stood 3 cm above the tray and lifted a ball resting on its centre."""
+    model = mujoco.MjModel.from_xml_path(robot.mjcf_path)
+    data = mujoco.MjData(model)
+    data.qpos[:7] = robot.home
+    mujoco.mj_kinematics(model, data)
+    tray = model.body("tray").id
+    centre, rot = data.xpos[tray].copy(), data.xmat[tray].reshape(3, 3).copy()
+    ball = model.geom("ball").id
+    others = [g for g in range(model.ngeom) if g != ball and model.geom(g).name != "tray"]
+    closest = np.inf
+    for angle in np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False):
+        for r in (0.0, 0.05, 0.11):
+            data.qpos[7:10] = centre + rot @ np.array([r * np.cos(angle), r * np.sin(angle), 0.0405])
+            data.qpos[10:14] = (1.0, 0.0, 0.0, 0.0)
+            mujoco.mj_kinematics(model, data)
+            for g in others:
+                closest = min(closest, mujoco.mj_geomDistance(model, data, ball, g, 0.2, np.zeros(6)))
+    assert closest > 0.01, closest
