@@ -112,8 +112,14 @@ def train(
     set_: list[str] = typer.Option(  # noqa: B008 (typer reads the default; nothing mutates it)
         None,
         "--set",
-        help="Override a config field, repeatable: section.field=value with section ppo, runner or env (nested "
-        "with dots), e.g. --set ppo.init_std=0.3 --set env.reward.potential_scale=5; recorded in config.json.",
+        help="Override a config field, repeatable: section.field=value with section ppo, runner, env or distill "
+        "(nested with dots), e.g. --set ppo.init_std=0.3 --set env.reward.potential_scale=5; recorded in config.json.",
+    ),
+    teacher: str = typer.Option(
+        None,
+        help="Distil a scripted teacher into the policy first (expert: the scripted expert of all six stages, with the "
+        "true state), then fine-tune with PPO from it (the critic warmed up, a behaviour-cloning term annealed); "
+        "--set distill.… tunes it. Without it: pure PPO, the paper's method.",
     ),
     gpus: int = typer.Option(
         None,
@@ -132,7 +138,7 @@ def train(
 
     options = dict(envs=envs, device=device, iterations=iterations, seed=seed, run_name=run_name, resume=resume,
                    robot=robot, log_root=log_dir, save_interval=save_interval,
-                   mid_task_share=mid_task_share, overrides=tuple(set_ or ()))  # fmt: skip
+                   mid_task_share=mid_task_share, overrides=tuple(set_ or ()), teacher=teacher)  # fmt: skip
     if gpus is not None:
         try:
             distributed.check_launch(gpus, device)
@@ -183,8 +189,9 @@ def play(
     checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP + " Not with --policy scripted."),
     policy: str = typer.Option(
         "checkpoint",
-        help="checkpoint (the trained policy of --checkpoint) or scripted (the scripted catcher of "
-        "examples/scripted_catch.py on the iiwa 7: something to watch before any training).",
+        help="checkpoint (the trained policy of --checkpoint), expert (the scripted expert of all six stages, "
+        "with the true state: the distillation teacher) or scripted (the scripted catcher of "
+        "examples/scripted_catch.py); the scripted ones run the iiwa 7.",
     ),
     envs: int = typer.Option(None, help="Simulated worlds (default: enough for --worlds)."),
     worlds: str = typer.Option("0", help="Comma-separated indices of the worlds to show."),
@@ -210,7 +217,7 @@ def play(
         None, "--set", help=_SET_ENV_HELP
     ),
 ) -> None:
-    """Run a policy (its deterministic mean action, or the scripted catcher) and show selected worlds: robot, tray,
+    """Run a policy (its deterministic mean action, or a scripted one) and show selected worlds: robot, tray,
     ball and its trail, launch point, target, release point, the stage and every reward term, in Rerun and/or as a
     USD stage, or as a video file rendered offscreen (the stage as a caption)."""
     from nonprehensile import video as video_mod
@@ -229,6 +236,11 @@ def play(
 @command(name="eval")
 def eval_(
     checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
+    policy: str = typer.Option(
+        "checkpoint",
+        help="checkpoint (the trained policy of --checkpoint), expert (the scripted expert of all six stages) or "
+        "scripted (the scripted catcher); the scripted ones run the iiwa 7.",
+    ),
     episodes: int = typer.Option(1000, help="Episodes to count."),
     seed: int = typer.Option(0, help="Seed of the throws (offset by 1,000,000 from the training seeds)."),
     json_out: str = typer.Option(None, "--json", help="Also write the results to this JSON file."),
@@ -271,7 +283,7 @@ def eval_(
         deploy_sim_mod.evaluate_deploy_sim(checkpoint, episodes=episodes, seed=seed, sensing=sensing, num_envs=envs,
                                            device=device, json_out=json_out)  # fmt: skip
     else:
-        evaluate.evaluate(checkpoint=checkpoint, episodes=episodes, seed=seed, envs=envs, device=device,
+        evaluate.evaluate(checkpoint=checkpoint, policy=policy, episodes=episodes, seed=seed, envs=envs, device=device,
                           json_out=json_out, start_stage=start_stage, noise=noise,
                           overrides=tuple(set_ or ()))  # fmt: skip
 

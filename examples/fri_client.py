@@ -36,7 +36,7 @@ from typing import Protocol
 
 import numpy as np
 
-from nonprehensile.deploy import OnnxPolicy, PolicyRunner, SensingConfig, export_untrained_policy
+from nonprehensile.deploy import OnnxPolicy, PolicyRunner, SensingConfig, export_untrained_policy, throw_back_velocity
 
 
 class SessionState(IntEnum):
@@ -181,8 +181,8 @@ def dry_run(policy_path: Path, seconds: float, realtime: bool = True) -> dict:
     launch, v0 = np.array([2.8, 0.0, 1.3]), np.array([-3.2, 0.0, 2.4])
     robot = FakeRobot(policy.robot.home, dt)
     tracker = FakeTracker(robot, sensing, launch, v0)
-    runner = PolicyRunner(policy, target=[0.45, 0.1, 0.97], launch_point=launch, v_req=[2.0, 0.6, 2.2],
-                          v_req_capped=True, sensing=sensing)  # fmt: skip
+    v_req, _ = throw_back_velocity(launch, robot=policy.robot)
+    runner = PolicyRunner(policy, target=[0.45, 0.1, 0.97], launch_point=launch, v_req=v_req, sensing=sensing)
     client = TrayPolicyClient(runner, robot, robot, tracker)
     states = [SessionState.MONITORING_WAIT, SessionState.MONITORING_READY, SessionState.COMMANDING_WAIT]
     old = SessionState.IDLE

@@ -49,9 +49,9 @@ class ResetParams:
     target_min_distance: float
     """Least distance between the target and the catch point, m."""
     release_point: wp.vec3
-    """Throw-back release reference, m."""
-    throw_speed_fraction: float
-    """v_max is this fraction of the tray's top speed along v_req."""
+    """Throw-back release point (the robot's release reference), m."""
+    release_speed: float
+    """The most v_req's speed may be, m/s: κ times the speed of the robot's reference throw."""
 
 
 @wp.func
@@ -95,16 +95,6 @@ def min_speed_velocity(start: wp.vec3, goal: wp.vec3, gravity: wp.vec3) -> wp.ve
 
 
 @wp.func
-def top_speed_along(direction: wp.vec3, jacobian: wp.array(dtype=wp.vec3), qd_limit: wp.array(dtype=float)) -> float:
-    """Top speed of the tray point along the unit vector ``direction``, m/s: each joint at its velocity limit
-    with the sign that helps, sum_i |direction · J_i| qd_max_i (J_i: column i of the 3x7 Jacobian)."""
-    s = 0.0
-    for i in range(NUM_ARM_JOINTS):
-        s += wp.abs(wp.dot(direction, jacobian[i])) * qd_limit[i]
-    return s
-
-
-@wp.func
 def draw_target(params: ResetParams, rng: wp.uint32, away_from: wp.vec3) -> wp.vec3:
     """A move-to-target point uniform in the target box at least target_min_distance from ``away_from`` (rejection
     draws from the stream ``rng``; the box corner farthest from it if none qualifies)."""
@@ -125,8 +115,6 @@ def sample_resets(
     params: ResetParams,
     seed: int,
     home_q: wp.array(dtype=float),
-    release_jacobian: wp.array(dtype=wp.vec3),
-    qd_limit: wp.array(dtype=float),
     reset_mask: wp.array(dtype=wp.int32),
     # In/out:
     reset_count: wp.array(dtype=wp.int32),
@@ -187,14 +175,13 @@ def sample_resets(
     # Target: uniform in its box, rejecting points near the catch point (where the ball will hover).
     target_out[worldid] = draw_target(params, rng, catch_point)
 
-    # Throw back to the ball's own (perturbed) launch point, capped at what the arm can do along that line.
+    # Throw back towards the ball's own (perturbed) launch point, along the slowest ballistic throw that reaches it,
+    # as fast as κ times the robot's reference throw (that throw is 3-4 times slower than one that would reach).
     v_req = min_speed_velocity(params.release_point, ball_pos, gravity)
     speed = wp.length(v_req)
     capped = 0
-    if speed > 0.0:
-        v_max = params.throw_speed_fraction * top_speed_along(v_req / speed, release_jacobian, qd_limit)
-        if speed > v_max:
-            v_req = v_req * (v_max / speed)
-            capped = 1
+    if speed > params.release_speed:
+        v_req = v_req * (params.release_speed / speed)
+        capped = 1
     v_req_out[worldid] = v_req
     v_req_capped_out[worldid] = capped

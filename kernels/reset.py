@@ -98,28 +98,39 @@ def count_episode_ends(
     # In:
     done: wp.array(dtype=wp.int32),
     completed_mask: wp.array(dtype=wp.int32),
-    throw_miss: wp.array(dtype=wp.float32),
+    throw_result: wp.array(dtype=wp.int32),
+    throw_landing: wp.array(dtype=wp.vec3),
+    throw_distance: wp.array(dtype=wp.float32),
+    throw_short: wp.array(dtype=wp.float32),
     num_stages: int,
     # Out (cumulative, never cleared here):
     reached_out: wp.array(dtype=wp.int32),
-    throw_miss_sum_out: wp.array(dtype=wp.float32),
+    throw_distance_sum_out: wp.array(dtype=wp.float32),
     throw_count_out: wp.array(dtype=wp.int32),
-    # Out (per world, the episode that ended last; the reset clears the live values):
-    last_throw_miss_out: wp.array(dtype=wp.float32),
+    # Out (per world, the episode that ended last; 0 where it threw nothing):
+    last_threw_out: wp.array(dtype=wp.int32),
+    last_throw_landing_out: wp.array(dtype=wp.vec3),
+    last_throw_distance_out: wp.array(dtype=wp.float32),
+    last_throw_short_out: wp.array(dtype=wp.float32),
 ):
     """For each episode that ends this step: which stages it reached (C always; stage k once stage k−1
-    was completed) and, where the ball was thrown back, how close its flight came to the launch point."""
+    was completed) and, where the ball was thrown back (released in TB; the episode ends in that step), where it
+    lands and how far it goes towards the thrower."""
     worldid = wp.tid()
     if done[worldid] == 0:
         return
-    last_throw_miss_out[worldid] = throw_miss[worldid]
+    threw = throw_result[worldid] != 0
+    last_threw_out[worldid] = wp.where(threw, 1, 0)
+    last_throw_landing_out[worldid] = throw_landing[worldid]
+    last_throw_distance_out[worldid] = throw_distance[worldid]
+    last_throw_short_out[worldid] = throw_short[worldid]
     mask = completed_mask[worldid]
     wp.atomic_add(reached_out, 0, 1)
     for k in range(1, num_stages):
         if (mask >> (k - 1)) & 1 != 0:
             wp.atomic_add(reached_out, k, 1)
-    if throw_miss[worldid] >= 0.0:
-        wp.atomic_add(throw_miss_sum_out, 0, throw_miss[worldid])
+    if threw:
+        wp.atomic_add(throw_distance_sum_out, 0, throw_distance[worldid])
         wp.atomic_add(throw_count_out, 0, 1)
 
 
@@ -179,12 +190,18 @@ class EpisodeCounters:
     """(NUM_END_COUNTS,) int32, episode ends by cause (kernels/terminations.py END_COUNT_LABELS)."""
     reached: wp.array
     """(NUM_STAGES,) int32, ended episodes that reached each stage."""
-    throw_miss_sum: wp.array
-    """(1,) float32, sum of the thrown-back flights' closest approach to the launch point, m."""
+    throw_distance_sum: wp.array
+    """(1,) float32, sum of the thrown-back balls' distance towards the thrower, m."""
     throw_count: wp.array
     """(1,) int32, ended episodes with a throw back."""
-    last_throw_miss: wp.array
-    """(N,) float32, each world's last ended episode's closest approach, m (−1: no throw)."""
+    last_threw: wp.array
+    """(N,) int32, 1 where each world's last ended episode threw the ball back."""
+    last_throw_landing: wp.array
+    """(N,) vec3, where that throw lands on the floor, m."""
+    last_throw_distance: wp.array
+    """(N,) float32, how far it goes from the release point towards the thrower, m."""
+    last_throw_short: wp.array
+    """(N,) float32, how far short of the thrower it lands, m."""
     solver_peak: wp.array
     """(2,) int32, the most contacts of all worlds at once and the most constraint rows of a world
     (kernels/world.py track_solver_pools)."""
@@ -194,9 +211,13 @@ class EpisodeCounters:
         def ints(size):
             return wp.zeros(size, dtype=wp.int32, device=device)
 
-        return cls(end_count=ints(NUM_END_COUNTS), reached=ints(num_stages),
-                   throw_miss_sum=wp.zeros(1, dtype=wp.float32, device=device), throw_count=ints(1),
-                   last_throw_miss=wp.full(num_worlds, -1.0, dtype=wp.float32, device=device),
+        def floats(size):
+            return wp.zeros(size, dtype=wp.float32, device=device)
+
+        return cls(end_count=ints(NUM_END_COUNTS), reached=ints(num_stages), throw_distance_sum=floats(1),
+                   throw_count=ints(1), last_threw=ints(num_worlds),
+                   last_throw_landing=wp.zeros(num_worlds, dtype=wp.vec3, device=device),
+                   last_throw_distance=floats(num_worlds), last_throw_short=floats(num_worlds),
                    solver_peak=ints(2))  # fmt: skip
 
 
@@ -206,8 +227,24 @@ def launch_count_episode_ends(
     wp.launch(
         count_episode_ends,
         dim=ends.done.shape[0],
-        inputs=[ends.done, state.completed_mask, events.throw_miss, counters.reached.shape[0]],
-        outputs=[counters.reached, counters.throw_miss_sum, counters.throw_count, counters.last_throw_miss],
+        inputs=[
+            ends.done,
+            state.completed_mask,
+            events.throw_result,
+            events.throw_landing,
+            events.throw_distance,
+            events.throw_short,
+            counters.reached.shape[0],
+        ],
+        outputs=[
+            counters.reached,
+            counters.throw_distance_sum,
+            counters.throw_count,
+            counters.last_threw,
+            counters.last_throw_landing,
+            counters.last_throw_distance,
+            counters.last_throw_short,
+        ],
     )
 
 

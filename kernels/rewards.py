@@ -46,6 +46,7 @@ tray's linear velocity and normal; Z = +z (world up).
     tray_pos, tray_quat, tray_vel, ball_pos, ball_vel, target, v_req (N,)   as for update_stages
     stage (N,) int32                   the stage after this step's update (the row of Φ(s′))
     hold_steps (N,) int32              the stage machine's hold count after this step's update
+    frontier (N,) int32                the highest stage reached (a stage time-out is that stage's budget run out)
     stage_prev, completed, first_completion, reverted (N,) int32   update_stages' event outputs
     terminated, success, cause (N,) int32   evaluate_terminations' outputs
     phi (N,) float32                   Φ(s) of the state the step started from (update_potentials)
@@ -73,7 +74,7 @@ from nonprehensile.layout import NUM_STAGES
 
 from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import TaskParams, tray_normal
-from .terminations import CAUSE_NON_FINITE, EpisodeEnds
+from .terminations import CAUSE_NON_FINITE, CAUSE_STAGE_TIMEOUT, EpisodeEnds
 from .world import NUM_JOINTS, WorldKinematics
 
 # The stage × term weight table, the only place reward weights are typed (paper Table V, as amended by
@@ -86,6 +87,10 @@ from .world import NUM_JOINTS, WorldKinematics
 #   tray) beside the throw terms, so entering TB costs little potential;
 # - S has a completion bonus (10): stabilizing no longer pays per step, and the H bonus is 250 steps away;
 # - the success bonus is 50 (from 30): the throw is the hardest step and the furthest discounted;
+# - a stage time-out (the stage's budget B run out) costs the termination penalty divided by γ^B: from the step a
+#   stage is reached, waiting out its budget is then worth exactly what failing at once is, and less from any later
+#   step (SPEC section 6, property 4; with the plain penalty, holding the ball in TB until the budget, −20.1, beat
+#   throwing and failing, −29.2, while no throw could succeed: the TB time-outs of the CPU runs);
 # - the termination penalty is 10 in every stage, not the spec's 10·(1 + 0.5·stage): with it, a learner that
 #   cannot yet do the next stage lost by completing this one (S, H, MT: the bonus is smaller than the next
 #   stage's extra penalty, 10 − 20, 15 − 25, 25 − 30), so waiting out the budget paid more than progress
@@ -116,8 +121,8 @@ REWARD_TABLE: tuple[tuple[str, tuple[float, float, float, float, float, float]],
     ("reward_target_progress",    (0.5,   0.5,   0.5,   0.5,   0.5,   0.5)),   # HT's hold
     # step terms, paid by the row of the stage the step started in
     ("reward_completion",         (5.0,  10.0,  15.0,  25.0,  35.0,  50.0)),  # 1 when the row's stage is completed
-    ("cost_termination",        (-10.0, -10.0, -10.0, -10.0, -10.0, -10.0)),  # 1 on termination
-    ("cost_reversion",           (-0.4,  -0.4,  -0.4,  -0.4,  -0.4,  -0.4)),  # 1 on a drop back one stage
+    ("cost_termination",        (-10.0, -10.0, -10.0, -10.0, -10.0, -10.0)),  # 1 on a termination; γ^-B: time-out
+    ("cost_reversion",           (-0.4,  -0.4,  -0.4,  -0.4,  -0.4,  -0.4)),  # 1 on a drop back that goes on
     ("cost_joint_pos_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of position limit
     ("cost_joint_vel_limit",     (-1.0,  -1.0,  -1.0,  -1.0,  -1.0,  -1.0)),  # joints at ≥ 97% of velocity limit
     ("cost_action_sign_change",  (-5e-3, -5e-3, -5e-3, -5e-3, -5e-3, -5e-3)),  # joints whose softshrink(a) flips
@@ -264,6 +269,17 @@ def _emit(
 
 
 @wp.func
+def _termination(params: TaskParams, terminated: int, cause: int, frontier: int) -> float:
+    """The raw termination term: 1, or γ^-B for a stage time-out (B: the budget of the stage that ran out), so that
+    from the step the stage is reached the time-out's discounted cost equals an immediate failure's."""
+    if terminated == 0:
+        return 0.0
+    if cause == CAUSE_STAGE_TIMEOUT:
+        return wp.pow(params.shaping_gamma, -float(params.stage_budget[frontier]))
+    return 1.0
+
+
+@wp.func
 def _softshrink(x: float, lam: float) -> float:
     return wp.sign(x) * wp.max(wp.abs(x) - lam, 0.0)
 
@@ -298,6 +314,7 @@ def compute_rewards(
     v_req: wp.array(dtype=wp.vec3),
     stage: wp.array(dtype=wp.int32),
     hold_steps: wp.array(dtype=wp.int32),
+    frontier: wp.array(dtype=wp.int32),
     stage_prev: wp.array(dtype=wp.int32),
     completed: wp.array(dtype=wp.int32),
     first_completion: wp.array(dtype=wp.int32),
@@ -351,8 +368,11 @@ def compute_rewards(
 
     done_completion = completed[worldid] >= 0 and (first_completion[worldid] != 0 or params.bonus_once == 0)
     r += _emit(terms, weights, worldid, s, T_COMPLETION, wp.where(done_completion, 1.0, 0.0), bad)
-    r += _emit(terms, weights, worldid, s, T_TERMINATION, wp.where(terminated[worldid] != 0, 1.0, 0.0), False)
-    r += _emit(terms, weights, worldid, s, T_REVERSION, wp.where(reverted[worldid] != 0, 1.0, 0.0), bad)
+    r += _emit(terms, weights, worldid, s, T_TERMINATION, _termination(params, terminated[worldid], cause[worldid],
+                                                                      frontier[worldid]), False)  # fmt: skip
+    # a drop back that ends the episode is paid by the termination alone: the reversion cost is there against cycles
+    reverts = reverted[worldid] != 0 and terminated[worldid] == 0
+    r += _emit(terms, weights, worldid, s, T_REVERSION, wp.where(reverts, 1.0, 0.0), bad)
     r += _emit(terms, weights, worldid, s, T_JOINT_POS_LIMIT, n_q, bad)
     r += _emit(terms, weights, worldid, s, T_JOINT_VEL_LIMIT, n_qd, bad)
     r += _emit(terms, weights, worldid, s, T_ACTION_SIGN_CHANGE, n_flip, bad)
@@ -468,8 +488,8 @@ def launch_compute_rewards(
         dim=buf.reward.shape[0],
         inputs=[params, weights, kin.arm_q, kin.arm_qd, buf.qd_prev, buf.qdd_prev, q_limit, qd_limit, action,
                 prev_action, *kin.task_inputs(), goals.target, goals.v_req, state.stage, state.hold_steps,
-                events.stage_prev, events.completed, events.first_completion, events.reverted, ends.terminated,
-                ends.success, ends.cause, buf.phi],
+                state.frontier, events.stage_prev, events.completed, events.first_completion, events.reverted,
+                ends.terminated, ends.success, ends.cause, buf.phi],
         outputs=[buf.reward_terms, buf.reward, buf.phi_next, buf.qdd],
     )  # fmt: skip
 

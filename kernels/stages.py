@@ -19,9 +19,8 @@ sequence can sit inside a captured CUDA graph. One TaskParams (make_task_params)
     tray_vel (N,) vec3     linear velocity of the tray frame, m/s
     ball_pos, ball_vel (N,) vec3
     target (N,) vec3       MT/HT target point, m
-    launch_point (N,) vec3 where the ball was thrown from (the throw-back goal), m
-    v_req (N,) vec3        required throw-back velocity, m/s (possibly capped in magnitude)
-    vreq_capped (N,) int32 1 where v_req was capped (the launch point is out of range)
+    launch_point (N,) vec3 where the ball was thrown from (the thrower: the throw-back's direction), m
+    v_req (N,) vec3        the throw-back velocity asked for, m/s (nonprehensile/throwback.py)
     gravity (1,), (N,) or (N+1,) vec3  per-world gravity, m/s² (Newton's model.gravity fits)
 in/out (the stage machine's state, zeroed for a world by ``reset_stages``):
     stage (N,) int32          current stage, STAGE_*
@@ -37,9 +36,11 @@ out (events of this step, overwritten every step):
     completed_out (N,) int32       the stage completed this step, or -1
     first_completion_out (N,) int32  1 where that completion is the first of its stage this episode
     reverted_out (N,) int32        1 where the world dropped back one stage this step
-    throw_result_out (N,) int32    THROW_NONE, THROW_SUCCESS or THROW_FAILED (TB: the ball left the tray)
-    throw_miss_out (N,) float32    closest approach of the predicted free flight to the launch point at
-                                   the step the ball left the tray in TB, m; -1 until then (reset)
+    throw_result_out (N,) int32    THROW_NONE, THROW_SUCCESS or THROW_FAILED (TB: the ball was released)
+    throw_landing_out (N,) vec3    where the released ball's free flight meets the floor (z = 0), m
+    throw_distance_out (N,) float32  how far that is from the release point horizontally towards the thrower, m
+    throw_short_out (N,) float32   how far short of the thrower (the launch point) it lands, along the same line, m
+                                   (the three are written at the release step; 0 after a reset)
 
 Transitions, at most one per world and step (on = ball_on_tray, stable = ball_stable, task_math.py):
     C:  on → S (completes C, "caught").
@@ -50,10 +51,11 @@ Transitions, at most one per world and step (on = ball_on_tray, stable = ball_st
     MT: not on → H (reversion, hold = 0). Within target_radius of the target → HT, hold = 1 if stable
         else 0 (completes MT).
     HT: like H, around the target, falling back to MT; hold ≥ target_hover_steps → TB (completes HT).
-    TB: the ball leaving the tray (not on) is the throw: success when it leaves within release_radius
-        of the release point with |v_ball - v_req| < throw_speed_tolerance·|v_req| and, where v_req is
-        not capped, the predicted free flight passes within launch_radius of the launch point
-        (completes TB); otherwise THROW_FAILED (a termination). There is no reversion from TB.
+    TB: the release (the ball no longer in contact, task_math.ball_in_contact: a gap of release_gap, not
+        catch_gap) is the throw. Success (completes TB) when the ball is released within release_radius of the
+        release point, its velocity within throw_angle_tolerance of v_req's direction and at least
+        throw_speed_fraction·|v_req|, and its free flight lands at least throw_min_distance from the release point
+        horizontally towards the thrower; otherwise THROW_FAILED (a termination). There is no reversion from TB.
 A ball that leaves the tray in MT drops one stage per step (MT → H → S → C) unless it lands back.
 """
 
@@ -65,7 +67,16 @@ import warp as wp
 
 from nonprehensile.layout import Stage, ThrowResult
 
-from .task_math import TaskParams, ball_on_tray, ball_stable, flight_closest_approach, tray_normal, world_gravity
+from .task_math import (
+    TaskParams,
+    ball_in_contact,
+    ball_on_tray,
+    ball_stable,
+    floor_landing,
+    toward_thrower,
+    tray_normal,
+    world_gravity,
+)
 from .world import WorldKinematics
 
 # the ids of layout.Stage and layout.ThrowResult, as constants a kernel can read
@@ -95,7 +106,6 @@ def update_stages(
     target: wp.array(dtype=wp.vec3),
     launch_point: wp.array(dtype=wp.vec3),
     v_req: wp.array(dtype=wp.vec3),
-    vreq_capped: wp.array(dtype=wp.int32),
     gravity: wp.array(dtype=wp.vec3),
     # In/Out:
     stage: wp.array(dtype=wp.int32),
@@ -110,7 +120,9 @@ def update_stages(
     first_completion_out: wp.array(dtype=wp.int32),
     reverted_out: wp.array(dtype=wp.int32),
     throw_result_out: wp.array(dtype=wp.int32),
-    throw_miss_out: wp.array(dtype=wp.float32),
+    throw_landing_out: wp.array(dtype=wp.vec3),
+    throw_distance_out: wp.array(dtype=wp.float32),
+    throw_short_out: wp.array(dtype=wp.float32),
 ):
     worldid = wp.tid()
     s = stage[worldid]
@@ -176,15 +188,22 @@ def update_stages(
                 completed = STAGE_HOVER_AT_TARGET
                 hold = 0
     elif s == STAGE_THROW_BACK:
-        if not on:
+        if not ball_in_contact(params, pb, pt, n):
             vr = v_req[worldid]
-            g = world_gravity(gravity, worldid)
-            miss = flight_closest_approach(pb, vb, g, launch_point[worldid], params.throw_horizon)
-            throw_miss_out[worldid] = miss
-            at_release = wp.length(pb - params.release_point) <= params.release_radius
-            fast_enough = wp.length(vb - vr) < params.throw_speed_tolerance * wp.length(vr)
-            reaches = vreq_capped[worldid] != 0 or miss <= params.launch_radius
-            if at_release and fast_enough and reaches:
+            rel = params.release_point
+            land = floor_landing(pb, vb, world_gravity(gravity, worldid))
+            lp = launch_point[worldid]
+            ahead = toward_thrower(rel, lp)
+            distance = wp.dot(land - rel, ahead)  # ahead is horizontal: the heights drop out
+            throw_landing_out[worldid] = land
+            throw_distance_out[worldid] = distance
+            throw_short_out[worldid] = wp.dot(lp - land, ahead)
+            speed = wp.length(vb)
+            at_release = wp.length(pb - rel) <= params.release_radius
+            aimed = wp.dot(vb, vr) >= params.throw_cos_tolerance * speed * wp.length(vr)
+            fast_enough = speed >= params.throw_speed_fraction * wp.length(vr)
+            far_enough = distance >= params.throw_min_distance
+            if at_release and aimed and fast_enough and far_enough:
                 throw_result = THROW_SUCCESS
                 completed = STAGE_THROW_BACK
             else:
@@ -225,7 +244,9 @@ def reset_stages(
     completed_mask_out: wp.array(dtype=wp.int32),
     frontier_out: wp.array(dtype=wp.int32),
     frontier_steps_out: wp.array(dtype=wp.int32),
-    throw_miss_out: wp.array(dtype=wp.float32),
+    throw_landing_out: wp.array(dtype=wp.vec3),
+    throw_distance_out: wp.array(dtype=wp.float32),
+    throw_short_out: wp.array(dtype=wp.float32),
 ):
     """Start the stage machine of every world with ``reset[w] != 0`` in ``start_stage[w]`` (C for a throw;
     a later stage for a curriculum start with the ball already on the tray). The hover point is the
@@ -243,7 +264,9 @@ def reset_stages(
     completed_mask_out[worldid] = (1 << start_stage[worldid]) - 1
     frontier_out[worldid] = start_stage[worldid]
     frontier_steps_out[worldid] = 0
-    throw_miss_out[worldid] = -1.0
+    throw_landing_out[worldid] = wp.vec3(0.0)
+    throw_distance_out[worldid] = 0.0
+    throw_short_out[worldid] = 0.0
 
 
 # --- per-world state and the launchers ---------------------------------------------------------------------
@@ -276,36 +299,40 @@ class StageState:
 @dataclass
 class StageEvents:
     """What this step's ``update_stages`` did in every world (the module docstring's "out"), read by the
-    terminations and the rewards; rewritten every step, except ``throw_miss``, which ``reset_stages`` clears."""
+    terminations and the rewards; rewritten every step, except the throw's landing, distance and shortfall, which
+    are written at the release and cleared by ``reset_stages``."""
 
     stage_prev: wp.array
     completed: wp.array
     first_completion: wp.array
     reverted: wp.array
     throw_result: wp.array
-    throw_miss: wp.array
+    throw_landing: wp.array
+    throw_distance: wp.array
+    throw_short: wp.array
 
     @classmethod
     def allocate(cls, num_worlds: int, device=None) -> StageEvents:
         return cls(stage_prev=_ints(num_worlds, device), completed=_ints(num_worlds, device, -1),
                    first_completion=_ints(num_worlds, device), reverted=_ints(num_worlds, device),
                    throw_result=_ints(num_worlds, device),
-                   throw_miss=wp.full(num_worlds, -1.0, dtype=wp.float32, device=device))  # fmt: skip
+                   throw_landing=wp.zeros(num_worlds, dtype=wp.vec3, device=device),
+                   throw_distance=wp.zeros(num_worlds, dtype=wp.float32, device=device),
+                   throw_short=wp.zeros(num_worlds, dtype=wp.float32, device=device))  # fmt: skip
 
 
 def launch_update_stages(
     params: TaskParams, kin: WorldKinematics, goals, gravity: wp.array, state: StageState, events: StageEvents
 ) -> None:
     """``update_stages`` on every world. ``goals``: the per-world task (``throws.ResetDraws``: target,
-    launch_point, v_req, v_req_capped)."""
+    launch_point, v_req)."""
     wp.launch(
         update_stages,
         dim=state.stage.shape[0],
-        inputs=[params, *kin.task_inputs(), goals.target, goals.launch_point, goals.v_req, goals.v_req_capped,
-                gravity, state.stage, state.hold_steps, state.hover_point, state.completed_mask, state.frontier,
-                state.frontier_steps],
+        inputs=[params, *kin.task_inputs(), goals.target, goals.launch_point, goals.v_req, gravity, state.stage,
+                state.hold_steps, state.hover_point, state.completed_mask, state.frontier, state.frontier_steps],
         outputs=[events.stage_prev, events.completed, events.first_completion, events.reverted,
-                 events.throw_result, events.throw_miss],
+                 events.throw_result, events.throw_landing, events.throw_distance, events.throw_short],
     )  # fmt: skip
 
 
@@ -318,5 +345,5 @@ def launch_reset_stages(
         dim=state.stage.shape[0],
         inputs=[flags, ball_pos, start_stage],
         outputs=[state.stage, state.hold_steps, state.hover_point, state.completed_mask, state.frontier,
-                 state.frontier_steps, events.throw_miss],
+                 state.frontier_steps, events.throw_landing, events.throw_distance, events.throw_short],
     )  # fmt: skip

@@ -10,6 +10,8 @@ per-world gravity array.
 
 from __future__ import annotations
 
+import math
+
 import warp as wp
 
 from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
@@ -32,9 +34,10 @@ class TaskParams:
     target_hover_steps: int
     release_point: wp.vec3
     release_radius: float
-    throw_speed_tolerance: float
-    launch_radius: float
-    throw_horizon: float
+    release_gap: float
+    throw_cos_tolerance: float
+    throw_speed_fraction: float
+    throw_min_distance: float
     # Terminations (TerminationConfig).
     term_joint_pos_fraction: float
     term_joint_vel_fraction: float
@@ -63,9 +66,10 @@ def make_task_params(
     rewards: RewardConfig | None = None,
     observations: ObservationConfig | None = None,
     control_dt: float = 0.004,
+    release_point=(0.0, 0.0, 0.0),
 ) -> TaskParams:
-    """The struct every task kernel takes, from the four configs (defaults where None) and the control
-    step in s (SimConfig.control_dt)."""
+    """The struct every task kernel takes, from the four configs (defaults where None), the control step in s
+    (SimConfig.control_dt) and the robot's release point (``throwback.release_reference(robot).point``), m."""
     task = task or TaskConfig()
     terminations = terminations or TerminationConfig()
     rewards = rewards or RewardConfig()
@@ -80,11 +84,12 @@ def make_task_params(
     p.hover_steps = task.hover_steps
     p.target_radius = task.target_radius
     p.target_hover_steps = task.target_hover_steps
-    p.release_point = wp.vec3(*task.release_point)
+    p.release_point = wp.vec3(*(float(x) for x in release_point))
     p.release_radius = task.release_radius
-    p.throw_speed_tolerance = task.throw_speed_tolerance
-    p.launch_radius = task.launch_radius
-    p.throw_horizon = task.throw_horizon
+    p.release_gap = task.release_gap
+    p.throw_cos_tolerance = math.cos(math.radians(task.throw_angle_tolerance))
+    p.throw_speed_fraction = task.throw_speed_fraction
+    p.throw_min_distance = task.throw_min_distance
     p.term_joint_pos_fraction = terminations.joint_pos_fraction
     p.term_joint_vel_fraction = terminations.joint_vel_fraction
     p.min_tray_height = terminations.min_tray_height
@@ -148,46 +153,29 @@ def world_gravity(gravity: wp.array(dtype=wp.vec3), worldid: int) -> wp.vec3:
 
 
 @wp.func
-def _flight_distance(p0: wp.vec3, v0: wp.vec3, g: wp.vec3, goal: wp.vec3, t: float) -> float:
-    return wp.length(p0 + v0 * t + (0.5 * t * t) * g - goal)
-
-
-FLIGHT_GRID = wp.constant(64)
-FLIGHT_REFINE = wp.constant(24)
+def ball_in_contact(p: TaskParams, ball_pos: wp.vec3, tray_pos: wp.vec3, n: wp.vec3) -> bool:
+    """TB's release test: the ball still touches the top face (gap along the normal at most release_gap, centre
+    not below the face, inside the disc). Its negation is the release, whatever the ball does next."""
+    h = ball_height(ball_pos, tray_pos, n)
+    r = ball_radial(ball_pos, tray_pos, n)
+    return h >= 0.0 and h - p.ball_radius <= p.release_gap and r <= p.tray_radius
 
 
 @wp.func
-def flight_closest_approach(p0: wp.vec3, v0: wp.vec3, g: wp.vec3, goal: wp.vec3, horizon: float) -> float:
-    """Smallest distance between ``goal`` and the free ballistic flight p0 + v0 t + g t²/2, t in
-    [0, horizon], m. A grid of FLIGHT_GRID samples brackets the minimum, then golden-section search in
-    the bracket: fixed work, no state, accurate to about 1e-5 of the horizon in time."""
-    dt = horizon / float(FLIGHT_GRID)
-    best = _flight_distance(p0, v0, g, goal, 0.0)
-    best_t = wp.float32(0.0)  # a dynamic variable: reassigned in the loop
-    for i in range(1, FLIGHT_GRID + 1):
-        t = float(i) * dt
-        d = _flight_distance(p0, v0, g, goal, t)
-        if d < best:
-            best = d
-            best_t = t
-    lo = wp.max(best_t - dt, 0.0)
-    hi = wp.min(best_t + dt, horizon)
-    phi = 0.6180339887
-    a = hi - phi * (hi - lo)
-    b = lo + phi * (hi - lo)
-    fa = _flight_distance(p0, v0, g, goal, a)
-    fb = _flight_distance(p0, v0, g, goal, b)
-    for _k in range(FLIGHT_REFINE):
-        if fa < fb:
-            hi = b
-            b = a
-            fb = fa
-            a = hi - phi * (hi - lo)
-            fa = _flight_distance(p0, v0, g, goal, a)
-        else:
-            lo = a
-            a = b
-            fa = fb
-            b = lo + phi * (hi - lo)
-            fb = _flight_distance(p0, v0, g, goal, b)
-    return wp.min(best, wp.min(fa, fb))
+def floor_landing(p0: wp.vec3, v0: wp.vec3, g: wp.vec3) -> wp.vec3:
+    """Where the free flight p0 + v0 t + g t²/2 meets the floor z = 0 (the robot's base plane), m; p0 itself if it is
+    not above the floor. Gravity points down (the configs refuse perturbations that could turn it)."""
+    if p0[2] <= 0.0:
+        return p0
+    a = 0.5 * g[2]
+    b = v0[2]
+    t = (-b - wp.sqrt(b * b - 4.0 * a * p0[2])) / (2.0 * a)
+    return p0 + v0 * t + (0.5 * t * t) * g
+
+
+@wp.func
+def toward_thrower(release_point: wp.vec3, launch_point: wp.vec3) -> wp.vec3:
+    """The horizontal unit vector from the release point towards the launch point (the thrower)."""
+    d = launch_point - release_point
+    h = wp.vec3(d[0], d[1], 0.0)
+    return h / wp.max(wp.length(h), 1.0e-9)

@@ -177,16 +177,20 @@ class TaskConfig(_Checked):
     """MT→HT when the ball is within this distance of the target; HT must stay within it, m."""
     target_hover_steps: int = 60
     """HT→TB after this many consecutive stable control steps near the target."""
-    release_point: tuple[float, float, float] = (0.2, -0.35, 0.9)
-    """Throw-back release point in the robot base frame, m (paper); v_req is computed from it."""
     release_radius: float = 0.15
-    """TB: the ball must leave the tray within this distance of the release point, m."""
-    throw_speed_tolerance: float = 0.25
-    """TB: |v_ball - v_req| must be below this fraction of |v_req| when the ball leaves the tray."""
-    launch_radius: float = 0.15
-    """TB, where v_req is not capped: the predicted free flight must pass this close to the launch point, m."""
-    throw_horizon: float = 2.0
-    """Length of predicted free flight searched for the closest approach to the launch point, s."""
+    """TB: the ball must leave the tray within this distance of the release point (the robot's release reference,
+    ``throwback.release_reference``), m."""
+    release_gap: float = 0.005
+    """TB: the ball counts as released (thrown) once its gap to the top face along the normal exceeds this, or it is
+    outside the disc, m: contact lost, not the 2 cm of ``catch_gap`` (a ball thrown at 0.6 m/s along the normal does
+    not rise 2 cm above a tray that stops: 0.63 m/s would be needed)."""
+    throw_angle_tolerance: float = 20.0
+    """TB success: the released ball's velocity lies within this angle of v_req's direction, degrees."""
+    throw_speed_fraction: float = 0.8
+    """TB success: the released ball is at least this fraction of |v_req| fast."""
+    throw_min_distance: float = 0.3
+    """TB success: the ball's free flight lands on the floor (z = 0) at least this far from the release point,
+    horizontally towards the thrower, m (SPEC: never below 0.3 m, a real throw)."""
 
     def validate(self) -> None:
         for name in (
@@ -197,16 +201,24 @@ class TaskConfig(_Checked):
             "hover_radius",
             "target_radius",
             "release_radius",
-            "throw_speed_tolerance",
-            "launch_radius",
-            "throw_horizon",
+            "release_gap",
+            "throw_angle_tolerance",
+            "throw_speed_fraction",
         ):
             _check_positive(f"task.{name}", getattr(self, name))
         _check_nonnegative("task.catch_gap", self.catch_gap)
         if self.hover_steps < 1 or self.target_hover_steps < 1:
             raise ConfigError("task.hover_steps / task.target_hover_steps: must be >= 1")
-        if len(self.release_point) != 3 or not all(math.isfinite(x) for x in self.release_point):
-            raise ConfigError(f"task.release_point: need 3 finite values, got {self.release_point}")
+        if not self.throw_angle_tolerance < 180.0:
+            raise ConfigError(
+                f"task.throw_angle_tolerance: must be below 180 degrees, got {self.throw_angle_tolerance}"
+            )
+        if not self.throw_speed_fraction <= 1.0:
+            raise ConfigError(f"task.throw_speed_fraction: must lie in (0, 1], got {self.throw_speed_fraction}")
+        if not (math.isfinite(self.throw_min_distance) and self.throw_min_distance >= 0.3):
+            raise ConfigError(
+                f"task.throw_min_distance: must be at least 0.3 m (a real throw), got {self.throw_min_distance}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -225,14 +237,17 @@ class TerminationConfig(_Checked):
     miss_margin: float = 0.0
     """In C: terminate when the ball is falling and its centre is more than this below the lowest point of
     the tray's rim in world z, m (fallen past the edge; a ball behind the face is missed as well)."""
-    time_out_steps: int = 2500
-    """Time-out after this many control steps (10 s at 250 Hz); not a failure, bootstrapped."""
-    stage_budget_steps: tuple[int, int, int, int, int, int] = (500, 375, 500, 625, 250, 500)
+    time_out_steps: int = 3250
+    """Time-out after this many control steps (13 s at 250 Hz); not a failure, bootstrapped. The paper's 10 s would
+    cut off the throw-back (about 5.5 s) after a catch, a hover and a move that take 3–4 s."""
+    stage_budget_steps: tuple[int, int, int, int, int, int] = (500, 375, 500, 625, 250, 1500)
     """Control steps each stage (C, S, H, MT, HT, TB) may take from the step it is first reached until it is
     completed; past that the episode ends as ``stage_timeout``, a termination with its penalty. With time-outs
     bootstrapped, staying in a stage is otherwise worth as much as holding on forever, which no completion
     bonus can outbid (docs/results.md, "Progress must pay"). A reversion does not restart the clock. H and HT
-    need 250 and 60 held steps; the rest is room for a second try."""
+    need 250 and 60 held steps; the rest is room for a second try. TB's 1500 steps (6 s) hold the expert's carry
+    to the wind-up pose (about 4.7 s: the robots' throws wind up with the elbow swung round by 2.4 rad), the ball's
+    settling there and the throw (0.4 s)."""
 
     def validate(self) -> None:
         for name in ("joint_pos_fraction", "joint_vel_fraction"):
@@ -275,7 +290,7 @@ class RewardConfig(_Checked):
     """c in the shaping c·(γΦ(s′) − Φ(s)) of the state terms (Φ ≤ 2.5: 1 for the quality terms, 1.5 for the
     progress of the holds; kernels/rewards.py): the most the shaping can pay or take back over a whole episode.
     10 keeps the quality part below the completion bonuses it guides the policy to (5 … 50)."""
-    gamma: float = 0.995
+    gamma: float = 0.999
     """γ of the shaping: it must be the learner's discount (PPOConfig.gamma; the trainer sets it) for the
     shaping to leave the best policy unchanged."""
 
@@ -449,12 +464,9 @@ class ThrowConfig(_Checked):
     target_min_distance: float = 0.15
     """The target is at least this far from the catch point (a stand-in for the hover point, which is
     known only once S ends), m: MT always asks for a move (its threshold is 0.05 m)."""
-    throw_speed_fraction: float = 0.8
-    """v_max = this × the tray's top speed along v_req's direction at the release pose: through the Jacobian,
-    each joint at the lower of its velocity limit and the impedance law's top speed
-    (``ControlConfig.top_joint_speed``, about half the limits). Our spec says "the velocity limits"; with its
-    k_a and gains the law cannot reach them, and a budget from the limits (1.8 m/s) asked for more than the
-    tray can do (1.2 m/s), so no throw-back could pass the speed test."""
+    release_speed_share: float = 0.7
+    """κ: v_req's speed is the lower of the slowest ballistic speed to the launch point and κ times the ball's speed at
+    the release of the robot's reference throw (``throwback.ReleaseReference.speed``, 1.6 m/s for the iiwa 7)."""
 
     def in_workspace(self, p: _Vec3) -> bool:
         """Whether the tray frame can be at p (the workspace: box, reach sphere and cut)."""
@@ -505,8 +517,8 @@ class ThrowConfig(_Checked):
                 f"throw.target_min_distance: {self.target_min_distance} exceeds half the target box diagonal "
                 f"{half_diagonal:.3f}"
             )
-        if not 0.0 < self.throw_speed_fraction <= 1.0:
-            raise ConfigError(f"throw.throw_speed_fraction: must lie in (0, 1], got {self.throw_speed_fraction}")
+        if not 0.0 < self.release_speed_share <= 1.0:
+            raise ConfigError(f"throw.release_speed_share: must lie in (0, 1], got {self.release_speed_share}")
 
 
 # === the env: every section of it together (nonprehensile/env.py) ===
@@ -572,7 +584,7 @@ TRAINING_MID_TASK_SHARE = 0.3
 gives one."""
 
 
-def training_config(robot: str = "iiwa7", *, mid_task_share: float = 0.0, gamma: float = 0.995) -> EnvConfig:
+def training_config(robot: str = "iiwa7", *, mid_task_share: float = 0.0, gamma: float = 0.999) -> EnvConfig:
     """The env config ``train`` (and ``bench``) runs: the defaults for ``robot`` with observation and action noise
     on (as in the paper, III-C), the curriculum share of mid-task starts, and the reward shaping's γ set
     to the learner's (it must match for the shaping to leave the best policy unchanged)."""
@@ -663,10 +675,13 @@ class PPOConfig(_Checked):
     """Passes over one rollout per iteration."""
     num_minibatches: int = 4
     """Minibatches per epoch."""
-    gamma: float = 0.995
+    gamma: float = 0.999
     """Discount per control step. At 250 Hz, γ = 0.99 looks only 1/(1-γ) = 100 steps = 0.4 s ahead, shorter
-    than one hover (250 steps = 1 s) whose completion bonus the policy must work towards; 0.995 doubles the
-    horizon to 200 steps = 0.8 s (a reward 1 s away still counts 0.29) without the value-variance of 0.999."""
+    than one hover (250 steps = 1 s) whose completion bonus the policy must work towards. 0.999 looks 1000 steps =
+    4 s ahead: the throw-back, which carries the ball to a wind-up pose for about 3 s before it throws (the arm's
+    wrist is slow under the paper's law), pays its success 4 s after TB begins, and a stage time-out can cost what
+    failing at once costs with a penalty of 10/γ^B = 27 for TB's 1000 steps (0.995 would need 1,490: SPEC section 6,
+    property 4). Sessions 1–5 used 0.995 (docs/results.md)."""
     lam: float = 0.95
     """GAE λ."""
     clip_ratio: float = 0.2
@@ -731,6 +746,55 @@ class PPOConfig(_Checked):
         _check_nonnegative("ppo.entropy_std_sharpness", self.entropy_std_sharpness)
         if not self.hidden_sizes or min(self.hidden_sizes) < 1:
             raise ConfigError(f"ppo.hidden_sizes: need at least one layer, all >= 1, got {self.hidden_sizes}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DistillConfig(_Checked):
+    """``train --teacher expert``: DAgger distillation of the scripted expert into the actor (the student acts, the
+    teacher labels every step, the actor's mean regresses on the labels), then PPO kickstarted from the student: the
+    critic learns first with the actor held, the action std starts low, and a behaviour-cloning term on the
+    teacher's labels is annealed away (nonprehensile/train/distill.py)."""
+
+    iterations: int = 300
+    """Iterations of distillation (each one rollout of ``ppo.steps_per_env`` steps and ``updates_per_iteration``
+    gradient steps); PPO takes over after them."""
+    beta_iterations: int = 100
+    """The teacher's share β of the executed actions decays linearly from 1 to 0 over these first iterations (DAgger:
+    plain cloning of the teacher's own rollouts compounds the student's errors)."""
+    buffer_size: int = 1_000_000
+    """The labelled observations kept for the regression, the most recent ones (per rank)."""
+    batch_size: int = 2048
+    """Samples of one distillation gradient step."""
+    updates_per_iteration: int = 20
+    """Adam steps on the buffer per distillation iteration."""
+    learning_rate: float = 1e-3
+    """Adam's learning rate of the distillation."""
+    critic_warmup_iterations: int = 50
+    """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
+    gradients come from a value function fitted to the student's own returns."""
+    ppo_init_std: float = 0.1
+    """The action std PPO starts from after distillation (the student's mean is already good; a wide std would
+    undo it)."""
+    bc_coef: float = 1.0
+    """Weight of the behaviour-cloning term (mean squared error of the actor's mean to the teacher's label) in the
+    PPO loss when PPO starts; annealed linearly to 0 over ``bc_anneal_iterations``."""
+    bc_anneal_iterations: int = 500
+    """PPO iterations over which the behaviour-cloning term goes to 0 (counted after the critic's warm-up)."""
+
+    def validate(self) -> None:
+        for name in ("iterations", "buffer_size", "batch_size", "updates_per_iteration"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"distill.{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("beta_iterations", "critic_warmup_iterations", "bc_anneal_iterations"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"distill.{name}: must be >= 0, got {getattr(self, name)}")
+        _check_positive("distill.learning_rate", self.learning_rate)
+        _check_positive("distill.ppo_init_std", self.ppo_init_std)
+        _check_nonnegative("distill.bc_coef", self.bc_coef)
+
+
+TEACHERS = ("expert",)
+"""What ``train --teacher`` takes: the scripted expert of all six stages (``nonprehensile.expert``)."""
 
 
 @dataclass(frozen=True, kw_only=True)

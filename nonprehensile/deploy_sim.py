@@ -105,7 +105,6 @@ class DeploySimActor:
             target = env.target_t.cpu().numpy().astype(np.float64)
             launch = env.launch_point_t.cpu().numpy().astype(np.float64)
             v_req = env.v_req_t.cpu().numpy().astype(np.float64)
-            capped = env.draws.v_req_capped.numpy()
         t0 = time.perf_counter()
         s = self.sensing
         for w in fresh:
@@ -118,7 +117,7 @@ class DeploySimActor:
                     "ball_vel_std": max(s.launch_velocity_std, 1e-3),
                 }
             self.runners[w].reset(q_true[w], 0.0, target=target[w], launch_point=launch[w], v_req=v_req[w],
-                                  v_req_capped=bool(capped[w]), **prior)  # fmt: skip
+                                  **prior)  # fmt: skip
             self.tracker.reset(w, ball_true[w], 0.0)
         q_meas = q_true
         if self.sensing.encoder_noise_rad > 0.0:

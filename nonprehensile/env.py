@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from nonprehensile import throws
+from nonprehensile import throwback, throws
 from nonprehensile.config import ConfigError, EnvConfig
 from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import observations as obs_k
@@ -50,8 +50,10 @@ class Env:
         rewards      RewardBuffers (kernels/rewards.py): this step's terms and reward, Φ
         counters     EpisodeCounters (kernels/reset.py): cumulative ends, stages reached, throws
 
-    and as torch views: ``stage_t``, ``cause_t``, ``success_t``, ``throw_miss_t``, ``last_throw_miss_t``,
-    ``target_t``, ``launch_point_t``, ``v_req_t``, ``episode_step_t``. Worlds that end in a step are reset
+    and as torch views: ``stage_t``, ``cause_t``, ``success_t``, ``target_t``, ``launch_point_t``, ``v_req_t``,
+    ``episode_step_t``, and of the episode that ended last in each world ``last_threw_t``, ``last_throw_landing_t``,
+    ``last_throw_distance_t``, ``last_throw_short_t``. ``release`` is the robot's release reference
+    (``throwback.ReleaseReference``). Worlds that end in a step are reset
     inside it: ``events`` and ``ends`` still describe the ending step, ``stages`` and ``scene.kin`` the new
     episode."""
 
@@ -90,9 +92,11 @@ class Env:
         def zeros_i(size=n):
             return wp.zeros(size, dtype=i32)
 
+        self.release = throwback.release_reference(sc.robot.name)
         self.params = task_math.make_task_params(
-            cfg.task, cfg.termination, cfg.reward, cfg.observation, control_dt=self.control_dt
-        )
+            cfg.task, cfg.termination, cfg.reward, cfg.observation, control_dt=self.control_dt,
+            release_point=self.release.point,
+        )  # fmt: skip
         self.weights = reward_k.make_reward_weights(cfg.reward, self.wp_device)
         q_lim, qd_lim, _ = sc.robot.limits()
         self.q_limit = wp.array(q_lim, dtype=wp.float32)
@@ -100,8 +104,7 @@ class Env:
 
         # reset draws (kernels/randomize.py through throws.ResetSampler)
         self.sampler = throws.ResetSampler(sc.robot, n, seed=self.seed, contact=cfg.contact,
-                                           randomization=cfg.randomization, throw=cfg.throw, task=cfg.task,
-                                           control=cfg.control, control_dt=self.control_dt,
+                                           randomization=cfg.randomization, throw=cfg.throw,
                                            device=self.wp_device)  # fmt: skip
         self.draws = throws.ResetDraws.allocate(n, self.wp_device)
         self.world_mask = wp.zeros(n + 1, dtype=wp.bool)
@@ -145,8 +148,10 @@ class Env:
         self.stage_t = t(self.stages.stage)
         self.cause_t = t(self.ends.cause)
         self.success_t = t(self.ends.success)
-        self.throw_miss_t = t(self.events.throw_miss)
-        self.last_throw_miss_t = t(self.counters.last_throw_miss)
+        self.last_threw_t = t(self.counters.last_threw)
+        self.last_throw_landing_t = t(self.counters.last_throw_landing)
+        self.last_throw_distance_t = t(self.counters.last_throw_distance)
+        self.last_throw_short_t = t(self.counters.last_throw_short)
         self.target_t = t(self.draws.target)
         self.launch_point_t = t(self.draws.launch_point)
         self.v_req_t = t(self.draws.v_req)
@@ -233,14 +238,15 @@ class Env:
 
     def episode_counters(self) -> dict[str, torch.Tensor]:
         """Cumulative device counters since construction: episode ends by cause (``end_count``, labels in
-        ``end_count_labels``), episodes that reached each stage (``reached``, C…TB), and the throw-back
-        closest-approach sum and count, and the peak use of MuJoCo Warp's pools (``solver_peak``: the most contacts of
-        all worlds at once, the most constraint rows of a world; their room is ``solver_pools``)."""
+        ``end_count_labels``), episodes that reached each stage (``reached``, C…TB), the sum of the thrown-back
+        balls' distance towards the thrower and their count, and the peak use of MuJoCo Warp's pools
+        (``solver_peak``: the most contacts of all worlds at once, the most constraint rows of a world; their room is
+        ``solver_pools``)."""
         t, c = wp.to_torch, self.counters
         return {
             "end_count": t(c.end_count),
             "reached": t(c.reached),
-            "throw_miss_sum": t(c.throw_miss_sum),
+            "throw_distance_sum": t(c.throw_distance_sum),
             "throw_count": t(c.throw_count),
             "solver_peak": t(c.solver_peak),
         }

@@ -10,7 +10,8 @@ training seeds (the run's seed plus the iterations done).
 
 The JSON file (``--json``) holds::
 
-    checkpoint        str    the checkpoint evaluated
+    checkpoint        str    the checkpoint evaluated (null for a scripted policy)
+    policy            str    checkpoint, expert or scripted (``--policy``)
     robot             str    the robot it was trained for (the checkpoint's run record)
     layout_version    str    observation layout of the checkpoint
     episodes          int    episodes counted (= --episodes)
@@ -27,9 +28,11 @@ The JSON file (``--json``) holds::
     success           {count: int, rate: float, ci95: [lo, hi]}: the whole sequence, throw back included
     ends              {label: {count: int, rate: float}}: how the episodes ended, one of each Termination cause
                       (non_finite … throw_failed), success or time_out; the counts add up to ``episodes``
-    throw_back        {throws: int, median_m, p90_m, mean_m: float | null}: closest approach of the
-                      thrown-back ball's free flight to its launch point, over the episodes where the ball left
-                      the tray in TB; null without throws
+    throw_back        {throws: int, successes: int, distance_m, short_m: {median, p90: float | null},
+                      landing_median_m: [x, y] | null}: over the episodes whose ball was released in TB, where its
+                      free flight lands on the floor (median of x and y), how far that is from the release point
+                      towards the thrower, and how far short of the thrower (the launch point) it lands; null
+                      without throws
     episode_length_s  {mean: float, median: float}
 Rates are shares in [0, 1].
 """
@@ -55,19 +58,22 @@ from rich.table import Table
 
 from nonprehensile.config import NonprehensileError
 from nonprehensile.kernels.terminations import Termination
-from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
+from nonprehensile.layout import LAYOUT_VERSION, NUM_STAGES, STAGE_LABELS, Stage
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 from nonprehensile.train.launch import resolve_device
 
+POLICIES = ("checkpoint", "expert", "scripted")
+"""``--policy``: a checkpoint's deterministic actor, the scripted expert of all six stages (``nonprehensile.expert``)
+or the scripted catcher (``nonprehensile.scripted``)."""
 EVAL_SEED_OFFSET = 10**6
 """Added to ``--seed`` for the env: training seeds are small (the run's seed plus its iterations)."""
 SHIPPED_POLICY = "policy.pt"
 """File name of the policy shipped in ``nonprehensile/assets``."""
 CPU_DEFAULT_ENVS = 16
 GPU_DEFAULT_ENVS = 1024
-EPISODE_RECORD_BYTES = 60
-"""What ``run_episodes`` keeps of one episode: three int64, a float32 and two flags (30 bytes), and as much again
-when the records are copied out at the end."""
+EPISODE_RECORD_BYTES = 108
+"""What ``run_episodes`` keeps of one episode: three int64, five float32 (the throw's landing, distance and shortfall)
+and three flags (47 bytes), and as much again when the records are copied out at the end."""
 
 
 class EvalError(NonprehensileError):
@@ -215,8 +221,8 @@ class EpisodeTracker:
     The env resets finished worlds inside ``step``; this reads what survives the reset:
     ``cause`` and ``success`` (written by the termination kernel, not touched by the reset), the step's
     ``stage_prev`` and ``completed`` (the highest stage reached = max over the episode's steps of the stage
-    after the update), and the throw-back closest approach of the episode that ended
-    (``env.last_throw_miss_t``)."""
+    after the update), and the throw back of the episode that ended (``env.last_threw_t`` and the landing,
+    distance and shortfall beside it)."""
 
     def __init__(self, env):
         self.env = env
@@ -230,8 +236,9 @@ class EpisodeTracker:
 
     def update(self, done: torch.Tensor, time_out: torch.Tensor) -> dict[str, torch.Tensor]:
         """Call right after each ``env.step``; (N,) tensors of the episode that ended, valid where ``done``:
-        ``reached`` (highest stage id), ``cause`` (Termination id), ``success``, ``time_out`` (bool),
-        ``throw_miss`` (m, -1 without a throw) and ``length`` (control steps)."""
+        ``reached`` (highest stage id), ``cause`` (Termination id), ``success``, ``time_out``, ``threw`` (bool),
+        ``throw_landing`` (N, 3), ``throw_distance``, ``throw_short`` (m; 0 without a throw) and ``length``
+        (control steps)."""
         env = self.env
         completed = self._completed.long()
         reached_now = torch.maximum(
@@ -246,7 +253,10 @@ class EpisodeTracker:
             "cause": env.cause_t.long(),
             "success": env.success_t != 0,
             "time_out": time_out.clone(),
-            "throw_miss": torch.where(threw, env.last_throw_miss_t, -1.0).float(),
+            "threw": threw,
+            "throw_landing": torch.where(threw[:, None], env.last_throw_landing_t, 0.0).float(),
+            "throw_distance": torch.where(threw, env.last_throw_distance_t, 0.0).float(),
+            "throw_short": torch.where(threw, env.last_throw_short_t, 0.0).float(),
             "length": self.length.clone(),
         }
         self.max_reached = torch.where(done, 0, self.max_reached)
@@ -265,7 +275,10 @@ class EpisodeRecords:
     cause: np.ndarray
     success: np.ndarray
     time_out: np.ndarray
-    throw_miss: np.ndarray
+    threw: np.ndarray
+    throw_landing: np.ndarray
+    throw_distance: np.ndarray
+    throw_short: np.ndarray
     length: np.ndarray
 
 
@@ -283,13 +296,17 @@ def run_episodes(
         max_steps = q_max * int(env.cfg.termination.time_out_steps) + 1
     rows = torch.arange(n, device=dev)
     count = torch.zeros(n, dtype=torch.int64, device=dev)
-    keys = ("reached", "cause", "success", "time_out", "throw_miss", "length")
+    keys = ("reached", "cause", "success", "time_out", "threw", "throw_landing", "throw_distance", "throw_short",
+            "length")  # fmt: skip
     store = {
         "reached": torch.zeros((n, q_max), dtype=torch.int64, device=dev),
         "cause": torch.zeros((n, q_max), dtype=torch.int64, device=dev),
         "success": torch.zeros((n, q_max), dtype=torch.bool, device=dev),
         "time_out": torch.zeros((n, q_max), dtype=torch.bool, device=dev),
-        "throw_miss": torch.full((n, q_max), -1.0, device=dev),
+        "threw": torch.zeros((n, q_max), dtype=torch.bool, device=dev),
+        "throw_landing": torch.zeros((n, q_max, 3), device=dev),
+        "throw_distance": torch.zeros((n, q_max), device=dev),
+        "throw_short": torch.zeros((n, q_max), device=dev),
         "length": torch.zeros((n, q_max), dtype=torch.int64, device=dev),
     }
     tracker = EpisodeTracker(env)
@@ -309,7 +326,8 @@ def run_episodes(
             keep = done & (count < quota)
             col = count.clamp(max=q_max - 1)
             for k in keys:
-                store[k][rows, col] = torch.where(keep, ended[k].to(store[k].dtype), store[k][rows, col])
+                mask = keep if store[k].dim() == 2 else keep[:, None]
+                store[k][rows, col] = torch.where(mask, ended[k].to(store[k].dtype), store[k][rows, col])
             count += keep.long()
             if steps % 32 == 0:  # one host sync every 32 steps
                 if bar is not None:
@@ -341,16 +359,17 @@ def summarize(records: EpisodeRecords, control_dt: float) -> dict:
     t_out = int(records.time_out.sum())
     ends["success"] = {"count": wins, "rate": wins / n}
     ends["time_out"] = {"count": t_out, "rate": t_out / n}
-    misses = records.throw_miss[records.throw_miss >= 0.0].astype(np.float64)
-    if misses.size:
-        throw = {
-            "throws": int(misses.size),
-            "median_m": float(np.median(misses)),
-            "p90_m": float(np.percentile(misses, 90)),
-            "mean_m": float(misses.mean()),
-        }
-    else:
-        throw = {"throws": 0, "median_m": None, "p90_m": None, "mean_m": None}
+    threw = records.threw.astype(bool)
+    throw = {"throws": int(threw.sum()), "successes": int((records.success & threw).sum())}
+    for key, values in (("distance_m", records.throw_distance), ("short_m", records.throw_short)):
+        v = values[threw].astype(np.float64)
+        throw[key] = (
+            {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))}
+            if v.size
+            else {"median": None, "p90": None}
+        )
+    landing = records.throw_landing[threw].astype(np.float64)
+    throw["landing_median_m"] = np.median(landing[:, :2], axis=0).tolist() if landing.size else None
     lengths = records.length.astype(np.float64) * control_dt
     return {
         "stages": stages,
@@ -359,6 +378,17 @@ def summarize(records: EpisodeRecords, control_dt: float) -> dict:
         "throw_back": throw,
         "episode_length_s": {"mean": float(lengths.mean()), "median": float(np.median(lengths))},
     }
+
+
+def scripted_actor(name: str, env):
+    """The scripted policy ``name`` ("expert" or "scripted") on ``env``, with the trained actor's call signature."""
+    if name == "expert":
+        from nonprehensile.expert import Expert
+
+        return Expert(env)
+    from nonprehensile.scripted import ScriptedCatcher
+
+    return ScriptedCatcher(env)
 
 
 def with_env_overrides(cfg, overrides: tuple[str, ...] | list[str] = ()):
@@ -375,6 +405,8 @@ def with_env_overrides(cfg, overrides: tuple[str, ...] | list[str] = ()):
 def evaluate(
     *,
     checkpoint: str | Path | None = None,
+    policy: str = "checkpoint",
+    robot: str = "iiwa7",
     episodes: int = 1000,
     seed: int = 0,
     envs: int | None = None,
@@ -387,9 +419,9 @@ def evaluate(
     console: Console | None = None,
 ) -> dict:
     """``nonprehensile eval``: check the inputs (EvalError / CheckpointError / TrainSetupError / ConfigError, nothing
-    run yet), run ``episodes`` deterministic episodes from ``start_stage`` (C: a throw) in the env config with
-    ``overrides`` (``env.field=value`` strings) applied, print a table, write ``json_out``; returns the JSON's
-    dict."""
+    run yet), run ``episodes`` deterministic episodes of ``policy`` (a checkpoint's actor in the env it trained in, or
+    a scripted policy on ``robot``) from ``start_stage`` (C: a throw) with ``overrides`` (``env.field=value``
+    strings) applied, print a table, write ``json_out``; returns the JSON's dict."""
     console = console or Console()
     stage = parse_stage(start_stage)
     if episodes < 1:
@@ -398,13 +430,24 @@ def evaluate(
         raise EvalError(f"--envs must be at least 1, got {envs}")
     if json_out is not None:
         check_writable(json_out, "--json")
-    path = resolve_checkpoint(checkpoint)
-    ckpt = read_checkpoint(path)
-    cfg = config if config is not None else checkpoint_env_config(ckpt, stage, noise, str(path))
+    if policy not in POLICIES:
+        raise EvalError(f"--policy {policy!r}: use {' or '.join(POLICIES)}")
+    if policy != "checkpoint" and checkpoint is not None:
+        raise EvalError(f"--policy {policy} takes no --checkpoint")
+    if policy == "checkpoint":
+        path = resolve_checkpoint(checkpoint)
+        ckpt = read_checkpoint(path)
+        cfg = config if config is not None else checkpoint_env_config(ckpt, stage, noise, str(path))
+        layout = ckpt["layout_version"]
+    else:
+        from nonprehensile.config import training_config
+
+        path, layout = None, LAYOUT_VERSION
+        cfg = config if config is not None else env_config(training_config(robot), stage, noise)
     cfg = with_env_overrides(cfg, overrides)
     robot = cfg.sim.robot
     device = resolve_device(device)
-    actor = load_policy(path, device)
+    actor = load_policy(path, device) if path is not None else None
     num_envs = min(envs or default_envs(device), episodes)
 
     from nonprehensile.env import make_env
@@ -416,13 +459,16 @@ def evaluate(
     env_seed = seed + EVAL_SEED_OFFSET
     announce_compile(device)
     env = make_env(num_envs, device, env_seed, cfg)
+    if actor is None:
+        actor = scripted_actor(policy, env)
     t0 = time.perf_counter()
     records, steps = run_episodes(env, actor, episodes, progress=console)
     wall = time.perf_counter() - t0
     result = {
-        "checkpoint": str(path),
+        "checkpoint": str(path) if path is not None else None,
+        "policy": policy,
         "robot": robot,
-        "layout_version": ckpt["layout_version"],
+        "layout_version": layout,
         "episodes": episodes,
         "worlds": num_envs,
         "seed": seed,
@@ -445,9 +491,8 @@ def print_report(r: dict, console: Console) -> None:
     start = r.get("start_stage", "C")
     start = "from a throw" if start == "C" else f"from {start} starts"
     noise = ", noise on" if r.get("noise") else ""
-    title = (
-        f"{r['episodes']} episodes {start} of {Path(r['checkpoint']).name} ({r['robot']}, {r['worlds']} worlds{noise})"
-    )
+    who = Path(r["checkpoint"]).name if r.get("checkpoint") else f"the {r.get('policy', 'checkpoint')} policy"
+    title = f"{r['episodes']} episodes {start} of {who} ({r['robot']}, {r['worlds']} worlds{noise})"
     table = Table(title=title, title_justify="left")
     table.add_column("stage reached")
     table.add_column("episodes", justify="right")
@@ -469,9 +514,11 @@ def print_report(r: dict, console: Console) -> None:
     console.print(ends)
     tb = r["throw_back"]
     if tb["throws"]:
+        d, short = tb["distance_m"], tb["short_m"]
         console.print(
-            f"throw back: {tb['throws']} throws, closest approach to the launch point median {tb['median_m']:.3f} m, "
-            f"90th percentile {tb['p90_m']:.3f} m",
+            f"throw back: {tb['throws']} throws, {tb['successes']} successes; thrown towards the thrower median "
+            f"{d['median']:.2f} m (90th percentile {d['p90']:.2f} m), landing short of the thrower median "
+            f"{short['median']:.2f} m (90th percentile {short['p90']:.2f} m)",
             highlight=False,
         )
     else:

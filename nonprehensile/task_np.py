@@ -38,45 +38,41 @@ def ball_stable(task: TaskConfig, on: bool, ball_vel, tray_vel) -> bool:
     )
 
 
-def flight_closest_approach(p0, v0, g, goal, horizon: float, grid: int = 64, refine: int = 24) -> float:
-    """kernels/task_math.py flight_closest_approach: the smallest |p0 + v0 t + g t²/2 - goal| for t in
-    [0, horizon], by the same grid and golden-section search, m."""
-    p0, v0, g, goal = (np.asarray(a, dtype=np.float64) for a in (p0, v0, g, goal))
+def ball_in_contact(task: TaskConfig, ball_pos, tray_pos, normal) -> bool:
+    """kernels/task_math.py ball_in_contact: TB's release test with ``release_gap``."""
+    d = np.asarray(ball_pos) - np.asarray(tray_pos)
+    h = float(d @ normal)
+    r = float(np.linalg.norm(d - h * np.asarray(normal)))
+    return h >= 0.0 and h - task.ball_radius <= task.release_gap and r <= task.tray_radius
 
-    def dist(t: float) -> float:
-        return float(np.linalg.norm(p0 + v0 * t + (0.5 * t * t) * g - goal))
 
-    dt = horizon / grid
-    ts = np.arange(grid + 1) * dt
-    path = p0 + ts[:, None] * v0 + (0.5 * ts * ts)[:, None] * g
-    ds = np.linalg.norm(path - goal, axis=1)
-    i = int(np.argmin(ds))
-    best, best_t = float(ds[i]), float(ts[i])
-    lo, hi = max(best_t - dt, 0.0), min(best_t + dt, horizon)
-    phi = 0.6180339887
-    a, b = hi - phi * (hi - lo), lo + phi * (hi - lo)
-    fa, fb = dist(a), dist(b)
-    for _ in range(refine):
-        if fa < fb:
-            hi, b, fb = b, a, fa
-            a = hi - phi * (hi - lo)
-            fa = dist(a)
-        else:
-            lo, a, fa = a, b, fb
-            b = lo + phi * (hi - lo)
-            fb = dist(b)
-    return min(best, fa, fb)
+def judge_throw(task: TaskConfig, release_point, ball_pos, ball_vel, v_req, launch_point, gravity):
+    """The throw-back test of kernels/stages.py at the release: (success, landing (3,), distance towards the
+    thrower, distance short of the thrower)."""
+    from nonprehensile.throwback import floor_landing, thrown_distance
+
+    pb, vb, vr = (np.asarray(a, dtype=np.float64) for a in (ball_pos, ball_vel, v_req))
+    land = floor_landing(pb, vb, gravity)
+    distance, short = thrown_distance(land, release_point, launch_point)
+    speed = float(np.linalg.norm(vb))
+    at_release = float(np.linalg.norm(pb - np.asarray(release_point))) <= task.release_radius
+    aimed = float(vb @ vr) >= np.cos(np.radians(task.throw_angle_tolerance)) * speed * float(np.linalg.norm(vr))
+    fast_enough = speed >= task.throw_speed_fraction * float(np.linalg.norm(vr))
+    success = at_release and aimed and fast_enough and distance >= task.throw_min_distance
+    return success, land, distance, short
 
 
 class StageTracker:
     """The stage machine of ``kernels/stages.py`` (update_stages / reset_stages) for one world, on the host,
-    with the same transitions, thresholds (TaskConfig) and counters. The throw back is judged as there; the
-    closest approach uses the runner's gravity (the nominal one on a robot: the simulator uses the world's
-    perturbed draw, a difference below 1 mm over the flight). After the throw (SUCCESS or FAILED, where the
-    simulator ends the episode) the stage stays TB and ``throw_result`` keeps the verdict (``ThrowResult``)."""
+    with the same transitions, thresholds (TaskConfig) and counters. The throw back is judged as there (the robot's
+    ``release_point``); the landing uses the runner's gravity (the nominal one on a robot: the simulator uses the
+    world's perturbed draw). After the throw (SUCCESS or FAILED, where the simulator ends the episode) the stage
+    stays TB and ``throw_result`` keeps the verdict (``ThrowResult``), ``throw_distance`` how far it went towards
+    the thrower."""
 
-    def __init__(self, task: TaskConfig, gravity=DEFAULT_GRAVITY):
+    def __init__(self, task: TaskConfig, release_point, gravity=DEFAULT_GRAVITY):
         self.task = task
+        self.release_point = np.asarray(release_point, dtype=np.float64)
         self.gravity = np.asarray(gravity, dtype=np.float64)
         self.reset(np.zeros(3))
 
@@ -87,11 +83,13 @@ class StageTracker:
         self.hover_point = np.array(ball_pos, dtype=np.float64)
         self.completed_mask = (1 << int(start_stage)) - 1
         self.throw_result = ThrowResult.NONE
-        self.throw_miss = -1.0
+        self.throw_landing = np.zeros(3)
+        self.throw_distance = 0.0
+        self.throw_short = 0.0
         self.reverted = False
         self.completed = -1
 
-    def update(self, ball_pos, ball_vel, tray_pos, normal, tray_vel, target, launch_point, v_req, vreq_capped) -> int:
+    def update(self, ball_pos, ball_vel, tray_pos, normal, tray_vel, target, launch_point, v_req) -> int:
         """One control step's transition (at most one); returns the new stage."""
         task = self.task
         pb = np.asarray(ball_pos, dtype=np.float64)
@@ -135,13 +133,11 @@ class StageTracker:
                 hold += 1
                 if hold >= task.target_hover_steps:
                     new_s, completed, hold = Stage.THROW_BACK, Stage.HOVER_AT_TARGET, 0
-        elif s == Stage.THROW_BACK and not on:
-            vr = np.asarray(v_req, dtype=np.float64)
-            self.throw_miss = flight_closest_approach(pb, vb, self.gravity, launch_point, task.throw_horizon)
-            at_release = float(np.linalg.norm(pb - np.asarray(task.release_point))) <= task.release_radius
-            fast_enough = float(np.linalg.norm(vb - vr)) < task.throw_speed_tolerance * float(np.linalg.norm(vr))
-            reaches = bool(vreq_capped) or self.throw_miss <= task.launch_radius
-            if at_release and fast_enough and reaches:
+        elif s == Stage.THROW_BACK and not ball_in_contact(task, pb, tray_pos, normal):
+            success, self.throw_landing, self.throw_distance, self.throw_short = judge_throw(
+                task, self.release_point, pb, vb, v_req, launch_point, self.gravity
+            )
+            if success:
                 self.throw_result, completed = ThrowResult.SUCCESS, Stage.THROW_BACK
             else:
                 self.throw_result = ThrowResult.FAILED

@@ -4,9 +4,8 @@
   plane; ``in_workspace``), checked by inverse kinematics on the robot's MJCF (``solve_tray_ik``).
 - The ballistic throw: launch velocity through a catch point in a given flight time
   (``ballistic_velocity``), then the paper's launch perturbations (in the reset kernel).
-- The throw-back: the lowest-speed ballistic velocity from the release point to the launch point
-  (``min_speed_velocity``), capped at a speed budget from the Jacobian of the tray at the release pose and
-  the joint velocity limits (``throw_back_budget``, ``cap_velocity``).
+- The throw-back's v_req (``nonprehensile.throwback``: the release reference, the programme of the tray's top
+  speed), computed per world by the reset kernel.
 - ``ResetSampler``: the per-world reset draws of ``kernels/randomize.py`` with their parameters, counters
   and a graph-capturable launch.
 
@@ -25,14 +24,12 @@ import warp as wp
 
 from nonprehensile.config import (
     ContactConfig,
-    ControlConfig,
     RandomizationConfig,
-    SimConfig,
-    TaskConfig,
     ThrowConfig,
 )
 from nonprehensile.kernels.randomize import ResetParams, sample_resets
 from nonprehensile.robots import NUM_JOINTS, RobotSpec
+from nonprehensile.throwback import ReleaseReference, release_reference
 
 TRAY_BODY = "tray"
 """MJCF body whose frame is the tray frame (centre of the tray's top face, +z its normal)."""
@@ -55,43 +52,6 @@ def ballistic_position(p0, v0, gravity, t) -> np.ndarray:
     p0, v0, g = (np.asarray(a, dtype=np.float64) for a in (p0, v0, gravity))
     t = np.asarray(t, dtype=np.float64)[..., None]
     return p0 + v0 * t + 0.5 * g * t**2
-
-
-def min_speed_velocity(start, goal, gravity) -> np.ndarray:
-    """The slowest ballistic launch velocity from ``start`` that reaches ``goal``, m/s.
-
-    In the plane of d = goal - start and gravity, with h = d·up (up = -g/|g|), L = |d| and elevation θ,
-    the speed needed is v² = |g| (L² - h²) / (2 cos²θ (sqrt(L² - h²) tanθ - h)); its minimum is at
-    tanθ = (h + L) / sqrt(L² - h²) with v² = |g| (L + h). The velocity vector is then simply
-    sqrt(|g| / (2L)) (d + L up), and the flight takes sqrt(2L / |g|). Exact for tilted gravity too.
-    """
-    s, goal, g = (np.asarray(a, dtype=np.float64) for a in (start, goal, gravity))
-    d = goal - s
-    dist = np.linalg.norm(d, axis=-1, keepdims=True)
-    g_norm = np.linalg.norm(g, axis=-1, keepdims=True)
-    up = -g / g_norm
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.sqrt(g_norm / (2.0 * dist)) * (d + dist * up)
-    return np.where(dist > 1e-9, v, 0.0)
-
-
-def top_speed(direction, jacobian, qd_limit) -> np.ndarray:
-    """Top speed of the tray point along unit vector(s) ``direction`` (..., 3), m/s: every joint at its
-    velocity limit with the helpful sign, sum_i |direction · J[:, i]| qd_limit[i] (J: 3x7, m/rad)."""
-    u = np.asarray(direction, dtype=np.float64)
-    return np.abs(u @ np.asarray(jacobian, dtype=np.float64)) @ np.asarray(qd_limit, dtype=np.float64)
-
-
-def cap_velocity(v, jacobian, qd_limit, fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    """(v scaled down to ``fraction`` × the top speed along its direction where it is faster, capped?)."""
-    v = np.asarray(v, dtype=np.float64)
-    speed = np.linalg.norm(v, axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.where(speed[..., None] > 0.0, v / speed[..., None], 0.0)
-    v_max = fraction * top_speed(u, jacobian, qd_limit)
-    capped = speed > v_max
-    scale = np.where(capped, v_max / np.where(capped, speed, 1.0), 1.0)
-    return v * scale[..., None], capped
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -277,63 +237,15 @@ def solve_tray_ik(
     return min(solutions, key=lambda ik: ik.position_error)
 
 
-@dataclass(frozen=True)
-class ThrowBackBudget:
-    """What the arm can give a ball at the release point: v_max(u) = fraction × sum_i |u · J_i| qd_max_i, with
-    qd_max the lower of the velocity limits and the impedance law's top joint speed."""
-
-    q_release: np.ndarray
-    """Release pose: tray level at the release point, rad (7)."""
-    jacobian: np.ndarray
-    """Translational Jacobian of the tray frame at q_release, (3, 7), m/rad."""
-    qd_limit: np.ndarray
-    """Joint speeds the arm can reach, rad/s (7): velocity limits, cut to the law's top speed where given."""
-    fraction: float
-    """Share of the top speed that v_req may ask for."""
-
-    def v_max(self, direction) -> np.ndarray:
-        """Speed budget along unit vector(s) ``direction`` (..., 3), m/s."""
-        return self.fraction * top_speed(direction, self.jacobian, self.qd_limit)
-
-
-def throw_back_budget(
-    robot: RobotSpec,
-    release_point,
-    fraction: float = 0.8,
-    *,
-    toward=None,
-    gravity=(0.0, 0.0, -9.81),
-    joint_speed=None,
-) -> ThrowBackBudget:
-    """The throw-back speed budget at ``release_point``: the tray level there, joints inside 95% of their
-    limits, each joint at most at ``joint_speed`` (rad/s, 7; ``ControlConfig.top_joint_speed``: the speed the
-    impedance law settles at under a full action) where that is below its velocity limit. The arm is
-    redundant, so the release pose is, among the IK solutions from ``ik_starts``, the one with the highest
-    top speed along the slowest throw to ``toward`` (default: the middle of the default launch box). Raises
-    ValueError when no start reaches the point level."""
-    solutions = solve_tray_ik(robot, release_point, all_starts=True)
-    if not solutions:
-        raise ValueError(f"{robot.name}: release point {tuple(release_point)} not reachable with a level tray")
-    if toward is None:
-        toward = 0.5 * (np.asarray(ThrowConfig().launch_lo) + np.asarray(ThrowConfig().launch_hi))
-    v = min_speed_velocity(release_point, toward, gravity)
-    u = v / np.linalg.norm(v)
-    qd_limit = np.asarray(robot.qd_limit, dtype=np.float64)
-    if joint_speed is not None:
-        qd_limit = np.minimum(qd_limit, np.asarray(joint_speed, dtype=np.float64))
-    jacobians = [tray_jacobian(robot, ik.q) for ik in solutions]
-    best = int(np.argmax([top_speed(u, jac, qd_limit) for jac in jacobians]))
-    return ThrowBackBudget(q_release=solutions[best].q, jacobian=jacobians[best], qd_limit=qd_limit, fraction=fraction)
-
-
 # ---------------------------------------------------------------------------------------------------------
 # The reset kernel's parameters, outputs and launch
 
 
 def make_reset_params(
-    contact: ContactConfig, randomization: RandomizationConfig, throw: ThrowConfig, task: TaskConfig
+    contact: ContactConfig, randomization: RandomizationConfig, throw: ThrowConfig, release: ReleaseReference
 ) -> ResetParams:
-    """The ``ResetParams`` struct of kernels/randomize.py from the validated configs."""
+    """The ``ResetParams`` struct of kernels/randomize.py from the validated configs and the robot's release
+    reference."""
     p = ResetParams()
     p.restitution = wp.vec2(*contact.restitution)
     p.friction = wp.vec2(*contact.friction)
@@ -348,8 +260,8 @@ def make_reset_params(
     p.launch_vel_noise = wp.vec3(*randomization.launch_vel_noise)
     p.target_lo, p.target_hi = wp.vec3(*throw.target_lo), wp.vec3(*throw.target_hi)
     p.target_min_distance = throw.target_min_distance
-    p.release_point = wp.vec3(*task.release_point)
-    p.throw_speed_fraction = throw.throw_speed_fraction
+    p.release_point = wp.vec3(*(float(x) for x in release.point))
+    p.release_speed = throw.release_speed_share * release.speed
     return p
 
 
@@ -382,7 +294,8 @@ class ResetDraws:
     v_req: wp.array
     """(N,) vec3, m/s: throw-back velocity the ball should leave the tray with."""
     v_req_capped: wp.array
-    """(N,) int32: 1 where v_req was cut to the speed budget (the free flight falls short of launch_point)."""
+    """(N,) int32: 1 where v_req's speed was cut to κ times the reference throw's (always, with this arm: the slowest
+    throw that reaches the launch point asks for 4.9–5.9 m/s)."""
 
     @classmethod
     def allocate(cls, num_worlds: int, device=None) -> ResetDraws:
@@ -410,8 +323,8 @@ class ResetDraws:
 
 
 class ResetSampler:
-    """The reset draws of every world: parameters, the release Jacobian and per-world reset counters on the
-    device; ``launch`` is one kernel launch, capturable in a CUDA graph."""
+    """The reset draws of every world: parameters and per-world reset counters on the device; ``launch`` is one
+    kernel launch, capturable in a CUDA graph."""
 
     def __init__(
         self,
@@ -422,26 +335,15 @@ class ResetSampler:
         contact: ContactConfig | None = None,
         randomization: RandomizationConfig | None = None,
         throw: ThrowConfig | None = None,
-        task: TaskConfig | None = None,
-        control: ControlConfig | None = None,
-        control_dt: float | None = None,
         device=None,
     ):
-        contact = contact or ContactConfig()
-        task = task or TaskConfig()
-        randomization = randomization or RandomizationConfig()
-        throw = throw or ThrowConfig()
         self.num_worlds = num_worlds
         self.seed = int(seed)
         self.device = wp.get_device(device)
-        self.params = make_reset_params(contact, randomization, throw, task)
-        launch_mid = 0.5 * (np.asarray(throw.launch_lo) + np.asarray(throw.launch_hi))
-        joint_speed = (control or ControlConfig()).top_joint_speed(control_dt or SimConfig().control_dt)
-        self.budget = throw_back_budget(robot, task.release_point, throw.throw_speed_fraction, toward=launch_mid,
-                                        gravity=randomization.gravity, joint_speed=joint_speed)  # fmt: skip
+        self.reference = release_reference(robot.name)
+        self.params = make_reset_params(contact or ContactConfig(), randomization or RandomizationConfig(),
+                                        throw or ThrowConfig(), self.reference)  # fmt: skip
         self.home_q = wp.array(np.asarray(robot.home), dtype=wp.float32, device=self.device)
-        self.release_jacobian = wp.array(self.budget.jacobian.T.copy(), dtype=wp.vec3, device=self.device)
-        self.qd_limit = wp.array(self.budget.qd_limit, dtype=wp.float32, device=self.device)
         self.reset_count = wp.zeros(num_worlds, dtype=wp.int32, device=self.device)
 
     def launch(self, reset_mask: wp.array, out: ResetDraws) -> None:
@@ -449,7 +351,7 @@ class ResetSampler:
         wp.launch(
             sample_resets,
             dim=self.num_worlds,
-            inputs=[self.params, self.seed, self.home_q, self.release_jacobian, self.qd_limit, reset_mask],
+            inputs=[self.params, self.seed, self.home_q, reset_mask],
             outputs=[
                 self.reset_count,
                 out.restitution,

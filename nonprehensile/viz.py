@@ -44,6 +44,7 @@ from nonprehensile.config import training_config
 from nonprehensile.evaluate import EvalError, check_writable
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS
+from nonprehensile.throwback import release_reference
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 from nonprehensile.train.launch import resolve_device
 
@@ -486,9 +487,9 @@ def _end_text(ended: dict[str, np.ndarray], w: int, control_dt: float) -> tuple[
     steps = int(ended["length"][w])
     reached = STAGE_LABELS[int(ended["reached"][w])]
     text = f"{_end_cause(ended, w)} after {steps} steps ({steps * control_dt:.2f} s), reached {reached}"
-    miss = float(ended["throw_miss"][w])
-    if miss >= 0.0:
-        text += f", throw passed {miss:.2f} m from the launch point"
+    if bool(ended["threw"][w]):
+        text += (f", thrown {float(ended['throw_distance'][w]):.2f} m towards the thrower "
+                 f"({float(ended['throw_short'][w]):.2f} m short of the thrower)")  # fmt: skip
     return text, bool(ended["success"][w])
 
 
@@ -497,8 +498,7 @@ def _end_caption(ended: dict[str, np.ndarray], w: int) -> str:
     return f"{_end_cause(ended, w).replace('_', ' ')}, reached {STAGE_LABELS[int(ended['reached'][w])]}"
 
 
-POLICIES = ("checkpoint", "scripted")
-"""``--policy``: the checkpoint's deterministic actor, or the scripted catcher (``nonprehensile.scripted``)."""
+POLICIES = evaluate.POLICIES
 
 
 def play(
@@ -534,8 +534,8 @@ def play(
     worlds = list(dict.fromkeys(int(w) for w in worlds))
     if policy not in POLICIES:
         raise PlayError(f"--policy {policy!r}: use {' or '.join(POLICIES)}")
-    if policy == "scripted" and checkpoint is not None:
-        raise PlayError("--policy scripted takes no --checkpoint (it plans each throw itself)")
+    if policy != "checkpoint" and checkpoint is not None:
+        raise PlayError(f"--policy {policy} takes no --checkpoint (it plans each throw itself)")
     if not worlds:
         raise PlayError("--worlds needs at least one world index")
     if episodes < 1:
@@ -592,7 +592,7 @@ def play(
     filmer = None
     if video_path is not None:
         filmer = video_mod.VideoRecorder(video_path, worlds, get_robot(cfg.sim.robot).mjcf_path, cfg.sim.control_dt,
-                                         cfg.task.release_point, fps=fps,
+                                         release_reference(cfg.sim.robot).point, fps=fps,
                                          size=video_size or video_mod.DEFAULT_SIZE)  # fmt: skip
     announce_compile(device)
     try:
@@ -602,11 +602,9 @@ def play(
             filmer.close()
         raise
     if actor is None:
-        from nonprehensile.scripted import ScriptedCatcher
-
-        actor = ScriptedCatcher(env)
+        actor = evaluate.scripted_actor(policy, env)
     bodies = world_bodies(env.scene)
-    release = cfg.task.release_point
+    release = env.release.point
     if max_steps is None:
         max_steps = episodes * int(cfg.termination.time_out_steps) + 1
     logger = None

@@ -16,8 +16,11 @@ from nonprehensile.kernels.task_math import make_task_params
 from nonprehensile.kernels.world import WorldKinematics
 from nonprehensile.layout import OBS_DIM, Stage
 from nonprehensile.robots import IIWA7
+from nonprehensile.throwback import release_reference
 
 Q_LIMIT, QD_LIMIT, _ = IIWA7.limits()
+RELEASE_POINT = np.asarray(release_reference("iiwa7").point)
+"""The iiwa 7's release point, which the harness's kernels use."""
 TRAY_POS = np.array([0.55, 0.0, 0.9])
 BALL_RADIUS = 0.04
 
@@ -61,7 +64,6 @@ class World:
     target: np.ndarray = None
     launch_point: np.ndarray = None
     v_req: np.ndarray = None
-    v_req_capped: np.ndarray = None
     episode_step: np.ndarray = None
     action: np.ndarray = None
     prev_action: np.ndarray = None
@@ -82,7 +84,6 @@ class World:
             "target": np.tile([0.6, 0.25, 1.0], (n, 1)),
             "launch_point": np.tile([2.8, 0.0, 1.2], (n, 1)),
             "v_req": np.tile([4.0, 0.5, 3.0], (n, 1)),
-            "v_req_capped": np.zeros(n, dtype=np.int32),
             "episode_step": np.ones(n, dtype=np.int32),
             "action": np.zeros((n, 7)),
             "prev_action": np.zeros((n, 7)),
@@ -105,7 +106,7 @@ class World:
                 out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.vec3)
             elif f.name == "tray_quat":
                 out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.quat)
-            elif f.name in ("v_req_capped", "episode_step"):
+            elif f.name == "episode_step":
                 out[f.name] = wp.array(np.asarray(value, dtype=np.int32), dtype=wp.int32)
             else:
                 out[f.name] = wp.array(np.asarray(value, dtype=np.float32), dtype=wp.float32)
@@ -155,14 +156,19 @@ def reward_twin(
     phi: np.ndarray | None = None,
     success: np.ndarray | None = None,
     hold: np.ndarray | None = None,
+    frontier: np.ndarray | None = None,
+    term: TerminationConfig | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(reward_terms (N, NUM_TERMS), reward (N,), qdd (N, 7), phi_next (N,)) as compute_rewards defines them.
     ``stage``: the stage after the update (Φ(s′)'s row; default stage_prev), ``phi``: Φ(s) (default 0),
     ``success``: evaluate_terminations' success flags (default none), ``hold``: the hold count after the update
-    (default 0)."""
+    (default 0), ``frontier``: the highest stage reached (default ``stage``; a stage time-out's penalty is divided by
+    γ to the power of that stage's budget in ``term``)."""
     cfg = cfg or RewardConfig()
     task = task or TaskConfig()
     stage = stage_prev if stage is None else stage
+    frontier = np.asarray(stage if frontier is None else frontier)
+    budget = np.asarray((term or TerminationConfig()).stage_budget_steps, dtype=np.float64)
     hold = np.zeros(w.n) if hold is None else np.asarray(hold, dtype=np.float64)
 
     def progress(hold_stage: int, needed: int) -> np.ndarray:
@@ -176,7 +182,7 @@ def reward_twin(
     p_rest = w.tray_pos + task.ball_radius * z
     d2 = np.sum((p_rest - w.ball_pos) ** 2, axis=-1)
     dv2 = np.sum((w.tray_vel - w.ball_vel) ** 2, axis=-1)
-    d2_release = np.sum((p_rest - np.array(task.release_point)) ** 2, axis=-1)
+    d2_release = np.sum((p_rest - RELEASE_POINT) ** 2, axis=-1)
     qdd = (w.arm_qd - w.qd_prev) / control_dt
     qddd = (qdd - w.qdd_prev) / control_dt
     flips = _softshrink(w.action, cfg.softshrink) * _softshrink(w.prev_action, cfg.softshrink) < 0.0
@@ -195,8 +201,12 @@ def reward_twin(
         "reward_hover_progress": progress(int(Stage.HOVER), task.hover_steps),
         "reward_target_progress": progress(int(Stage.HOVER_AT_TARGET), task.target_hover_steps),
         "reward_completion": paid.astype(np.float64),
-        "cost_termination": (terminated != 0).astype(np.float64),
-        "cost_reversion": (reverted != 0).astype(np.float64),
+        "cost_termination": np.where(
+            terminated != 0,
+            np.where(cause == int(terminations.Termination.STAGE_TIMEOUT), cfg.gamma ** -budget[frontier], 1.0),
+            0.0,
+        ),
+        "cost_reversion": ((reverted != 0) & (terminated == 0)).astype(np.float64),
         "cost_joint_pos_limit": np.sum(np.abs(w.arm_q) >= cfg.joint_pos_fraction * Q_LIMIT, axis=-1) * 1.0,
         "cost_joint_vel_limit": np.sum(np.abs(w.arm_qd) >= cfg.joint_vel_fraction * QD_LIMIT, axis=-1) * 1.0,
         "cost_action_sign_change": np.sum(flips, axis=-1) * 1.0,
@@ -225,7 +235,7 @@ def observation_twin(
     return task_np.build_observation(
         prev_action=w.action, joint_pos=w.arm_q, joint_vel=w.arm_qd, q_limit=Q_LIMIT, ball_pos=w.ball_pos,
         tray_pos=w.tray_pos, ball_vel=w.ball_vel, tray_vel=w.tray_vel, tray_quat=w.tray_quat, target=w.target,
-        release_point=task.release_point, v_req=w.v_req, stage=np.asarray(stage), hover_point=hover_point,
+        release_point=RELEASE_POINT, v_req=w.v_req, stage=np.asarray(stage), hover_point=hover_point,
     ).astype(np.float64)  # fmt: skip
 
 
@@ -241,8 +251,7 @@ def kinematics(d: dict[str, wp.array]) -> WorldKinematics:
 
 def goals(d: dict[str, wp.array]) -> SimpleNamespace:
     """The per-world task of ``World.device()`` with the fields of ``throws.ResetDraws`` the launchers read."""
-    return SimpleNamespace(target=d["target"], launch_point=d["launch_point"], v_req=d["v_req"],
-                           v_req_capped=d["v_req_capped"])  # fmt: skip
+    return SimpleNamespace(target=d["target"], launch_point=d["launch_point"], v_req=d["v_req"])
 
 
 class Task:
@@ -257,9 +266,10 @@ class Task:
         term: TerminationConfig | None = None,
         reward: RewardConfig | None = None,
         obs: ObservationConfig | None = None,
+        release_point=RELEASE_POINT,
     ):
         self.n = n
-        self.params = make_task_params(task, term, reward, obs)
+        self.params = make_task_params(task, term, reward, obs, release_point=release_point)
         self.weights = rewards.make_reward_weights(reward)
         self.q_limit = wp.array(Q_LIMIT, dtype=wp.float32)
         self.qd_limit = wp.array(QD_LIMIT, dtype=wp.float32)

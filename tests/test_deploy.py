@@ -172,10 +172,11 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
     resting, moving, lifted off or thrown; short hovers so that the sequences reach TB and throw."""
     rng = np.random.default_rng(4)
     n, steps = 64, 80
-    task = replace(TaskConfig(), hover_steps=3, target_hover_steps=2, release_point=(0.55, 0.0, 0.9))
-    harness = Task(n, task=task)
+    task = replace(TaskConfig(), hover_steps=3, target_hover_steps=2)
+    release = np.array([0.55, 0.0, 0.9])
+    harness = Task(n, task=task, release_point=release)
     base = World(n=n)
-    twins = [deploy.StageTracker(task) for _ in range(n)]
+    twins = [deploy.StageTracker(task, release) for _ in range(n)]
     starts = np.where(np.arange(n) % 8 == 7, Stage.MOVE_TO_TARGET, Stage.CATCH)  # a few curriculum starts
     harness.reset_stages(np.ones(n, dtype=np.int32), base.device(), start_stage=starts)
     for w in range(n):
@@ -183,7 +184,6 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
     target = base.tray_pos + np.where(rng.random((n, 1)) < 0.7, rng.uniform(-0.02, 0.02, (n, 3)), 0.3)
     target[:, 2] = base.tray_pos[:, 2] + 0.04
     v_req = rng.normal(0.0, 1.0, (n, 3)) + np.array([2.0, 0.0, 2.0])
-    capped = (rng.random(n) < 0.5).astype(np.int32)
     # a throw: from 5 cm above the tray with 1.05 v_req (a success where it reaches) or 0.5 v_req (too slow);
     # the launch point lies on the good flight, or 1 m off it
     throw_pos = base.tray_pos + np.array([0.0, 0.0, 0.095])
@@ -199,27 +199,27 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
         normal = quat_rotate(quat, np.array([0.0, 0.0, 1.0]))
         offset = rng.uniform(-0.01, 0.01, (n, 3))
         offset -= np.sum(offset * normal, axis=1, keepdims=True) * normal
-        ball_pos = base.tray_pos + offset + 0.045 * normal
+        ball_pos = base.tray_pos + offset + 0.043 * normal  # 3 mm: in contact (the release gap is 5 mm)
         ball_vel = rng.normal(0.0, 0.03, (n, 3))
         ball_vel[kind == 1] += 0.8
         ball_pos[kind == 2] += np.array([0.0, 0.0, 0.2])
         thrown = kind == 3
         ball_pos[thrown], ball_vel[thrown] = throw_pos[thrown], throw_vel[thrown]
         state = World(n=n, tray_quat=quat, ball_pos=ball_pos, ball_vel=ball_vel, target=target, launch_point=launch,
-                      v_req=v_req, v_req_capped=capped)  # fmt: skip
+                      v_req=v_req)  # fmt: skip
         harness.update_stages(state.device())
         k_stage, k_hold = harness.stage.numpy(), harness.hold_steps.numpy()
-        k_throw, k_miss = harness.throw_result.numpy(), harness.throw_miss.numpy()
+        k_throw, k_distance = harness.throw_result.numpy(), harness.throw_distance.numpy()
         k_hover, k_mask = harness.hover_point.numpy(), harness.completed_mask.numpy()
         for w in np.flatnonzero(~done):
             tw = twins[w]
             tw.update(ball_pos[w], ball_vel[w], base.tray_pos[w], normal[w], base.tray_vel[w], target[w], launch[w],
-                      v_req[w], capped[w])  # fmt: skip
+                      v_req[w])  # fmt: skip
             assert (tw.stage, tw.hold, tw.throw_result) == (k_stage[w], k_hold[w], k_throw[w]), f"world {w}"
             assert tw.completed_mask == k_mask[w], f"world {w}"
             np.testing.assert_allclose(tw.hover_point, k_hover[w], atol=1e-5)
             if tw.throw_result != ThrowResult.NONE:
-                assert tw.throw_miss == pytest.approx(k_miss[w], abs=1e-4)
+                assert tw.throw_distance == pytest.approx(k_distance[w], abs=1e-4)
                 done[w] = True  # the simulator ends the episode here
     assert any(tw.completed_mask & (1 << Stage.HOVER_AT_TARGET) for tw in twins)  # some reached TB
     assert any(tw.throw_result == ThrowResult.SUCCESS for tw in twins)
@@ -260,7 +260,6 @@ def test_runner_observation_and_stage_equal_the_simulators_with_ideal_inputs(sim
         qd = v.arm_qd.numpy().astype(np.float64)
         bp, bv = v.ball_pos.numpy().astype(np.float64), v.ball_vel.numpy().astype(np.float64)
         sim_obs = obs.numpy()
-        capped = env.draws.v_req_capped.numpy()
         actions = np.zeros((n, ACTION_DIM)) if k > 60 else rng.uniform(-0.3, 0.3, (n, ACTION_DIM))
         targets = np.zeros((n, ACTION_DIM))
         for w in range(n):
@@ -268,7 +267,7 @@ def test_runner_observation_and_stage_equal_the_simulators_with_ideal_inputs(sim
             if step[w] == 0:
                 resets += k > 0
                 task = dict(target=env.target_t.numpy()[w], launch_point=env.launch_point_t.numpy()[w],
-                            v_req=env.v_req_t.numpy()[w], v_req_capped=bool(capped[w]))  # fmt: skip
+                            v_req=env.v_req_t.numpy()[w])  # fmt: skip
                 for runner in (r, e):
                     runner.reset(q[w], 0.0, **task)
             t = step[w] * DT

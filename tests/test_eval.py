@@ -45,7 +45,9 @@ class FakeEnv:
         self.events = StageEvents.allocate(n, "cpu")
         self.cause_t = torch.zeros(n, dtype=torch.int32)
         self.success_t = torch.zeros(n, dtype=torch.int32)
-        self.last_throw_miss_t = torch.full((n,), -1.0)
+        self.last_throw_landing_t = torch.zeros(n, 3)
+        self.last_throw_distance_t = torch.zeros(n)
+        self.last_throw_short_t = torch.zeros(n)
 
     def set(self, stage_prev, completed, throw_result=(0, 0, 0), cause=(0, 0, 0), success=(0, 0, 0), throws=()):
         wp.to_torch(self.events.stage_prev)[:] = torch.tensor(stage_prev)
@@ -53,8 +55,10 @@ class FakeEnv:
         wp.to_torch(self.events.throw_result)[:] = torch.tensor(throw_result)
         self.cause_t[:] = torch.tensor(cause)
         self.success_t[:] = torch.tensor(success)
-        for w, miss in throws:
-            self.last_throw_miss_t[w] = miss
+        for w, distance in throws:  # the counters keep each ended episode's throw; the live events are reset
+            self.last_throw_distance_t[w] = distance
+            self.last_throw_short_t[w] = 2.5 - distance
+            self.last_throw_landing_t[w] = torch.tensor([distance, 0.0, 0.0])
 
 
 def test_tracker_keeps_what_the_in_step_reset_clears():
@@ -64,24 +68,25 @@ def test_tracker_keeps_what_the_in_step_reset_clears():
     # step 1: world 0 catches (C completed -> S), world 1 is in H, world 2 in TB
     env.set((0, 2, 5), (0, -1, -1))
     tracker.update(no, no)
-    # step 2: world 2 throws alone and succeeds (0.3 m from the launch point)
+    # step 2: world 2 throws alone and succeeds (0.3 m towards the thrower)
     env.set((1, 2, 5), (-1, -1, 5), throw_result=(0, 0, 1), success=(0, 0, 1), throws=((2, 0.3),))
     e = tracker.update(torch.tensor([False, False, True]), no)
     assert int(e["reached"][2]) == 5 and bool(e["success"][2]) and int(e["length"][2]) == 2
-    assert float(e["throw_miss"][2]) == pytest.approx(0.3)
+    assert bool(e["threw"][2]) and float(e["throw_distance"][2]) == pytest.approx(0.3)
+    assert float(e["throw_short"][2]) == pytest.approx(2.2) and float(e["throw_landing"][2, 0]) == pytest.approx(0.3)
     # step 3: world 1 completes H (-> MT) and, with world 0, ends on a failed throw in the same step; world 2
     # restarted in C
     env.set((1, 2, 0), (-1, 2, -1), throw_result=(2, 2, 0), cause=(8, 8, 0), throws=((0, 0.2), (1, 0.4)))
     e = tracker.update(torch.tensor([True, True, False]), no)
     assert e["reached"][:2].tolist() == [1, 3]
     assert e["cause"][:2].tolist() == [Termination.THROW_FAILED] * 2 and not e["success"][:2].any()
-    assert e["throw_miss"][:2].tolist() == pytest.approx([0.2, 0.4])  # each episode its own value
+    assert e["throw_distance"][:2].tolist() == pytest.approx([0.2, 0.4])  # each episode its own value
     assert e["length"].tolist()[:2] == [3, 3]
     # step 4: world 2's new episode started from scratch
     env.set((0, 0, 0), (-1, -1, -1))
     e = tracker.update(torch.tensor([False, False, True]), torch.tensor([False, False, True]))
     assert int(e["reached"][2]) == 0 and int(e["length"][2]) == 2 and bool(e["time_out"][2])
-    assert float(e["throw_miss"][2]) == -1.0
+    assert not bool(e["threw"][2]) and float(e["throw_distance"][2]) == 0.0
 
 
 def test_tracker_agrees_with_the_env_counters():
@@ -134,7 +139,27 @@ def test_eval_json_has_the_documented_fields(checkpoint, tmp_path, monkeypatch):
     assert set(r["ends"]) == {c.name.lower() for c in list(Termination)[1:]} | {"success", "time_out"}
     assert r["ends"]["time_out"]["count"] == 5  # nothing ends a random policy's episode within 30 steps
     assert r["episode_length_s"]["mean"] == pytest.approx(30 * 0.004)
-    assert r["throw_back"] == {"throws": 0, "median_m": None, "p90_m": None, "mean_m": None}
+    none = {"median": None, "p90": None}
+    assert r["throw_back"] == {"throws": 0, "successes": 0, "distance_m": none, "short_m": none,
+                               "landing_median_m": None}  # fmt: skip
+
+
+def test_summary_of_the_throws():
+    """The throw-back rows: only the episodes that threw count, with their landing, distance and shortfall."""
+    n = 5
+    records = evaluate.EpisodeRecords(
+        reached=np.full(n, 5), cause=np.array([0, 8, 8, 0, 9]), success=np.array([1, 0, 0, 1, 0], bool),
+        time_out=np.zeros(n, bool), threw=np.array([1, 1, 1, 1, 0], bool),
+        throw_landing=np.array([[0.5, 0.0, 0.0], [0.2, 0.1, 0.0], [0.1, 0.0, 0.0], [0.6, -0.1, 0.0], [9, 9, 0]]),
+        throw_distance=np.array([0.5, 0.2, 0.1, 0.6, 9.0]), throw_short=np.array([2.0, 2.3, 2.4, 1.9, -6.5]),
+        length=np.full(n, 100),
+    )  # fmt: skip
+    tb = evaluate.summarize(records, 0.004)["throw_back"]
+    assert tb["throws"] == 4 and tb["successes"] == 2
+    assert tb["distance_m"]["median"] == pytest.approx(0.35)
+    assert tb["distance_m"]["p90"] == pytest.approx(np.percentile([0.5, 0.2, 0.1, 0.6], 90))
+    assert tb["short_m"]["median"] == pytest.approx(2.15)
+    assert tb["landing_median_m"] == pytest.approx([0.35, 0.0])
 
 
 def test_eval_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):

@@ -234,4 +234,4 @@ def test_a_checkpoint_without_an_env_record_gets_what_train_ran_then():
     ckpt = train.read_checkpoint(path)
     assert "env_config" not in ckpt
     assert train.trained_env_config(ckpt) == training_config("iiwa7", mid_task_share=0.7, gamma=0.995)
-    assert evaluate.checkpoint_env_config(ckpt) == evaluate.env_config(training_config("iiwa7"))
+    assert evaluate.checkpoint_env_config(ckpt) == evaluate.env_config(training_config("iiwa7", gamma=0.995))

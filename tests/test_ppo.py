@@ -173,8 +173,10 @@ def test_ppo_improves_the_toy_task():
     # clipping, the best mean lies beyond the target.
     torch.manual_seed(0)
     env = ToyReachEnv(32, seed=0)
-    # the std the numbers above were measured with: the task's default (0.3) starts the toy close to its best
-    algo = PPO(PPOConfig(steps_per_env=16, init_std=0.5, std_bounds=(0.05, 1.0)), env.num_envs, "cpu")
+    # the std and γ the numbers above were measured with: the task's default std (0.3) starts the toy close to its
+    # best, and its γ (0.999, for a multi-second task) suits an 8-step toy less
+    cfg = PPOConfig(steps_per_env=16, init_std=0.5, std_bounds=(0.05, 1.0), gamma=0.995)
+    algo = PPO(cfg, env.num_envs, "cpu")
     obs, rewards = env.reset(), []
     for it in range(20):
         obs = collect(algo, env, obs)

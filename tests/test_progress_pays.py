@@ -20,12 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from task_twin import TRAY_POS, Task, World
+from task_twin import RELEASE_POINT, TRAY_POS, Task, World
 
-from nonprehensile.config import PPOConfig, RewardConfig, SimConfig, TaskConfig, TerminationConfig
+from nonprehensile.config import PPOConfig, RewardConfig, SimConfig, TaskConfig, TerminationConfig, ThrowConfig
 from nonprehensile.kernels import rewards
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import Stage
+from nonprehensile.throwback import release_reference, required_velocity
 
 C, S, H, MT, HT, TB = list(Stage)
 GAMMA = PPOConfig().gamma
@@ -34,9 +35,11 @@ R = TASK.ball_radius
 UP = np.array([0.0, 0.0, 1.0])
 REST = TRAY_POS + R * UP  # where the held ball's centre is at the hover point
 TARGET = np.array([0.45, 0.10, 0.97])  # 0.145 m from REST, inside the training target box
-RELEASE = np.array(TASK.release_point)
+RELEASE = RELEASE_POINT
 CONTROL_DT = SimConfig().control_dt
-V_REQ = 0.94 * np.array([1.0, 0.14, 1.0]) / np.linalg.norm([1.0, 0.14, 1.0])  # capped, as every v_req is
+LAUNCH = np.array([2.75, 0.0, 1.25])  # the middle of the launch box
+V_REQ = required_velocity(RELEASE, LAUNCH, [0.0, 0.0, -9.81],
+                          ThrowConfig().release_speed_share * release_reference("iiwa7").speed)[0]  # fmt: skip
 
 
 @dataclass
@@ -186,7 +189,7 @@ def world(s: State, episode_step: int) -> World:
         ball_vel=s.ball_vel[None],
         target=TARGET[None],
         v_req=V_REQ[None],
-        v_req_capped=np.ones(1, dtype=np.int32),
+        launch_point=LAUNCH[None],
         episode_step=np.array([episode_step], dtype=np.int32),
     )
 
@@ -327,3 +330,61 @@ def test_a_held_step_pays_and_a_broken_hold_takes_it_back(stage):
     assert out.rewards[mid] > c * (GAMMA - 1.0) * phi(mid + 1)  # more than keeping Φ where it is
     earned = c * w_hold * held_steps / needed
     assert out.rewards[held_steps] < -0.9 * earned, (out.rewards[held_steps], earned)
+
+
+# --- property 4: trying never pays less than waiting --------------------------------------------------------------
+
+
+def give_up(start: Stage, steps: int = 3000) -> list[State]:
+    """Waiting out the stage's budget without completing it: the best non-completing state (``stall``), or for the
+    holds the ball kept on the tray but a hair too fast to be stable (H drops back to S and stays there; HT to MT,
+    which at the target re-enters HT with no hold)."""
+    unstable = (TASK.stable_speed + 0.01, 0.0, 0.0)
+    if start == H:
+        return [held(REST, unstable)] * steps
+    if start == HT:
+        return [held(TARGET, unstable)] * steps
+    return stall(start, steps)
+
+
+def fail_now(start: Stage) -> list[State]:
+    """Failing the stage at once: the ball dropped off the tray (C: missed)."""
+    if start == C:
+        return [dropped(held(REST))]
+    if start == TB:  # the ball thrown at once where TB begins, too slowly: throw_failed
+        return [above(TARGET, 0.03, 0.3 * V_REQ)]
+    return [dropped(start_state(start))]
+
+
+@pytest.mark.parametrize("stage", list(Stage), ids=lambda s: s.name)
+def test_waiting_out_the_budget_pays_no_more_than_failing_now(stage):
+    """Property 4 (SPEC section 6): from the step a stage is reached, running out its budget is worth no more than
+    failing it at once (a stage time-out costs the penalty divided by γ^B). Before this, holding the ball in TB until
+    the budget ended it (−20.1) paid more than throwing and failing (−29.2)."""
+    wait = run(stage, give_up(stage))
+    assert wait.end == "stage_timeout", wait.end
+    assert wait.steps == TerminationConfig().stage_budget_steps[stage]
+    now = run(stage, fail_now(stage))
+    assert now.end != "stage_timeout" and now.steps == 1, (now.end, now.steps)
+    assert wait.value <= now.value + 1e-3, (wait.value, now.value)
+
+
+@pytest.mark.parametrize("stage", [H, HT], ids=lambda s: s.name)
+def test_a_hold_lost_halfway_pays_no_less_than_giving_up(stage):
+    """Property 4: holding the ball for half the hold and then losing it off the tray is worth at least as much as
+    giving up the hold at once and waiting out the budget (before: −15.6 against −11.3 in H)."""
+    point, needed = (REST, TASK.hover_steps) if stage == H else (TARGET, TASK.target_hover_steps)
+    lost = run(stage, [held(point)] * (needed // 2) + [dropped(held(point))])
+    assert lost.end == "ball_dropped", lost.end
+    wait = run(stage, give_up(stage))
+    assert lost.value >= wait.value, (lost.value, wait.value)
+
+
+def test_a_stage_timeout_costs_the_penalty_over_gamma_to_the_budget():
+    """The raw termination term of a stage time-out is γ^-B, B the budget of the stage that ran out."""
+    out = run(MT, stall(MT))
+    budget = TerminationConfig().stage_budget_steps[MT]
+    expected = -10.0 * GAMMA**-budget
+    # the last reward is the shaping's −cΦ(s) plus the penalty (and the tiny smoothness costs)
+    assert out.rewards[-1] == pytest.approx(expected, abs=RewardConfig().potential_scale * 3.0)
+    assert out.rewards[-1] < -10.0 / GAMMA ** (budget - 1)

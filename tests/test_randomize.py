@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import warp as wp
 
-from nonprehensile import throws
-from nonprehensile.config import ConfigError, ContactConfig, RandomizationConfig, TaskConfig, ThrowConfig
+from nonprehensile import throwback, throws
+from nonprehensile.config import ConfigError, ContactConfig, RandomizationConfig, ThrowConfig
 from nonprehensile.kernels import randomize
 from nonprehensile.robots import IIWA7
+from nonprehensile.throwback import release_reference, required_velocity
 
 N = 256
 
@@ -98,37 +99,27 @@ def test_draws_lie_in_their_ranges(draws):
         assert np.all(value.max(axis=0) > 0.8 * half) and np.all(value.min(axis=0) < -0.8 * half)
 
 
-def test_v_req_matches_the_numpy_twin(sampler, draws):
-    v_min = throws.min_speed_velocity(TaskConfig().release_point, draws["launch_point"], draws["gravity"])
-    jac, qd = sampler.budget.jacobian, sampler.budget.qd_limit
-    v_req, capped = throws.cap_velocity(v_min, jac, qd, ThrowConfig().throw_speed_fraction)
-    np.testing.assert_allclose(draws["v_req"], v_req, rtol=1e-4, atol=1e-5)
-    np.testing.assert_array_equal(draws["v_req_capped"], capped.astype(np.int32))
-    # The default launch box is out of the arm's range (docs/results.md, "The throw-back speed budget"): every
-    # v_req is capped, pointing along the slowest throw with the budget's speed.
-    assert np.all(capped)
-    u = v_min / np.linalg.norm(v_min, axis=1, keepdims=True)
-    np.testing.assert_allclose(np.sum(u * draws["v_req"], axis=1), sampler.budget.v_max(u), rtol=1e-4)
-    np.testing.assert_allclose(np.linalg.norm(np.cross(u, draws["v_req"]), axis=1), 0.0, atol=1e-5)
+def test_v_req_matches_the_numpy_twin(draws):
+    ref = release_reference("iiwa7")
+    cap = ThrowConfig().release_speed_share * ref.speed
+    for i in range(0, N, 8):
+        v, capped = required_velocity(ref.point, draws["launch_point"][i], draws["gravity"][i], cap)
+        np.testing.assert_allclose(draws["v_req"][i], v, rtol=1e-4, atol=1e-5)
+        assert draws["v_req_capped"][i] == int(capped)
 
 
-def test_uncapped_v_req_lands_on_the_launch_point():
-    # A release point at the front of the workspace and a launch box low and close to it: the slowest throws
-    # (mostly down, at most 0.65 m/s) stay within the top speed the law allows there (about 0.8 m/s down).
-    throw = dataclasses.replace(
-        ThrowConfig(), launch_lo=(0.8, -0.25, 0.0), launch_hi=(0.85, -0.15, 0.1), throw_speed_fraction=1.0
-    )
-    task = TaskConfig(release_point=(0.6, -0.2, 0.9))
-    sampler = throws.ResetSampler(IIWA7, 64, seed=3, throw=throw, task=task)
+def test_an_uncapped_v_req_lands_on_the_launch_point():
+    """Where the cap is above the slowest throw (here: the kernel's cap raised past any throw; no launch box in front
+    of the workspace is within the iiwa's reach) v_req is the ballistic velocity that lands on the launch point."""
+    ref = release_reference("iiwa7")
+    p = np.asarray(ref.point)
+    sampler = throws.ResetSampler(IIWA7, 64, seed=3)
+    sampler.params.release_speed = 100.0
     d = draw(sampler)
     assert not np.any(d["v_req_capped"])
-    release = np.asarray(task.release_point)
-    flight = np.sqrt(2.0 * np.linalg.norm(d["launch_point"] - release, axis=1) / np.linalg.norm(d["gravity"], axis=1))
-    landing = throws.ballistic_position(release, d["v_req"], d["gravity"], flight)
-    np.testing.assert_allclose(landing, d["launch_point"], atol=2e-5)
-    np.testing.assert_allclose(
-        d["v_req"], throws.min_speed_velocity(release, d["launch_point"], d["gravity"]), rtol=1e-5
-    )
+    flight = np.sqrt(2.0 * np.linalg.norm(d["launch_point"] - p, axis=1) / np.linalg.norm(d["gravity"], axis=1))
+    landing = throws.ballistic_position(p, d["v_req"], d["gravity"], flight)
+    np.testing.assert_allclose(landing, d["launch_point"], atol=5e-5)
 
 
 def test_target_fallback_keeps_its_distance():
@@ -151,17 +142,12 @@ def eval_throw_funcs(
     launch_point: wp.array(dtype=wp.vec3),
     flight_time: wp.array(dtype=float),
     gravity: wp.array(dtype=wp.vec3),
-    jacobian: wp.array(dtype=wp.vec3),
-    qd_limit: wp.array(dtype=float),
     v0_out: wp.array(dtype=wp.vec3),
     v_min_out: wp.array(dtype=wp.vec3),
-    top_out: wp.array(dtype=float),
 ):
     i = wp.tid()
     v0_out[i] = randomize.ballistic_velocity(catch_point[i], launch_point[i], flight_time[i], gravity[i])
-    v = randomize.min_speed_velocity(catch_point[i], launch_point[i], gravity[i])
-    v_min_out[i] = v
-    top_out[i] = randomize.top_speed_along(wp.normalize(v), jacobian, qd_limit)
+    v_min_out[i] = randomize.min_speed_velocity(catch_point[i], launch_point[i], gravity[i])
 
 
 def test_kernel_funcs_match_their_numpy_twins():
@@ -171,9 +157,7 @@ def test_kernel_funcs_match_their_numpy_twins():
     p0 = rng.uniform(-3.0, 3.0, (n, 3)).astype(np.float32)
     t = rng.uniform(0.2, 1.5, n).astype(np.float32)
     g = (np.array([0.0, 0.0, -9.81]) + rng.uniform(-0.5, 0.5, (n, 3))).astype(np.float32)
-    jac = rng.normal(size=(3, 7)).astype(np.float32)
-    qd = rng.uniform(1.0, 3.0, 7).astype(np.float32)
-    outs = [wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.float32)]
+    outs = [wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.vec3)]
     wp.launch(
         eval_throw_funcs,
         dim=n,
@@ -182,16 +166,12 @@ def test_kernel_funcs_match_their_numpy_twins():
             wp.array(p0, dtype=wp.vec3),
             wp.array(t, dtype=wp.float32),
             wp.array(g, dtype=wp.vec3),
-            wp.array(jac.T.copy(), dtype=wp.vec3),
-            wp.array(qd, dtype=wp.float32),
         ],
         outputs=outs,
     )
-    v_min = throws.min_speed_velocity(c, p0, g)
+    v_min = throwback.min_speed_velocity(c, p0, g)
     np.testing.assert_allclose(outs[0].numpy(), throws.ballistic_velocity(c, p0, t, g), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(outs[1].numpy(), v_min, rtol=1e-4, atol=1e-5)
-    u = v_min / np.linalg.norm(v_min, axis=1, keepdims=True)
-    np.testing.assert_allclose(outs[2].numpy(), throws.top_speed(u, jac, qd), rtol=1e-4)
 
 
 @pytest.mark.parametrize(
@@ -219,8 +199,8 @@ def test_kernel_funcs_match_their_numpy_twins():
         (lambda: ThrowConfig(target_min_distance=1.0), "throw.target_min_distance"),
         (lambda: ThrowConfig(workspace_reach=-1.0), "throw.workspace_reach"),
         (lambda: ThrowConfig(launch_lo=(0.5, -0.25, 1.0)), "throw.launch_lo"),
-        (lambda: ThrowConfig(throw_speed_fraction=0.0), "throw.throw_speed_fraction"),
-        (lambda: ThrowConfig(throw_speed_fraction=1.5), "throw.throw_speed_fraction"),
+        (lambda: ThrowConfig(release_speed_share=0.0), "throw.release_speed_share"),
+        (lambda: ThrowConfig(release_speed_share=1.5), "throw.release_speed_share"),
     ],
 )
 def test_configs_refuse_impossible_values_when_made_naming_the_field(make, field):

@@ -44,6 +44,7 @@ def _run(w: World, events, cfg=None):
     t = Task(w.n, reward=cfg)
     for arr, value in (
         (t.stage, stage_prev),
+        (t.frontier, stage_prev),
         (t.stage_prev, stage_prev),
         (t.completed, completed),
         (t.first_completion, first),
@@ -127,7 +128,8 @@ def test_kernel_matches_twin_in_every_stage(bonus_once):
     terms, reward, qdd, phi_next = reward_twin(w, *events, cfg=cfg)
     got = t.reward_terms.numpy()
     for k, name in enumerate(NAMES):
-        rtol = 1e-3 if name in ("cost_joint_acc", "cost_joint_jerk") else 1e-5
+        # float32: the acceleration and jerk differences, and γ^-B of a stage time-out
+        rtol = 1e-3 if name in ("cost_joint_acc", "cost_joint_jerk") else (1e-4 if name == "cost_termination" else 1e-5)
         np.testing.assert_allclose(got[:, k], terms[:, k], rtol=rtol, atol=1e-5, err_msg=name)
     np.testing.assert_allclose(t.reward.numpy(), reward, rtol=1e-4, atol=1e-3)
     np.testing.assert_allclose(t.qdd.numpy(), qdd, rtol=1e-4, atol=1e-2)
@@ -269,6 +271,7 @@ def test_gradient_wrt_ball_and_tray_position_matches_finite_differences():
             d["v_req"],
             t.stage,
             t.hold_steps,
+            t.frontier,
             t.stage_prev,
             t.completed,
             t.first_completion,

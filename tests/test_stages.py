@@ -2,12 +2,13 @@
 
 import numpy as np
 import pytest
-from task_twin import TRAY_POS, Task, World, quat_from_axis_angle, quat_rotate
+from task_twin import RELEASE_POINT, TRAY_POS, Task, World, quat_from_axis_angle, quat_rotate
 
 from nonprehensile.config import TaskConfig
 from nonprehensile.kernels import stages
 from nonprehensile.layout import Stage, ThrowResult
-from nonprehensile.task_np import flight_closest_approach
+from nonprehensile.task_np import judge_throw
+from nonprehensile.throwback import floor_landing, min_speed_velocity, thrown_distance
 
 C, S, H, MT, HT, TB = list(Stage)
 R_BALL = 0.04
@@ -54,7 +55,9 @@ def _step(stage, hold=0, hover_point=None, completed_mask=0, task=None, **overri
         "hold": int(t.hold_steps.numpy()[0]),
         "hover_point": t.hover_point.numpy()[0],
         "throw": int(t.throw_result.numpy()[0]),
-        "miss": float(t.throw_miss.numpy()[0]),
+        "distance": float(t.throw_distance.numpy()[0]),
+        "short": float(t.throw_short.numpy()[0]),
+        "landing": t.throw_landing.numpy()[0],
         "mask": int(t.completed_mask.numpy()[0]),
     }
 
@@ -212,83 +215,113 @@ def test_leaving_the_tray_in_mt_drops_one_stage_per_step():
 # --- throw back -------------------------------------------------------------------------------------
 
 G = np.array([0.0, 0.0, -9.81])
-RELEASE = np.array(TaskConfig().release_point)
+RELEASE = RELEASE_POINT
 LAUNCH = np.array([2.8, 0.1, 1.2])
+TASK = TaskConfig()
+UNIT = min_speed_velocity(RELEASE, LAUNCH, G) / np.linalg.norm(min_speed_velocity(RELEASE, LAUNCH, G))
+V_REQ = 1.1 * UNIT  # what κ of a reference throw asks for
 
 
-def _ballistic_velocity(p, goal, flight_time):
-    return (goal - p - 0.5 * G * flight_time**2) / flight_time
-
-
-V_REQ = _ballistic_velocity(RELEASE, LAUNCH, 0.8)
-
-
-def _throw(ball_pos, ball_vel, capped=0, v_req=V_REQ):
-    # The ball just above the release point, 3 cm clear of the tray: it has left the tray.
+def _throw(ball_pos, ball_vel, gap=0.006, v_req=V_REQ, tray_shift=(0.0, 0.0, 0.0)):
+    # The ball ``gap`` clear of the level tray (the release gap is 5 mm): it has been released.
     return _step(
         TB,
         ball_pos=ball_pos,
         ball_vel=ball_vel,
-        tray_pos=np.asarray(ball_pos) - [0.0, 0.0, R_BALL + 0.03],
+        tray_pos=np.asarray(ball_pos) - [0.0, 0.0, R_BALL + gap] + np.asarray(tray_shift),
         tray_vel=ball_vel,
         v_req=v_req,
         launch_point=LAUNCH,
-        v_req_capped=capped,
     )
 
 
-def test_throw_success():
+def _turned(v, degrees):
+    """v turned by ``degrees`` in its vertical plane (its elevation raised by that angle)."""
+    axis = np.cross(v, [0.0, 0.0, 1.0])
+    axis /= np.linalg.norm(axis)
+    a = np.radians(degrees)
+    return v * np.cos(a) + np.cross(axis, v) * np.sin(a) + axis * (axis @ v) * (1.0 - np.cos(a))
+
+
+def test_throw_success_and_where_it_lands():
     out = _throw(RELEASE, V_REQ)
     assert (out["stage"], out["throw"], out["completed"], out["first"]) == (TB, ThrowResult.SUCCESS, TB, 1)
-    assert out["miss"] < 2e-3
+    landing = floor_landing(RELEASE, V_REQ, G)
+    np.testing.assert_allclose(out["landing"], landing, atol=1e-4)
+    assert abs(out["landing"][2]) < 1e-4  # on the floor
+    distance, short = thrown_distance(landing, RELEASE, LAUNCH)
+    assert out["distance"] == pytest.approx(distance, abs=1e-4) and distance > TASK.throw_min_distance
+    assert out["short"] == pytest.approx(short, abs=1e-4)
+    # the two add up to the horizontal distance from the release point to the thrower
+    assert distance + short == pytest.approx(np.linalg.norm((LAUNCH - RELEASE)[:2]), abs=1e-4)
 
 
-def test_throw_failed_wrong_speed():
-    out = _throw(RELEASE, 0.7 * V_REQ)  # |v - v_req| = 0.3 |v_req|
+def test_a_ball_still_in_contact_is_not_thrown():
+    out = _throw(RELEASE, V_REQ, gap=0.004)  # within the 5 mm release gap
+    assert (out["throw"], out["stage"], out["completed"]) == (ThrowResult.NONE, TB, -1)
+
+
+def test_a_small_gap_is_a_release_though_the_ball_is_still_on_the_tray_for_the_catch_test():
+    """The release is contact lost (5 mm), not the 2 cm that counts as on the tray: a throw of 0.6 m/s along the
+    normal would never rise 2 cm above a tray that stops."""
+    assert TASK.release_gap < TASK.catch_gap
+    out = _throw(RELEASE, V_REQ, gap=0.01)
+    assert out["throw"] == ThrowResult.SUCCESS
+
+
+def test_throw_failed_too_slow():
+    out = _throw(RELEASE, 0.75 * V_REQ)  # below 0.8 |v_req|
     assert (out["throw"], out["completed"]) == (ThrowResult.FAILED, -1)
-    assert out["miss"] > 0.15
+    assert _throw(RELEASE, 0.85 * V_REQ)["throw"] == ThrowResult.SUCCESS
+
+
+def test_throw_failed_off_direction():
+    assert _throw(RELEASE, _turned(V_REQ, -25.0))["throw"] == ThrowResult.FAILED  # beyond 20° (and it lands farther)
+    assert _throw(RELEASE, _turned(V_REQ, -15.0))["throw"] == ThrowResult.SUCCESS
 
 
 def test_throw_failed_wrong_place():
-    start = RELEASE + [0.0, 0.16, 0.0]
-    out = _throw(start, _ballistic_velocity(start, LAUNCH, 0.8))  # would reach the launch point
-    assert out["miss"] < 2e-3
+    assert _throw(RELEASE + [0.0, 0.16, 0.0], V_REQ)["throw"] == ThrowResult.FAILED
+    assert _throw(RELEASE + [0.0, 0.14, 0.0], V_REQ)["throw"] == ThrowResult.SUCCESS
+
+
+def test_throw_must_land_far_enough_towards_the_thrower():
+    """A ball on v_req's line but too slow to carry 0.3 m fails, even where v_req itself asks for that little."""
+    slow = 0.5 * UNIT
+    out = _throw(RELEASE, slow, v_req=slow)
+    assert out["distance"] < TASK.throw_min_distance
     assert (out["throw"], out["completed"]) == (ThrowResult.FAILED, -1)
 
 
-def test_throw_near_release_point_counts():
-    start = RELEASE + [0.0, 0.14, 0.0]
-    out = _throw(start, _ballistic_velocity(start, LAUNCH, 0.8))
-    assert out["throw"] == ThrowResult.SUCCESS
+def test_release_detection_follows_the_tray_normal():
+    """On a tilted tray the gap is measured along its normal: a ball 3 mm off a tray tilted by 0.5 rad is in contact."""
+    tilt = quat_from_axis_angle([1.0, 0.3, 0.0], 0.5)
+    n = quat_rotate(tilt, np.array([0.0, 0.0, 1.0]))
+    ball = TRAY_POS + n * (R_BALL + 0.003)
+    assert _step(TB, tray_quat=tilt, ball_pos=ball, ball_vel=V_REQ, v_req=V_REQ)["throw"] == ThrowResult.NONE
+    ball = TRAY_POS + n * (R_BALL + 0.008)
+    assert _step(TB, tray_quat=tilt, ball_pos=ball, ball_vel=V_REQ, v_req=V_REQ)["throw"] != ThrowResult.NONE
 
 
-def test_throw_must_reach_the_launch_point_unless_capped():
-    v = 1.15 * V_REQ  # within the 25% speed tolerance, but flies too far
-    expected_miss = flight_closest_approach(RELEASE, v, G, LAUNCH, TaskConfig().throw_horizon)
-    assert expected_miss > 0.15
-    out = _throw(RELEASE, v, capped=0)
-    assert out["throw"] == ThrowResult.FAILED
-    np.testing.assert_allclose(out["miss"], expected_miss, atol=1e-3)
-    out = _throw(RELEASE, v, capped=1)
-    assert out["throw"] == ThrowResult.SUCCESS
-    np.testing.assert_allclose(out["miss"], expected_miss, atol=1e-3)
-
-
-def test_closest_approach_matches_brute_force_with_per_world_gravity():
+def test_throw_judgement_matches_the_host_twin_with_per_world_gravity():
     rng = np.random.default_rng(3)
-    n = 16
-    p0 = RELEASE + rng.normal(scale=0.05, size=(n, 3))
-    v0 = rng.normal(scale=2.0, size=(n, 3)) + [3.0, 0.0, 2.0]
-    goal = LAUNCH + rng.normal(scale=0.5, size=(n, 3))
+    n = 32
+    p0 = RELEASE + rng.normal(scale=0.08, size=(n, 3))
+    v0 = V_REQ + rng.normal(scale=0.3, size=(n, 3))
+    goal = LAUNCH + rng.normal(scale=0.3, size=(n, 3))
     gravity = np.tile(G, (n + 1, 1)) + rng.uniform(-0.05, 0.05, size=(n + 1, 3))  # Newton's N + 1 layout
-    w = World(n=n, ball_pos=p0, ball_vel=v0, tray_pos=p0 - [0, 0, 0.1], launch_point=goal, gravity=gravity)
+    w = World(n=n, ball_pos=p0, ball_vel=v0, tray_pos=p0 - [0, 0, 0.1], launch_point=goal, gravity=gravity,
+              v_req=np.tile(V_REQ, (n, 1)))  # fmt: skip
     t = Task(n)
     t.set_stage(TB)
     t.update_stages(w.device())
-    horizon = TaskConfig().throw_horizon
-    expected = [flight_closest_approach(p0[i], v0[i], gravity[i], goal[i], horizon) for i in range(n)]
-    np.testing.assert_allclose(t.throw_miss.numpy(), expected, atol=1e-3)
-    assert np.all(t.throw_result.numpy() != ThrowResult.NONE)
+    twins = [judge_throw(TASK, RELEASE, p0[i], v0[i], V_REQ, goal[i], gravity[i]) for i in range(n)]
+    np.testing.assert_allclose(t.throw_landing.numpy(), [tw[1] for tw in twins], atol=2e-4)
+    np.testing.assert_allclose(t.throw_distance.numpy(), [tw[2] for tw in twins], atol=2e-4)
+    np.testing.assert_allclose(t.throw_short.numpy(), [tw[3] for tw in twins], atol=2e-4)
+    expected = [ThrowResult.SUCCESS if tw[0] else ThrowResult.FAILED for tw in twins]
+    assert t.throw_result.numpy().tolist() == expected
+    assert 0 < expected.count(ThrowResult.SUCCESS) < n  # both outcomes are exercised
 
 
 def test_reset_starts_selected_worlds_in_catch():
@@ -296,12 +329,12 @@ def test_reset_starts_selected_worlds_in_catch():
     d = w.device()
     t = Task(2)
     t.set_stage([HT, MT], hold=[7, 0], completed_mask=[0b1111, 0b111])
-    t.throw_miss.assign(np.array([0.3, 0.4], dtype=np.float32))
+    t.throw_distance.assign(np.array([0.3, 0.4], dtype=np.float32))
     t.reset_stages(np.array([1, 0]), d)
     assert t.stage.numpy().tolist() == [C, MT]
     assert t.hold_steps.numpy().tolist() == [0, 0]
     assert t.completed_mask.numpy().tolist() == [0, 0b111]
-    np.testing.assert_allclose(t.throw_miss.numpy(), [-1.0, 0.4])
+    np.testing.assert_allclose(t.throw_distance.numpy(), [0.0, 0.4])
     np.testing.assert_allclose(t.hover_point.numpy()[0], REST, atol=1e-6)
 
 

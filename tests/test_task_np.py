@@ -1,5 +1,6 @@
-"""The host reference of the task (nonprehensile/task_np.py) on its own: the closest approach against brute
-force, one world against a batch, and that the deployment side imports neither Warp nor torch. The kernels are
+"""The host reference of the task (nonprehensile/task_np.py and the throw-back's geometry in throwback.py) on its
+own: the landing point against a fine simulation, one world against a batch, and that the deployment side imports
+neither Warp nor torch. The kernels are
 compared against it in test_observations.py, test_stages.py and test_deploy.py."""
 
 from __future__ import annotations
@@ -12,22 +13,28 @@ import pytest
 
 from nonprehensile import task_np
 from nonprehensile.layout import OBS, Stage
+from nonprehensile.throwback import floor_landing, thrown_distance
 
 
-def _brute_force_closest_approach(p0, v0, g, goal, horizon: float, samples: int = 200_001) -> float:
-    t = np.linspace(0.0, horizon, samples)[:, None]
-    path = p0 + v0 * t + 0.5 * g * t**2
-    return float(np.min(np.linalg.norm(path - goal, axis=-1)))
-
-
-def test_closest_approach_matches_brute_force():
+def test_floor_landing_matches_a_fine_simulation():
+    """throwback.floor_landing (the kernel's twin) against stepping the flight in 0.1 ms steps."""
     rng = np.random.default_rng(0)
-    g = np.array([0.0, 0.0, -9.81])
     for _ in range(20):
-        p0, goal = rng.uniform(-1, 1, 3) + [0.5, 0, 1], rng.uniform(-3, 3, 3)
-        v0 = rng.normal(0.0, 3.0, 3)
-        got = task_np.flight_closest_approach(p0, v0, g, goal, 1.5)
-        assert got == pytest.approx(_brute_force_closest_approach(p0, v0, g, goal, 1.5), abs=1e-5)
+        p0 = rng.uniform(-1, 1, 3) + [0.5, 0, 1.0]
+        v0 = rng.normal(0.0, 2.0, 3)
+        g = np.array([0.0, 0.0, -9.81]) + rng.uniform(-0.05, 0.05, 3)
+        dt, p, v = 1e-4, p0.copy(), v0.copy()
+        while p[2] > 0.0:
+            p, v = p + v * dt + 0.5 * g * dt * dt, v + g * dt
+        np.testing.assert_allclose(floor_landing(p0, v0, g), p, atol=1e-3)  # a 0.1 ms step moves < 1 mm
+
+
+def test_thrown_distance_is_measured_along_the_line_to_the_thrower():
+    release, launch = np.array([0.5, 0.0, 1.0]), np.array([3.5, 4.0, 1.2])  # 5 m away horizontally
+    towards = np.array([0.6, 0.8, 0.0])
+    sideways = np.array([-0.8, 0.6, 0.0])
+    distance, short = thrown_distance(release + 0.7 * towards + 0.3 * sideways - [0, 0, 1.0], release, launch)
+    assert distance == pytest.approx(0.7) and short == pytest.approx(4.3)
 
 
 def _world(rng, n: int) -> dict:

@@ -179,7 +179,8 @@ def test_all_causes_in_one_launch_and_counted():
 
 
 def test_time_out_is_not_a_failure():
-    t = _evaluate(H, H, 0, episode_step=[2499, 2500, 2600], n=3)
+    limit = TerminationConfig().time_out_steps
+    t = _evaluate(H, H, 0, episode_step=[limit - 1, limit, limit + 100], n=3)
     assert t.time_out.numpy().tolist() == [0, 1, 1]
     assert t.terminated.numpy().tolist() == [0, 0, 0]
     assert t.done.numpy().tolist() == [0, 1, 1]
@@ -189,14 +190,14 @@ def test_time_out_is_not_a_failure():
 
 def test_termination_outranks_time_out():
     w = World(n=1, arm_q=Q_AT_98[None])
-    t = _evaluate(H, H, 0, episode_step=2500, w=w)
+    t = _evaluate(H, H, 0, episode_step=TerminationConfig().time_out_steps, w=w)
     assert (t.terminated.numpy()[0], t.time_out.numpy()[0], t.done.numpy()[0]) == (1, 0, 1)
 
 
 def test_success():
     w = World(n=2, ball_pos=np.tile(REST + [0, 0, 0.1], (2, 1)))
     w.arm_q[1] = Q_AT_98  # a joint limit at the release step: the termination wins
-    t = _evaluate(TB, TB, ThrowResult.SUCCESS, episode_step=2500, w=w)
+    t = _evaluate(TB, TB, ThrowResult.SUCCESS, episode_step=TerminationConfig().time_out_steps, w=w)
     assert t.success.numpy().tolist() == [1, 0]
     assert t.terminated.numpy().tolist() == [0, 1]
     assert t.time_out.numpy().tolist() == [0, 0]

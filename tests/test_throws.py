@@ -1,12 +1,12 @@
-"""Throws (paper III-A.1, IV-C): ballistics, the throw-back budget, the catch workspace on the MJCF, and that
-every sampled throw can be caught."""
+"""Throws (paper III-A.1, IV-C): ballistics, the catch workspace on the MJCF, and that every sampled throw can be
+caught (the throw-back is tests/test_throwback.py)."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from nonprehensile import throws
-from nonprehensile.config import ControlConfig, SimConfig, TaskConfig, ThrowConfig
+from nonprehensile import throwback, throws
+from nonprehensile.config import ThrowConfig
 from nonprehensile.robots import IIWA7, IIWA14
 
 G = np.array([0.0, 0.0, -9.81])
@@ -29,10 +29,10 @@ def test_min_speed_velocity_lands_on_the_goal_under_tilted_gravity():
     start = rng.uniform(-1.0, 1.0, (200, 3))
     goal = rng.uniform(-3.0, 3.0, (200, 3))
     g = G + rng.uniform(-0.5, 0.5, (200, 3))
-    v = throws.min_speed_velocity(start, goal, g)
+    v = throwback.min_speed_velocity(start, goal, g)
     flight = np.sqrt(2.0 * np.linalg.norm(goal - start, axis=1) / np.linalg.norm(g, axis=1))
     np.testing.assert_allclose(throws.ballistic_position(start, v, g, flight), goal, atol=1e-12)
-    np.testing.assert_array_equal(throws.min_speed_velocity(start[0], start[0], G), 0.0)
+    np.testing.assert_array_equal(throwback.min_speed_velocity(start[0], start[0], G), 0.0)
 
 
 @pytest.mark.parametrize(
@@ -49,7 +49,7 @@ def test_min_speed_velocity_is_the_slowest_over_launch_angles(start, goal):
     theta, reach = theta[reach > 0], reach[reach > 0]
     speed = np.sqrt(g * horizontal**2 / (2.0 * np.cos(theta) ** 2 * reach))
     best = np.argmin(speed)
-    v = throws.min_speed_velocity(start, goal, G)
+    v = throwback.min_speed_velocity(start, goal, G)
     assert np.linalg.norm(v) <= speed[best] * (1 + 1e-9)
     np.testing.assert_allclose(np.linalg.norm(v), speed[best], rtol=1e-6)
     np.testing.assert_allclose(np.arctan2(v[2], np.hypot(v[0], v[1])), theta[best], atol=1e-4)
@@ -62,24 +62,7 @@ def test_min_speed_velocity_is_the_slowest_over_flight_times_with_tilted_gravity
     start, goal, g = np.array([0.2, -0.35, 0.9]), np.array([2.6, 0.2, 1.4]), np.array([0.04, -0.03, -9.79])
     t = np.linspace(0.01, 3.0, 300_000)
     speed = np.linalg.norm(((goal - start)[None] - 0.5 * g[None] * t[:, None] ** 2) / t[:, None], axis=1)
-    np.testing.assert_allclose(np.linalg.norm(throws.min_speed_velocity(start, goal, g)), speed.min(), rtol=1e-8)
-
-
-def test_top_speed_and_cap_by_hand():
-    jac = np.zeros((3, 7))
-    jac[:, 0] = (0.5, 0.0, 0.0)  # joint 0 moves the tray 0.5 m/rad along +x
-    jac[:, 1] = (0.0, -0.2, 0.3)
-    qd = np.array([2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
-    assert throws.top_speed((1.0, 0.0, 0.0), jac, qd) == pytest.approx(1.0)
-    u = np.array([0.0, 0.6, 0.8])
-    assert throws.top_speed(u, jac, qd) == pytest.approx(abs(-0.12 + 0.24))
-    v = np.array([3.0, 0.0, 0.0])
-    capped, flag = throws.cap_velocity(v, jac, qd, 0.8)
-    np.testing.assert_allclose(capped, (0.8, 0.0, 0.0))
-    assert flag
-    slow, flag = throws.cap_velocity(np.array([0.5, 0.0, 0.0]), jac, qd, 0.8)
-    np.testing.assert_allclose(slow, (0.5, 0.0, 0.0))
-    assert not flag
+    np.testing.assert_allclose(np.linalg.norm(throwback.min_speed_velocity(start, goal, g)), speed.min(), rtol=1e-8)
 
 
 def test_tray_jacobian_matches_finite_differences():
@@ -121,42 +104,6 @@ def test_workspace_is_reachable_with_a_level_tray(robot):
         ik = throws.solve_tray_ik(robot, p)
         assert ik.converged, (tuple(p), ik)
         assert np.all(np.abs(ik.q) <= q_max + 1e-12)
-
-
-@pytest.mark.parametrize("robot", [IIWA7, IIWA14], ids=lambda r: r.name)
-def test_throw_back_budget(robot):
-    cfg, release = ThrowConfig(), TaskConfig().release_point
-    budget = throws.throw_back_budget(robot, release, cfg.throw_speed_fraction)
-    assert np.all(np.abs(budget.q_release) <= 0.95 * np.asarray(robot.q_limit) + 1e-12)
-    np.testing.assert_allclose(budget.jacobian, throws.tray_jacobian(robot, budget.q_release))
-    position, rotation = throws.tray_pose(robot, budget.q_release)
-    np.testing.assert_allclose(position, release, atol=1e-4)
-    assert rotation[2, 2] > np.cos(1e-3)  # level
-    v = throws.min_speed_velocity(release, np.array([2.75, 0.0, 1.25]), G)
-    u = v / np.linalg.norm(v)
-    # The budget is the chosen fraction of the top speed, and the top speed is physical: joint 1 alone at its
-    # limit moves the tray at |r| qd_1 with r = 0.40 m from the base axis.
-    assert budget.v_max(u) == pytest.approx(
-        cfg.throw_speed_fraction * throws.top_speed(u, budget.jacobian, budget.qd_limit)
-    )
-    assert 1.0 < throws.top_speed(u, budget.jacobian, budget.qd_limit) < 4.0
-    assert budget.v_max(u) < np.linalg.norm(
-        v
-    )  # the default throw-back is capped (docs/results.md, "The throw-back speed budget")
-
-
-def test_the_budget_counts_the_laws_top_joint_speed():
-    """The sampler's budget uses what the impedance law can make the joints do (about half the velocity
-    limits), so a capped v_req stays within what the tray can reach."""
-    release = TaskConfig().release_point
-    top = ControlConfig().top_joint_speed(SimConfig().control_dt)
-    sampler = throws.ResetSampler(IIWA7, 4, seed=0)
-    np.testing.assert_allclose(sampler.budget.qd_limit, np.minimum(IIWA7.qd_limit, top))
-    by_limits = throws.throw_back_budget(IIWA7, release, 0.8)
-    u = np.array([0.8, 0.0, 0.6])
-    law_top = throws.top_speed(u, sampler.budget.jacobian, np.minimum(IIWA7.qd_limit, top))
-    assert sampler.budget.v_max(u) == pytest.approx(0.8 * law_top)
-    assert sampler.budget.v_max(u) < 0.7 * by_limits.v_max(u)
 
 
 def test_every_sampled_throw_is_catchable():

@@ -61,7 +61,7 @@ def test_train_smoke_writes_checkpoints_config_and_events(tmp_path, toy_env):
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["model_000002.pt"]
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["run"]["num_envs"] == 8 and config["ppo"]["gamma"] == 0.995
+    assert config["run"]["num_envs"] == 8 and config["ppo"]["gamma"] == 0.999
     assert made[0].num_envs == 8 and made[0].robot == "iiwa7" and made[0].closed
     ckpt = train.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
     assert ckpt["iteration"] == 2 and ckpt["layout_version"] == LAYOUT_VERSION
@@ -165,10 +165,10 @@ def test_train_curriculum_share_and_env_config_are_recorded(tmp_path, toy_env):
     common = ("--envs", "8", "--device", "cpu", "--log-dir", str(tmp_path))
     result = invoke(*common, "--iterations", "1", "--run-name", "m", "--mid-task-share", "0.6")
     assert result.exit_code == 0, result.output
-    assert made[0].mid_task_share == 0.6 and made[0].gamma == 0.995  # the shaping's γ is the learner's
+    assert made[0].mid_task_share == 0.6 and made[0].gamma == 0.999  # the shaping's γ is the learner's
     config = json.loads((tmp_path / "m" / "config.json").read_text())
     assert config["run"]["mid_task_share"] == 0.6 and config["env"]["mid_task_share"] == 0.6
-    assert config["env"]["reward"]["gamma"] == 0.995 and config["env"]["observation"]["noise_scale"] == 1.0
+    assert config["env"]["reward"]["gamma"] == 0.999 and config["env"]["observation"]["noise_scale"] == 1.0
     assert invoke(*common, "--resume", "m", "--iterations", "2").exit_code == 0
     assert made[1].mid_task_share == 0.6  # a resumed run keeps its curriculum
     result = invoke(*common, "--iterations", "1", "--run-name", "s", "--mid-task-share", "0.6",

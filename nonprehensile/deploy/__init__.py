@@ -6,7 +6,7 @@ the thrower's position, v_req) comes from the operator. ``PolicyRunner`` turns t
 values the policy was trained on (``layout.OBS_PARTS``, the same formulas as ``kernels/observations.py``), runs
 the policy (onnxruntime, one thread) and returns the joint position targets FRI's POSITION command mode takes::
 
-    runner = PolicyRunner("policy.onnx", target=..., launch_point=..., v_req=..., v_req_capped=...)
+    runner = PolicyRunner("policy.onnx", target=..., launch_point=..., v_req=throw_back_velocity(...)[0])
     runner.reset(q_measured, t=0.0)
     every 4 ms:   runner.add_ball_measurement(p, sample_time)     # whenever the tracker delivers one
                   out = runner.step(t, q_measured)                 # out.q_target -> FRI setJointPosition
@@ -32,7 +32,7 @@ against the simulator (``eval --deploy-sim``).
 
 Frames: robot base frame (= the simulator's world frame), SI units, quaternions (x, y, z, w) as in the
 observation. This package imports neither Warp nor torch at import time: a robot PC needs NumPy, MuJoCo and
-onnxruntime only (``throw_back_velocity`` imports the simulator's host code lazily).
+onnxruntime only.
 """
 
 from nonprehensile.config import SensingConfig

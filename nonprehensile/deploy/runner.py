@@ -3,7 +3,6 @@ docstring shows the loop), ``throw_back_velocity`` for the operator's task, and 
 
 from __future__ import annotations
 
-import functools
 import os
 import statistics
 import time
@@ -12,47 +11,32 @@ from pathlib import Path
 
 import numpy as np
 
-from nonprehensile.config import ControlConfig, SensingConfig, SimConfig, TaskConfig
+from nonprehensile.config import ControlConfig, SensingConfig, TaskConfig
 from nonprehensile.deploy.estimation import ArmModel, BallFilter, JointVelocityEstimator, TrayHistory, TrayState
 from nonprehensile.deploy.policy import OnnxPolicy
 from nonprehensile.layout import ACTION_DIM, OBS_DIM
 from nonprehensile.robots import NUM_JOINTS, RobotSpec, get_robot
 from nonprehensile.task_np import DEFAULT_GRAVITY, StageTracker, build_observation
+from nonprehensile.throwback import release_reference, required_velocity
 
 # --- the throw-back velocity -------------------------------------------------------------------------------------
 
 
 def throw_back_velocity(
-    launch_point, *, robot: RobotSpec | str = "iiwa7", task: TaskConfig | None = None, throw=None, gravity=None
+    launch_point, *, robot: RobotSpec | str = "iiwa7", throw=None, gravity=None
 ) -> tuple[np.ndarray, bool]:
-    """(v_req (3,), capped) for a ball thrown from ``launch_point``, computed as the simulator's reset does:
-    the lowest-speed ballistic velocity from the release point to the launch point, cut to
-    ``throw_speed_fraction`` × the tray's top speed along it at the release pose (``throws.throw_back_budget``,
-    the pose chosen for the middle of the launch box). Imports the simulator's host code (Warp)."""
-    from nonprehensile import throws
+    """(v_req (3,), capped) for a ball thrown from ``launch_point``, computed as the simulator's reset does
+    (``throwback.required_velocity``): the lowest-speed ballistic velocity from the robot's release point to the
+    launch point, its speed cut to κ (``ThrowConfig.release_speed_share``) × the robot's reference throw's speed.
+    NumPy only."""
     from nonprehensile.config import RandomizationConfig, ThrowConfig
 
     robot = get_robot(robot) if isinstance(robot, str) else robot
-    task = task or TaskConfig()
     throw = throw or ThrowConfig()
-    nominal = RandomizationConfig().gravity
-    gravity = np.asarray(nominal if gravity is None else gravity, dtype=np.float64)
-    budget = _budget(robot.name, tuple(task.release_point), throw.throw_speed_fraction, tuple(throw.launch_lo),
-                     tuple(throw.launch_hi), tuple(nominal))  # fmt: skip
-    v = throws.min_speed_velocity(task.release_point, launch_point, gravity)
-    v_capped, capped = throws.cap_velocity(v, budget.jacobian, budget.qd_limit, budget.fraction)
-    return np.asarray(v_capped, dtype=np.float64), bool(capped)
-
-
-@functools.lru_cache(maxsize=8)
-def _budget(robot: str, release_point, fraction, launch_lo, launch_hi, gravity):
-    """The release pose's speed budget (an IK solve, ~0.4 s): once per robot and task."""
-    from nonprehensile import throws
-
-    toward = 0.5 * (np.asarray(launch_lo) + np.asarray(launch_hi))
-    joint_speed = ControlConfig().top_joint_speed(SimConfig().control_dt)  # the simulator's default law
-    return throws.throw_back_budget(get_robot(robot), release_point, fraction, toward=toward, gravity=gravity,
-                                    joint_speed=joint_speed)  # fmt: skip
+    gravity = np.asarray(RandomizationConfig().gravity if gravity is None else gravity, dtype=np.float64)
+    ref = release_reference(robot.name)
+    v, capped = required_velocity(ref.point, launch_point, gravity, throw.release_speed_share * ref.speed)
+    return np.asarray(v, dtype=np.float64), bool(capped)
 
 
 # --- the runner --------------------------------------------------------------------------------------------------
@@ -90,8 +74,8 @@ class PolicyRunner:
     thread-safe: one control loop.
 
     ``policy``: an ``OnnxPolicy`` (may be shared by several runners) or the path of an exported ``.onnx``.
-    ``target``, ``launch_point`` (the thrower's position: the throw-back goal), ``v_req`` and ``v_req_capped``:
-    the task, base frame (``throw_back_velocity`` computes v_req as the simulator does). ``gravity``: the ball
+    ``target``, ``launch_point`` (the thrower's position: the throw-back's direction) and ``v_req``: the task, base
+    frame (``throw_back_velocity`` computes v_req as the simulator does). ``gravity``: the ball
     filter's and the throw test's, m/s². The control step, action scale and limits come from the policy's
     metadata (``control``: to override them, e.g. with the simulator's ControlConfig); ``task`` must be the
     TaskConfig the policy was trained with (the thresholds of the stage machine): by default the metadata's, or
@@ -104,7 +88,6 @@ class PolicyRunner:
         target,
         launch_point,
         v_req,
-        v_req_capped: bool = False,
         sensing: SensingConfig | None = None,
         task: TaskConfig | None = None,
         control: ControlConfig | None = None,
@@ -129,24 +112,23 @@ class PolicyRunner:
         _, _, tau_lim = self.robot.limits()
         self.tau_limit = tau_lim.astype(np.float64)
         self.gravity = np.asarray(gravity, dtype=np.float64)
-        self.release_point = np.asarray(self.task.release_point, dtype=np.float64)
+        self.release_point = np.asarray(release_reference(self.robot.name).point, dtype=np.float64)
         self.velocity = JointVelocityEstimator(self.sensing.velocity_filter_hz)
         self.ball = BallFilter(self.sensing, self.task, self.gravity)
         self.tray = TrayHistory()
-        self.stages = StageTracker(self.task, self.gravity)
+        self.stages = StageTracker(self.task, self.release_point, self.gravity)
         self.est = Estimates()
         self._obs_in = np.zeros((1, OBS_DIM), dtype=np.float32)
         self._pending: list[tuple[float, np.ndarray]] = []
-        self.set_task(target=target, launch_point=launch_point, v_req=v_req, v_req_capped=v_req_capped)
+        self.set_task(target=target, launch_point=launch_point, v_req=v_req)
         self.reset(np.asarray(self.robot.home, dtype=np.float64), t=0.0)
 
     # --- episode --------------------------------------------------------------------------------------------
 
-    def set_task(self, *, target, launch_point, v_req, v_req_capped: bool = False) -> None:
+    def set_task(self, *, target, launch_point, v_req) -> None:
         self.target = np.asarray(target, dtype=np.float64).reshape(3)
         self.launch_point = np.asarray(launch_point, dtype=np.float64).reshape(3)
         self.v_req = np.asarray(v_req, dtype=np.float64).reshape(3)
-        self.v_req_capped = bool(v_req_capped)
 
     def reset(
         self, q, t: float = 0.0, *, ball_pos=None, ball_vel=None, ball_pos_std: float = 0.1,
@@ -155,7 +137,7 @@ class PolicyRunner:
         """Start an episode at time ``t`` (s) from the measured joint positions ``q`` (at rest). The ball filter
         starts from the prior ``ball_pos`` (default: the launch point) ± ``ball_pos_std`` and ``ball_vel``
         ± ``ball_vel_std`` (default: 0 ± 10 m/s, i.e. unknown until two samples have arrived; with ``ball_vel``
-        given, ± 0.5 m/s). ``task``: a new target / launch_point / v_req / v_req_capped (all four)."""
+        given, ± 0.5 m/s). ``task``: a new target / launch_point / v_req (all three)."""
         if task:
             self.set_task(**task)
         self.q = np.asarray(q, dtype=np.float64).copy()
@@ -204,7 +186,7 @@ class PolicyRunner:
             est.ball_vel = np.asarray(ball_vel, dtype=np.float64)
         if not self._fresh:  # the simulator's first observation of an episode comes before any stage update
             self.stages.update(est.ball_pos, est.ball_vel, est.tray_pos, est.tray_normal, est.tray_vel, self.target,
-                               self.launch_point, self.v_req, self.v_req_capped)  # fmt: skip
+                               self.launch_point, self.v_req)  # fmt: skip
         self._fresh = False
         return build_observation(
             prev_action=self.prev_action, joint_pos=self.q, joint_vel=est.joint_vel, q_limit=self.q_limit,

@@ -131,7 +131,7 @@ class EnvCounters:
             for label, count in zip(STAGE_LABELS, delta["reached"], strict=True):
                 out[f"stage_reached/{label}"] = count / episodes
         if delta["throw_count"][0] > 0:
-            out["throw/closest_approach_m"] = delta["throw_miss_sum"][0] / delta["throw_count"][0]
+            out["throw/distance_m"] = delta["throw_distance_sum"][0] / delta["throw_count"][0]
         pools = getattr(self.env, "solver_pools", None)
         if "solver_peak" in now and pools:
             # peaks since the start, as shares of the room: 1.0 means MuJoCo Warp dropped contacts or rows
@@ -190,11 +190,25 @@ class LiveView:
             ),
             ("stage reached", stages),
             ("success", _fmt(s, "success", ".3f")),
-            ("entropy coef", f"{s['policy/entropy_coef']:.5f}"),
-            ("mean std", f"{s['policy/mean_std']:.3f}"),
-            ("learning rate", f"{s['policy/learning_rate']:.2e}"),
-            ("ETA", _fmt_eta(s["perf/eta_s"])),
         ]
+        if "distill/imitation_loss" in s:  # train --teacher, distilling
+            rows += [
+                (
+                    "imitation loss",
+                    f"{s['distill/imitation_loss']:.5f} (the teacher's share β {s['distill/beta']:.2f})",
+                ),
+            ]
+        else:
+            rows += [
+                ("entropy coef", _fmt(s, "policy/entropy_coef", ".5f")),
+                ("mean std", _fmt(s, "policy/mean_std", ".3f")),
+                ("learning rate", _fmt(s, "policy/learning_rate", ".2e")),
+            ]
+            if s.get("policy/bc_coef", 0.0) > 0.0:
+                rows.append(("behaviour cloning", f"{s['loss/behaviour_cloning']:.5f} × {s['policy/bc_coef']:.3f}"))
+            if s.get("train/phase") == 1.0:
+                rows.append(("phase", "critic warm-up (the actor held)"))
+        rows.append(("ETA", _fmt_eta(s["perf/eta_s"])))
         if s.get("robustness/skipped_updates", 0) or s.get("robustness/nonfinite_obs", 0):
             rows.append(
                 (

@@ -1,0 +1,399 @@
+"""A privileged scripted expert for all six stages, batched over worlds in PyTorch on the env's device: the teacher
+of ``train --teacher expert`` and what ``eval/play --policy expert`` run.
+
+It reads the true state (the env's views: arm, tray and ball, the episode's draws, the stage machine), never the
+observation, and acts through the same action as the policy (a joint-target rate in [-1, 1]^7 of the impedance law).
+No host loop over worlds: a catch plan is made for the worlds whose episode has just begun (one batched inverse
+kinematics), everything else is a few tensor operations per step.
+
+What it does, stage by stage (the method and numbers of ``docs/results.md``, "The scripted expert"):
+
+- **C**: the catcher of ``scripted.py``: the ball's free flight is known, so the tray is sent by inverse kinematics
+  to the flight point nearest the home tray while the ball descends, its normal turned ``face`` of the way towards
+  the incoming ball (0.5 beat 0.7 and 0.4: fewer bounces off, and a tray nearer level to start from).
+- **From the first touch on** (S … HT): a ball servo. The ball's wanted horizontal acceleration
+  a* = kp (p_ref − p_ball) − kd v_ball is made by tilting the tray (a ball rolling on a plane tilted by θ accelerates
+  at 5/7 g sin θ), the tray frame is held under p_ref, and the twist (3 position rows, 2 tilt-rate rows) goes
+  through a damped pseudo-inverse of the tray Jacobian, with a null-space pull towards the home posture. The
+  reference: S the ball itself (damping only: stop it where it is), H the hover point, MT a carrot a few cm ahead
+  on the line to the target, HT the target.
+- **TB**: carry the ball to the release reference's wind-up pose, let it settle, then the reference throw (one action
+  held for some steps, found in the simulator by ``examples/release_reference.py``; ``_throw``).
+
+From H on the servo is a function of what the observation holds (hover point, target, ball, tray and joint
+states, the stage), so a student network can clone it; C and S depend on the throw's plan and the first touch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from nonprehensile.config import ConfigError
+from nonprehensile.kinematics import ArmKinematics
+from nonprehensile.layout import Stage
+from nonprehensile.robots import NUM_JOINTS
+
+FLIGHT_STEPS = 400
+"""Control steps of the known flight searched for the intercept (1.6 s)."""
+ROLLING = 5.0 / 7.0
+"""A solid ball rolling on a plane tilted by θ accelerates at 5/7 g sin θ."""
+CARRY, SETTLE, PUSH, DONE = 0, 1, 2, 3
+"""The phases of the expert's TB."""
+CARRY_WAYPOINTS = 32
+"""Levelled waypoints of the TB carry's joint-space path."""
+CARRY_SPEED_SHARE = 0.7
+"""The TB carry moves each joint at most at this share of the law's top speed (0.9 outran the ball servo)."""
+"""The TB carry moves each joint at most at this share of the law's top speed."""
+CARRY_RAMP = 0.5
+"""Length of the TB carry's speed ramps at its start and end, s."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExpertConfig:
+    """Gains and references of the scripted expert (SI units)."""
+
+    face: float = 0.5
+    """C: share of the angle between +z and the incoming ball that the tray's normal is turned by at the catch."""
+    ball_kp: float = 6.0
+    """Ball servo: wanted ball acceleration per m of error, 1/s²."""
+    ball_kd: float = 4.5
+    """Ball servo: wanted ball deceleration per m/s of ball velocity, 1/s."""
+    max_tilt: float = 0.25
+    """Largest tilt the servo asks of the tray, rad."""
+    position_gain: float = 6.0
+    """Tray position servo, 1/s."""
+    tilt_gain: float = 10.0
+    """Tray tilt servo, 1/s."""
+    posture_gain: float = 1.0
+    """Null-space pull of the joints towards the home pose, 1/s."""
+    carrot: float = 0.03
+    """MT: the servo's reference runs this far ahead of the ball on the line to the target, m."""
+    move_speed: float = 0.25
+    """MT: the ball's wanted speed towards the target, m/s (less within ``move_speed / ball_kp`` m of it)."""
+    follow_gain: float = 8.0
+    """C after the first touch: position and tilt gain of the tray following the bouncing ball, 1/s."""
+    follow_tilt_gain: float = 0.25
+    """C after the first touch: tray tilt per m/s of the ball's velocity relative to the tray, rad·s/m."""
+    follow_max_tilt: float = 0.35
+    """C after the first touch: largest tilt against the ball's relative velocity, rad."""
+    carry_posture_gain: float = 6.0
+    """TB carry: pull of the redundant joints (elbow swivel, tray yaw) towards the carry path's, 1/s."""
+    carry_min_time: float = 0.6
+    """TB: the shortest carry to the wind-up pose, s."""
+    settle_tolerance: float = 0.05
+    """TB: the push starts once every joint is this close to the wind-up pose, rad, …"""
+    settle_ball_speed: float = 0.1
+    """… and the ball this slow relative to the tray, m/s, …"""
+    settle_ball_offset: float = 0.03
+    """… and this close to the tray's centre, m (the reference throw holds from balls up to 2 cm off it)."""
+    damping: float = 1e-3
+    """Damping of the tray Jacobian's pseudo-inverse (m²)."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "ball_kp",
+            "ball_kd",
+            "max_tilt",
+            "position_gain",
+            "tilt_gain",
+            "carrot",
+            "move_speed",
+            "damping",
+            "carry_min_time",
+            "carry_posture_gain",
+            "settle_tolerance",
+            "settle_ball_speed",
+            "settle_ball_offset",
+        ):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f"expert.{name}: must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.face <= 1.0:
+            raise ConfigError(f"expert.face: must lie in [0, 1], got {self.face}")
+
+
+class Expert:
+    """``expert(obs) -> actions (N, 7)`` on ``env.device``, with the call signature of the trained actor; ``obs`` is
+    ignored (the expert reads the env). Worlds whose episode has just begun (``episode_step`` 0) are planned at the
+    call."""
+
+    def __init__(self, env, cfg: ExpertConfig | None = None):
+        self.env, self.cfg = env, cfg or ExpertConfig()
+        self.device = env.device
+        robot = env.scene.robot
+        self.arm = ArmKinematics(robot, self.device)
+        n, dev = env.num_envs, self.device
+        self.home = torch.tensor(robot.home, device=dev)
+        self.top = torch.tensor(env.cfg.control.top_joint_speed(env.control_dt), device=dev, dtype=torch.float32)
+        self.step_rad = env.cfg.control.action_scale * env.control_dt
+        self.radius = env.cfg.task.ball_radius
+        self.home_tray = self.arm.forward(self.home[None])[2][0]
+        t = wp.to_torch
+        self._launch, self._ball_vel0, self._gravity = (
+            t(env.draws.launch_point),
+            t(env.draws.ball_vel),
+            t(env.draws.gravity),
+        )
+        self._hover = t(env.stages.hover_point)
+        self.q_goal = self.home.repeat(n, 1)
+        self.touched = torch.zeros(n, dtype=torch.bool, device=dev)
+        """The ball has touched the tray in this episode (the servo holds it from then on)."""
+        self.hold_z = torch.zeros(n, device=dev)
+        """Tray height at the first touch, m: S and H keep the tray there."""
+        ref = env.release
+        self.windup = torch.tensor(ref.windup_q, device=dev, dtype=torch.float32)
+        self.push_action = torch.tensor(ref.push_action, device=dev, dtype=torch.float32)
+        self.push_steps = int(ref.push_steps)
+        self.phase = torch.full((n,), -1, dtype=torch.int64, device=dev)
+        """TB: -1 before TB, then CARRY, SETTLE, PUSH, DONE."""
+        self.phase_step = torch.zeros(n, dtype=torch.int64, device=dev)
+        """TB: control steps spent in the phase."""
+        self.carry_path = self.home.repeat(n, CARRY_WAYPOINTS + 1, 1)
+        """TB: the carry's levelled joint-space waypoints, (N, CARRY_WAYPOINTS + 1, 7)."""
+        self.windup_tray = self.arm.forward(self.windup[None])[2][0]
+        self.carry_knots = torch.linspace(0.0, 1.0, CARRY_WAYPOINTS + 1, device=dev).repeat(n, 1)
+        """TB: the share of the carry's time at which it passes each waypoint."""
+        self.carry_time = torch.ones(n, device=dev)
+        """TB: the carry's duration, s."""
+
+    # --- C: the catch plan -----------------------------------------------------------------------------------
+
+    def replan(self, worlds: torch.Tensor) -> None:
+        """Plan the catch of ``worlds`` (indices) from their episode's draws."""
+        p0, v0, g = self._launch[worlds], self._ball_vel0[worlds], self._gravity[worlds]
+        dt = self.env.control_dt
+        t = torch.arange(1, FLIGHT_STEPS, device=self.device, dtype=torch.float32)[None, :, None] * dt
+        path = p0[:, None] + v0[:, None] * t + 0.5 * g[:, None] * t**2
+        vel = v0[:, None] + g[:, None] * t
+        dist = (path - (self.home_tray + torch.tensor([0.0, 0.0, self.radius], device=self.device))).norm(dim=-1)
+        dist = torch.where(vel[..., 2] < 0.0, dist, torch.inf)
+        k = dist.argmin(dim=1)
+        rows = torch.arange(len(worlds), device=self.device)
+        hit_ball, hit_vel = path[rows, k], vel[rows, k]
+        incoming = -hit_vel / hit_vel.norm(dim=1, keepdim=True)
+        angle = self.cfg.face * torch.acos(incoming[:, 2].clamp(-1.0, 1.0))
+        horizontal = incoming[:, :2] / incoming[:, :2].norm(dim=1, keepdim=True).clamp(min=1e-9)
+        normal = torch.cat((torch.sin(angle)[:, None] * horizontal, torch.cos(angle)[:, None]), dim=1)
+        hit = hit_ball - self.radius * normal
+        start = self.home.repeat(len(worlds), 1)
+        start[:, 0] = torch.atan2(hit[:, 1], hit[:, 0])
+        self.q_goal[worlds] = self.arm.solve_tray_pose(hit, normal, start)
+        self.touched[worlds] = False
+        self.phase[worlds] = -1
+
+    # --- the step --------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def __call__(self, obs: torch.Tensor | None = None) -> torch.Tensor:
+        env, v = self.env, self.env.scene.views
+        fresh = env.episode_step_t == 0
+        if bool(fresh.any()):
+            self.replan(fresh.nonzero()[:, 0])
+        stage = env.stage_t.long()
+        q = v.arm_q
+        catch = ((self.q_goal - q) / self.step_rad).clamp(-1.0, 1.0)
+
+        first = (stage >= Stage.STABILIZE) & ~self.touched
+        self.hold_z = torch.where(first, v.tray_pos[:, 2], self.hold_z)
+        self.touched |= first
+
+        servo = torch.where((stage == Stage.CATCH)[:, None], self._follow(q), self._servo(stage, q))
+        throw = self._throw(stage, q)
+        servo = torch.where((stage == Stage.THROW_BACK)[:, None], throw, servo)
+        return torch.where(self.touched[:, None], servo, catch)
+
+    def _level_wrist(self, q: torch.Tensor, normal: torch.Tensor | None = None, iterations: int = 20) -> torch.Tensor:
+        """q with joints 5 and 6 (the wrist's roll and pitch) turned so that the tray's normal is ``normal`` (default
+        +z: level); the other joints as given. Damped Newton on the two tilt rows."""
+        q = q.clone()
+        wrist = [4, 5]
+        eye = torch.eye(2, device=self.device)
+        for _ in range(iterations):
+            _, jr, _, rot = self.arm.jacobian(q)
+            frame = rot[:, :, :2].transpose(1, 2)
+            want = rot.new_tensor([0.0, 0.0, 1.0]).expand_as(rot[:, :, 2]) if normal is None else normal
+            err = (frame @ torch.cross(rot[:, :, 2], want, dim=-1)[:, :, None])[:, :, 0]
+            jac = (frame @ jr)[:, :, wrist]
+            q[:, wrist] += torch.linalg.solve(jac + 1e-3 * eye, err[:, :, None])[:, :, 0]
+        return q
+
+    def _plan_carry(self, worlds: torch.Tensor, q: torch.Tensor) -> None:
+        """TB entry of ``worlds``: the carry from ``q`` (their joint positions) to the wind-up pose as a joint-space
+        path that keeps the tray level (the straight joint interpolation, each waypoint levelled by inverse kinematics
+        where it puts the tray, from the waypoint before, its redundancy pulled to the straight path's joints), and its
+        schedule: each segment takes its slowest joint's travel at ``CARRY_SPEED_SHARE`` of the law's top speed, with
+        ramps at the ends (the elbow's swing of about 2.4 rad decides: 4–5 s)."""
+        k = CARRY_WAYPOINTS
+        q0 = q[worlds]
+        span = self.windup - q0
+        up = torch.zeros_like(q0[:, :3])
+        up[:, 2] = 1.0
+        path = [q0]
+        for j in range(1, k + 1):
+            # levelled where the straight path puts the tray, from the waypoint before (no jumps), the redundancy
+            # pulled to the straight path's joints
+            straight = q0 + (j / k) * span
+            pos = self.arm.forward(straight)[2]
+            path.append(self.arm.solve_tray_pose(pos, up, path[-1], iterations=30, q_rest=straight))
+        path = torch.stack(path, dim=1)
+        path[:, 0], path[:, -1] = q0, self.windup  # both ends are level already
+        # each segment takes the time of its slowest joint at the carry's speed: the schedule runs in that time
+        segment = ((path[:, 1:] - path[:, :-1]).abs() / (CARRY_SPEED_SHARE * self.top)).amax(dim=2)
+        cruise = segment.sum(dim=1)
+        knots = torch.cat((torch.zeros_like(cruise)[:, None], segment.cumsum(dim=1)), dim=1) / cruise[:, None]
+        self.carry_path[worlds] = path
+        self.carry_knots[worlds] = knots
+        self.carry_time[worlds] = (cruise + CARRY_RAMP).clamp(min=self.cfg.carry_min_time)
+
+    def _carry_progress(self, t: torch.Tensor) -> torch.Tensor:
+        """The share of the carry's path done at time ``t`` (s): constant speed between half-cosine ramps of
+        ``CARRY_RAMP`` s at the ends."""
+        d, r = self.carry_time, CARRY_RAMP
+        speed = 1.0 / (d - r)
+
+        def ramp(u):  # the area under the rising ramp up to u (< r)
+            return speed * (0.5 * u - r / (2.0 * math.pi) * torch.sin(math.pi * u / r))
+
+        t = t.clamp(min=0.0)
+        mid = speed * (0.5 * r + (t - r))
+        out = torch.where(t < r, ramp(t.clamp(max=r)), mid)
+        out = torch.where(t > d - r, 1.0 - ramp((d - t).clamp(min=0.0, max=r)), out)
+        return out.clamp(0.0, 1.0)
+
+    def _on_path(self, progress: torch.Tensor) -> torch.Tensor:
+        """The joints at ``progress`` (N,) in [0, 1] of each world's carry time along its carry path."""
+        knots = self.carry_knots
+        i = (torch.searchsorted(knots, progress[:, None].contiguous()) - 1)[:, 0].clamp(0, CARRY_WAYPOINTS - 1)
+        rows = torch.arange(progress.shape[0], device=self.device)
+        lo, hi = knots[rows, i], knots[rows, i + 1]
+        frac = ((progress - lo) / (hi - lo).clamp(min=1e-9)).clamp(0.0, 1.0)[:, None]
+        return self.carry_path[rows, i] + frac * (self.carry_path[rows, i + 1] - self.carry_path[rows, i])
+
+    def _throw(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """TB: carry the ball to the release reference's wind-up pose along a levelled joint-space path (joint targets
+        straight from the path, the wrist turned a share of the way to the ball servo's tilt), let it settle, then the
+        reference throw: its action held for its push steps, then zero (the law brakes; the ball is gone)."""
+        env, v, cfg = self.env, self.env.scene.views, self.cfg
+        dt = env.control_dt
+        entering = (stage == Stage.THROW_BACK) & (self.phase < 0)
+        if bool(entering.any()):
+            self._plan_carry(entering.nonzero()[:, 0], q)
+        self.phase = torch.where(entering, CARRY, self.phase)
+        self.phase_step = torch.where(entering, 0, self.phase_step)
+
+        # carry: the joints' targets straight from the path, one step ahead; the wrist (joints 5, 6) turned on top
+        # towards the ball servo's tilt (a waiter's feed-forward of the path's acceleration made it worse: the
+        # levelled path's small kinks)
+        t = self.phase_step.float() * dt
+        ahead = self._on_path(self._carry_progress(t + dt))
+        _, _, tray, rot = self.arm.forward(q)
+        normal = self._tilt(tray + self.radius * rot[:, :, 2], v.tray_vel, v.ball_pos, v.ball_vel)
+        tilted = self._level_wrist(q, normal, iterations=2)
+        target = ahead.clone()
+        target[:, 4:6] = ahead[:, 4:6] + (tilted - q)[:, 4:6]
+        carry = ((target - q) / self.step_rad).clamp(-1.0, 1.0)
+        progress = self._carry_progress(t + dt)
+        # settle: the hover servo at the wind-up pose (the tray there, the ball brought to rest on its centre)
+        windup_tray = self.windup_tray.expand_as(tray)
+        ball_ref = windup_tray + torch.tensor([0.0, 0.0, self.radius], device=self.device)
+        hold_normal = self._tilt(ball_ref, torch.zeros_like(tray), v.ball_pos, v.ball_vel)
+        hold = self._track(q, windup_tray, hold_normal, torch.zeros_like(tray), posture_to=self.windup,
+                           posture_gain=cfg.carry_posture_gain)  # fmt: skip
+        carry = torch.where((self.phase == SETTLE)[:, None], hold, carry)
+
+        settled = (
+            ((q - self.windup).abs().amax(dim=1) < cfg.settle_tolerance)
+            & ((v.ball_vel - v.tray_vel).norm(dim=1) < cfg.settle_ball_speed)
+            & ((v.ball_pos - ball_ref)[:, :2].norm(dim=1) < cfg.settle_ball_offset)
+        )
+        to_settle = (self.phase == CARRY) & (progress >= 1.0)
+        to_push = (self.phase == SETTLE) & settled
+        to_done = (self.phase == PUSH) & (self.phase_step >= self.push_steps)
+        new = torch.where(to_settle, SETTLE, torch.where(to_push, PUSH, torch.where(to_done, DONE, self.phase)))
+        self.phase_step = torch.where(new != self.phase, 0, self.phase_step + 1)
+        self.phase = torch.where(stage == Stage.THROW_BACK, new, self.phase)
+
+        push = self.push_action.expand_as(carry)
+        out = torch.where((self.phase == PUSH)[:, None], push, carry)
+        return torch.where((self.phase == DONE)[:, None], 0.0, out)
+
+    def _tilt(self, ref: torch.Tensor, v_ref: torch.Tensor, pb: torch.Tensor, vb: torch.Tensor) -> torch.Tensor:
+        """The tray normal that makes the ball's wanted horizontal acceleration a* = kp (ref − p) + kd (v_ref − v) by
+        rolling (5/7 g sin θ), at most ``max_tilt``."""
+        cfg = self.cfg
+        g = self._gravity.norm(dim=1)
+        accel = cfg.ball_kp * (ref - pb)[:, :2] + cfg.ball_kd * (v_ref - vb)[:, :2]
+        tilt = accel / (ROLLING * g[:, None])
+        tilt = tilt * torch.clamp(math.sin(cfg.max_tilt) / tilt.norm(dim=1, keepdim=True).clamp(min=1e-9), max=1.0)
+        return torch.cat((tilt, (1.0 - tilt.square().sum(1, keepdim=True)).sqrt()), dim=1)
+
+    def _follow(self, q: torch.Tensor) -> torch.Tensor:
+        """C after the first touch (the ball bounces): the catcher's tracker (``scripted.Tracker``): the tray under
+        the ball's landing point at the touch height, moving with the ball, tilted against the ball's velocity
+        relative to the tray so that rolling slows down."""
+        v, cfg = self.env.scene.views, self.cfg
+        pb, vb, pt, vt = v.ball_pos, v.ball_vel, v.tray_pos, v.tray_vel
+        g = self._gravity[:, 2]
+        dz = pb[:, 2] - (pt[:, 2] + self.radius)
+        disc = vb[:, 2].square() + 2.0 * (-g) * dz.clamp(min=0.0)
+        t_land = torch.where(dz > 0.0, (vb[:, 2] + disc.sqrt()) / (-g), 0.0)
+        land = pb[:, :2] + vb[:, :2] * t_land[:, None]
+        rel = vb[:, :2] - vt[:, :2]
+        speed = rel.norm(dim=1, keepdim=True)
+        tilt = (cfg.follow_tilt_gain * speed).clamp(max=cfg.follow_max_tilt)
+        normal = torch.cat((-torch.sin(tilt) * rel / speed.clamp(min=1e-6), torch.cos(tilt)), dim=1)
+        tray_ref = torch.cat((land, self.hold_z[:, None]), dim=1)
+        v_ref = torch.cat((vb[:, :2], torch.zeros_like(g)[:, None]), dim=1)
+        return self._track(q, tray_ref, normal, v_ref, gain=cfg.follow_gain, posture=False)
+
+    def _servo(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        env, v, cfg = self.env, self.env.scene.views, self.cfg
+        pb, vb = v.ball_pos, v.ball_vel
+        target = env.target_t
+        # the reference of each stage (S: the ball itself, damping only)
+        to_target = target - pb
+        dist = to_target.norm(dim=1, keepdim=True)
+        direction = to_target / dist.clamp(min=1e-9)
+        carrot = pb + direction * dist.clamp(max=cfg.carrot)
+        moving = (stage == Stage.MOVE_TO_TARGET)[:, None]
+        v_ref = torch.where(moving, direction * (cfg.ball_kp * dist).clamp(max=cfg.move_speed), 0.0)
+        ref = pb.clone()
+        ref = torch.where((stage == Stage.HOVER)[:, None], self._hover, ref)
+        ref = torch.where((stage == Stage.MOVE_TO_TARGET)[:, None], carrot, ref)
+        ref = torch.where((stage >= Stage.HOVER_AT_TARGET)[:, None], target, ref)
+        # tray height: where it touched in S and H, under the reference from MT on
+        tray_z = torch.where(stage >= Stage.MOVE_TO_TARGET, ref[:, 2] - self.radius, self.hold_z)
+
+        normal = self._tilt(ref, v_ref, pb, vb)
+        tray_ref = torch.cat((ref[:, :2], tray_z[:, None]), dim=1)
+        return self._track(q, tray_ref, normal, v_ref)
+
+    def _track(self, q: torch.Tensor, tray_ref: torch.Tensor, normal: torch.Tensor, v_ref: torch.Tensor,
+               gain: float | None = None, posture: bool = True, posture_to: torch.Tensor | None = None,
+               posture_gain: float | None = None) -> torch.Tensor:  # fmt: skip
+        """The action that moves the tray frame towards ``tray_ref`` (N, 3), with the feed-forward velocity ``v_ref``
+        (N, 3), and its normal towards ``normal`` (N, 3):
+        joint velocities by a damped pseudo-inverse of the 5-row tray Jacobian plus a null-space pull to the home
+        pose, divided by the law's top joint speed and scaled down together where one would exceed 1."""
+        cfg = self.cfg
+        jp, jr, pos, rot = self.arm.jacobian(q)
+        frame = rot[:, :, :2].transpose(1, 2)
+        omega = (gain or cfg.tilt_gain) * torch.cross(rot[:, :, 2], normal, dim=-1)
+        twist = torch.cat(
+            ((gain or cfg.position_gain) * (tray_ref - pos) + v_ref, (frame @ omega[:, :, None])[:, :, 0]), dim=1
+        )
+        jac = torch.cat((jp, frame @ jr), dim=1)
+        eye5 = torch.eye(5, device=self.device)
+        pinv = jac.transpose(1, 2) @ torch.linalg.inv(jac @ jac.transpose(1, 2) + cfg.damping * eye5)
+        qd = (pinv @ twist[:, :, None])[:, :, 0]
+        action = qd / self.top
+        if not posture:
+            return action.clamp(-1.0, 1.0)
+        null = torch.eye(NUM_JOINTS, device=self.device) - pinv @ jac
+        pull = (posture_gain or cfg.posture_gain) * ((self.home if posture_to is None else posture_to) - q)
+        qd = qd + (null @ pull[:, :, None])[:, :, 0]
+        action = qd / self.top
+        return action / action.abs().amax(dim=1, keepdim=True).clamp(min=1.0)

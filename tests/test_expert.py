@@ -1,0 +1,61 @@
+"""The scripted expert (nonprehensile/expert.py) and its batched kinematics (nonprehensile/kinematics.py): the chain
+against MuJoCo, the inverse kinematics, and the expert's episodes: it catches, and from TB starts it throws the ball
+back with success (the feasibility of the throw-back, kept in CI)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nonprehensile import throws
+from nonprehensile.config import training_config
+from nonprehensile.env import make_env
+from nonprehensile.evaluate import EVAL_SEED_OFFSET, env_config, run_episodes, summarize
+from nonprehensile.expert import Expert
+from nonprehensile.kinematics import ArmKinematics
+from nonprehensile.layout import Stage
+from nonprehensile.robots import IIWA7, IIWA14
+
+
+@pytest.mark.parametrize("robot", [IIWA7, IIWA14], ids=lambda r: r.name)
+def test_kinematics_match_mujoco(robot):
+    arm = ArmKinematics(robot, dtype=torch.float64)
+    q = np.random.default_rng(0).uniform(-1.5, 1.5, (6, 7))
+    jp, jr, pos, rot = arm.jacobian(torch.tensor(q))
+    for i in range(len(q)):
+        p, r = throws.tray_pose(robot, q[i])
+        np.testing.assert_allclose(pos[i].numpy(), p, atol=1e-10)
+        np.testing.assert_allclose(rot[i].numpy(), r, atol=1e-10)
+        np.testing.assert_allclose(jp[i].numpy(), throws.tray_jacobian(robot, q[i]), atol=1e-10)
+
+
+def test_batched_ik_reaches_tray_poses():
+    arm = ArmKinematics(IIWA7, dtype=torch.float64)
+    points = torch.tensor([[0.55, 0.0, 0.9], [0.6, 0.1, 0.85], [0.45, -0.15, 1.0]], dtype=torch.float64)
+    normals = torch.tensor([[0.0, 0.0, 1.0], [0.3, 0.0, 0.954], [-0.2, 0.2, 0.96]], dtype=torch.float64)
+    normals = normals / normals.norm(dim=1, keepdim=True)
+    q = arm.solve_tray_pose(points, normals, torch.tensor([IIWA7.home] * 3, dtype=torch.float64))
+    _, _, pos, rot = arm.forward(q)
+    assert (pos - points).norm(dim=1).max() < 1e-3
+    assert ((rot[:, :, 2] * normals).sum(1) > np.cos(np.radians(0.5))).all()
+
+
+def _episodes(start: Stage, worlds: int, episodes: int, noise: bool = False) -> dict:
+    env = make_env(worlds, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), start, noise))
+    records, _ = run_episodes(env, Expert(env), episodes)
+    return summarize(records, env.control_dt)
+
+
+def test_the_expert_throws_back_from_tb_starts():
+    """The throw-back can succeed: the expert carries the ball from the TB start to its wind-up and throws it, and
+    the balls land well beyond 0.3 m towards the thrower."""
+    s = _episodes(Stage.THROW_BACK, 8, 8)
+    assert s["success"]["count"] >= 6, s["ends"]
+    assert s["throw_back"]["distance_m"]["median"] > 0.35
+
+
+def test_the_expert_catches_and_holds():
+    s = _episodes(Stage.CATCH, 32, 32)
+    assert s["stages"]["S"]["reached"] == 32  # every throw caught
+    assert s["stages"]["H"]["reached"] >= 20, s["ends"]  # and most stabilized (83% of 128 in docs/results.md)
