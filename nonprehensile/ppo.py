@@ -73,6 +73,12 @@ class ActorCritic(nn.Module):
         return self.log_std.clamp(*self.log_std_bounds).exp()
 
     @torch.no_grad()
+    def start_std_(self, std: float) -> None:
+        """Set the action std to ``std`` (within the bounds), e.g. for PPO starting from a distilled actor."""
+        self.log_std.fill_(math.log(std))
+        self.clamp_log_std_()
+
+    @torch.no_grad()
     def clamp_log_std_(self) -> None:
         """Keep the parameter itself inside the bounds (the clamp in ``std`` alone would stop its gradient)."""
         self.log_std.clamp_(*self.log_std_bounds)
@@ -160,6 +166,8 @@ class RolloutStorage:
         self.time_outs = buf()
         self.advantages = buf()
         self.returns = buf()
+        self.teacher_actions = buf(ACTION_DIM)
+        """A teacher's label of each observation, for the behaviour-cloning term (``train --teacher``)."""
         self.std = torch.ones(ACTION_DIM, device=device)
         """The policy std during the rollout (state-independent, so one vector), for the KL."""
         self.step = 0
@@ -252,9 +260,11 @@ class PPO:
 
     # --- learning --------------------------------------------------------------------------------------------
 
-    def update(self, iteration: int) -> dict[str, float]:
+    def update(self, iteration: int, *, value_only: bool = False, bc_coef: float = 0.0) -> dict[str, float]:
         """Epochs × minibatches of PPO on the stored rollout; ``iteration`` (from 0) sets the entropy bonus.
-        Returns the mean losses and the state of the schedules."""
+        ``value_only``: the critic's loss alone (the actor and its std held, the learning rate not adapted: a critic's
+        warm-up). ``bc_coef``: weight of a behaviour-cloning term, the mean squared error of the actor's mean to
+        ``storage.teacher_actions`` (kickstarting). Returns the mean losses and the state of the schedules."""
         cfg, s, policy = self.cfg, self.storage, self.policy
         mean_std = float(policy.std.detach().mean())
         self.entropy_coef = entropy_coefficient(mean_std, iteration, cfg)
@@ -274,9 +284,10 @@ class PPO:
             advantages = (advantages - adv_mean) / (adv_std + 1e-8)
         old_std = s.std
 
+        teacher = s.teacher_actions.flatten(0, 1)
         batch = obs.shape[0]
         mb_size = max(1, batch // cfg.num_minibatches)
-        sums = torch.zeros(5, device=self.device)  # surrogate, value, entropy, kl, clip fraction
+        sums = torch.zeros(6, device=self.device)  # surrogate, value, entropy, kl, clip fraction, behaviour cloning
         done_steps, skipped = 0, 0
         params = list(policy.parameters())
         for _ in range(cfg.num_epochs):
@@ -306,7 +317,13 @@ class PPO:
                     value_loss = torch.max(value_loss, (clipped - returns[idx]).square())
                 value_loss = value_loss.mean()
                 entropy_mean = entropy.mean()
-                loss = surrogate_loss + cfg.value_coef * value_loss - self.entropy_coef * entropy_mean
+                bc_loss = (mean - teacher[idx]).square().mean()
+                if value_only:
+                    loss = cfg.value_coef * value_loss
+                else:
+                    loss = surrogate_loss + cfg.value_coef * value_loss - self.entropy_coef * entropy_mean
+                    if bc_coef > 0.0:
+                        loss = loss + bc_coef * bc_loss
 
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -321,18 +338,18 @@ class PPO:
                     self.optimizer.zero_grad(set_to_none=True)
                     skipped += 1
                     continue
-                if cfg.adaptive_lr and math.isfinite(kl_value):
+                if cfg.adaptive_lr and math.isfinite(kl_value) and not value_only:
                     self._adapt_learning_rate(kl_value)
                 self.optimizer.step()
                 policy.clamp_log_std_()
                 done_steps += 1
                 with torch.no_grad():
                     clip_frac = ((ratio - 1.0).abs() > cfg.clip_ratio).float().mean()
-                    sums += torch.stack((surrogate_loss, value_loss, entropy_mean, kl, clip_frac)).detach()
+                    sums += torch.stack((surrogate_loss, value_loss, entropy_mean, kl, clip_frac, bc_loss)).detach()
 
         self.skipped_updates += skipped
         n = max(done_steps, 1)
-        surrogate_m, value_m, entropy_m, kl_m, clip_m = (sums / n).tolist()
+        surrogate_m, value_m, entropy_m, kl_m, clip_m, bc_m = (sums / n).tolist()
         nonfinite_obs, nonfinite_reward = self.nonfinite.tolist()
         self.nonfinite.zero_()
         s.step = 0
@@ -345,6 +362,8 @@ class PPO:
             "policy/mean_std": float(policy.std.detach().mean()),
             "policy/learning_rate": self.learning_rate,
             "policy/entropy_coef": self.entropy_coef,
+            "loss/behaviour_cloning": bc_m,
+            "policy/bc_coef": bc_coef,
             "robustness/skipped_updates": float(skipped),
             "robustness/nonfinite_obs": nonfinite_obs,
             "robustness/nonfinite_reward": nonfinite_reward,

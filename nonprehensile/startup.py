@@ -116,3 +116,28 @@ def _count_compiles(console) -> None:
 
     counting._counting = True
     module_cls._compile = counting
+
+
+CPU_TORCH_THREADS_ENV = "NONPREHENSILE_TORCH_THREADS"
+"""Environment variable that sets PyTorch's intra-op threads of a CPU run (default 1; ``auto`` leaves PyTorch's own)."""
+
+
+def configure_cpu_threads(device: str) -> int | None:
+    """On the CPU, PyTorch's intra-op threads: one per process unless ``NONPREHENSILE_TORCH_THREADS`` says otherwise.
+    Warp runs the env's kernels on one thread of the process; PyTorch's default pool (one thread per core) then
+    competes with it and with any other process for the same cores: with another busy process on a 2-core machine a
+    training iteration took 9–11 s instead of 0.2 s (docs/performance.md, "CPU threads"). Returns the thread count
+    set, or None (a GPU device, or ``auto``)."""
+    import torch
+
+    if str(device).startswith("cuda"):
+        return None
+    wanted = os.environ.get(CPU_TORCH_THREADS_ENV, "1").strip().lower()
+    if wanted == "auto":
+        return None
+    try:
+        threads = max(1, int(wanted))
+    except ValueError:
+        threads = 1
+    torch.set_num_threads(threads)
+    return threads

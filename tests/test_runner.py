@@ -209,11 +209,11 @@ def test_sigterm_writes_a_checkpoint_and_returns(tmp_path, monkeypatch):
     update = runner.algo.update
     calls = []
 
-    def update_then_terminated(it):
+    def update_then_terminated(it, **kwargs):
         calls.append(it)
         if len(calls) == 2:  # SIGTERM arrives inside the second update: it finishes, then training stops
             os.kill(os.getpid(), signal.SIGTERM)
-        return update(it)
+        return update(it, **kwargs)
 
     monkeypatch.setattr(runner.algo, "update", update_then_terminated)
     result = runner.learn(5)

@@ -18,8 +18,10 @@ from rich.console import Console
 
 from nonprehensile import __version__
 from nonprehensile.config import (
+    TEACHERS,
     TRAINING_MID_TASK_SHARE,
     ConfigError,
+    DistillConfig,
     EnvConfig,
     NetworkSpec,
     NonprehensileError,
@@ -32,7 +34,7 @@ from nonprehensile.config import (
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
 from nonprehensile.memory import OutOfMemoryError, check_worlds_fit, rollout_bytes_per_world
-from nonprehensile.startup import announce_compile
+from nonprehensile.startup import announce_compile, configure_cpu_threads
 from nonprehensile.train.checkpoint import (
     CheckpointError,
     check_compatible,
@@ -77,7 +79,9 @@ def cuda_missing() -> str | None:
 
 def resolve_device(device: str | None, local_rank: int = 0) -> str:
     """``cpu`` or ``cuda:N``; None picks ``cuda:<local_rank>`` where Warp and PyTorch both see a CUDA device, else
-    the CPU, and ``cuda`` alone means ``cuda:<local_rank>`` (the GPU torchrun gives the rank; 0 without it)."""
+    the CPU, and ``cuda`` alone means ``cuda:<local_rank>`` (the GPU torchrun gives the rank; 0 without it). The CPU
+    also gets its PyTorch threads set (``startup.configure_cpu_threads``: one per process unless asked otherwise),
+    since every command that runs the env resolves its device here."""
     import warp as wp
 
     why = cuda_missing()
@@ -85,6 +89,7 @@ def resolve_device(device: str | None, local_rank: int = 0) -> str:
         device = "cuda" if why is None else "cpu"
     d = device.strip().lower()
     if d == "cpu":
+        configure_cpu_threads("cpu")
         return "cpu"
     m = _DEVICE_RE.fullmatch(d)
     if m is None:
@@ -167,6 +172,9 @@ class _RunPlan:
     ckpt_path: Path | None
     overrides: tuple[str, ...] = ()
     """Every ``--set`` of the run: a resumed run's own, then this launch's."""
+    teacher: str | None = None
+    """``--teacher``: the scripted teacher distilled into the actor before PPO (a resumed run's own)."""
+    distill_cfg: DistillConfig | None = None
 
     @property
     def robot(self) -> str:
@@ -187,6 +195,7 @@ def train(
     mid_task_share: float | None = None,
     overrides: tuple[str, ...] = (),
     ppo_cfg: PPOConfig | None = None,
+    teacher: str | None = None,
     console: Console | None = None,
     err_console: Console | None = None,
     env_factory=None,
@@ -220,7 +229,8 @@ def train(
             plan = dist.run_on_main(
                 lambda: _plan_run(iterations=iterations, seed=seed, run_name=run_name, resume=resume,
                                   log_root=log_root, save_interval=save_interval, ppo_cfg=ppo_cfg,
-                                  mid_task_share=mid_task_share, overrides=overrides, robot=robot, envs=envs)
+                                  mid_task_share=mid_task_share, overrides=overrides, robot=robot, envs=envs,
+                                  teacher=teacher)
             )  # fmt: skip
             asked = device  # Warp starts only now, after the checks that need none
             device = resolve_device(device, dist.local_rank)
@@ -234,7 +244,7 @@ def train(
             check_worlds_fit(envs, device, extra_bytes_per_world=rollout_bytes_per_world(plan.ppo_cfg.steps_per_env))
             run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
                         "robot": plan.robot, "ranks": dist.world_size, "mid_task_share": plan.env_cfg.mid_task_share,
-                        "overrides": list(plan.overrides)}  # fmt: skip
+                        "overrides": list(plan.overrides), "teacher": plan.teacher}  # fmt: skip
             changes = _resume_changes(plan, run_info) if plan.ckpt is not None else {}
 
             def take_folder() -> None:
@@ -255,7 +265,8 @@ def train(
             env = make_env(envs, device, rank_seed + plan.done_iterations, plan.env_cfg)
             try:
                 runner = Runner(env, plan.ppo_cfg, plan.runner_cfg, plan.run_dir, run_info=run_info,
-                                env_config=plan.env_cfg, console=console, dist=dist)  # fmt: skip
+                                env_config=plan.env_cfg, console=console, dist=dist, teacher=plan.teacher,
+                                distill_cfg=plan.distill_cfg)  # fmt: skip
                 if plan.ckpt is not None:
                     runner.load(plan.ckpt, restore_rng=dist.is_main)
                     runner.target_iterations = plan.target
@@ -294,13 +305,14 @@ def check_train(
     mid_task_share: float | None = None,
     overrides: tuple[str, ...] = (),
     ppo_cfg: PPOConfig | None = None,
+    teacher: str | None = None,
 ) -> None:
     """The checks of ``train`` that need neither Warp nor the other ranks, writing nothing: ``--gpus`` runs them
     before it starts torchrun, so that a bad flag is one line rather than a failure report of every process."""
     _check_flags(envs, iterations, save_interval, robot, device, run_name, Distributed())
     _plan_run(iterations=iterations, seed=seed, run_name=run_name, resume=resume, log_root=log_root,
               save_interval=save_interval, ppo_cfg=ppo_cfg, mid_task_share=mid_task_share, overrides=overrides,
-              robot=robot, envs=envs)  # fmt: skip
+              robot=robot, envs=envs, teacher=teacher)  # fmt: skip
 
 
 def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist: Distributed) -> None:
@@ -328,8 +340,9 @@ def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist:
 
 
 def _plan_run(
-    *, iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share, overrides, robot, envs
-) -> _RunPlan:
+    *, iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share, overrides, robot, envs,
+    teacher=None,
+) -> _RunPlan:  # fmt: skip
     """The run folder, the checkpoint to resume and the configs; raises before anything is written. A new run: the
     defaults (``training_config`` for ``robot``) with the flags. A resumed run: the checkpoint's configs with the
     flags given now (``--robot`` only if it is the run's). ``overrides``: ``--set section.field=value`` strings for
@@ -357,10 +370,21 @@ def _plan_run(
         robot = trained_robot
         seed = seed if seed is not None else int(run.get("seed", 1))
         envs = envs if envs is not None else (int(run["num_envs"]) if run.get("num_envs") else None)
+        trained_teacher = (ckpt.get("distill") or {}).get("teacher")
+        if teacher is not None and teacher != trained_teacher:
+            was = f"with the teacher {trained_teacher}" if trained_teacher else "without a teacher (pure PPO)"
+            raise TrainSetupError(f"--teacher {teacher}: {ckpt_path} was trained {was}, and a resumed run keeps it")
+        teacher = trained_teacher
     else:
         done_iterations, target = 0, iterations
+    if teacher is not None and teacher not in TEACHERS:
+        raise TrainSetupError(f"--teacher {teacher!r}: use {' or '.join(TEACHERS)}")
     try:
-        sets = parse_overrides(overrides, ("ppo", "runner", "env"))
+        sets = parse_overrides(overrides, ("ppo", "runner", "env", "distill"))
+        if sets.get("distill") and teacher is None:
+            raise ConfigError("--set distill.…: only a run with --teacher distills")
+        distill_base = config_from_dict(DistillConfig, ((ckpt or {}).get("distill") or {}).get("config") or {})
+        distill_cfg = apply_overrides(distill_base, "distill", sets.get("distill", [])) if teacher else None
         if ckpt is None:
             ppo_cfg = apply_overrides(ppo_cfg or PPOConfig(), "ppo", sets.get("ppo", []))
             runner_base = RunnerConfig()
@@ -415,6 +439,8 @@ def _plan_run(
         ckpt=ckpt,
         ckpt_path=ckpt_path,
         overrides=(*(run.get("overrides") or ()), *overrides),
+        teacher=teacher,
+        distill_cfg=distill_cfg,
     )
 
 
@@ -491,6 +517,7 @@ def _write_run_config(runner: Runner, resumed_from: Path | None, changes: dict, 
             "network": runner.algo.spec.to_dict(),
             "ppo": asdict(runner.ppo_cfg),
             "runner": asdict(runner.cfg),
+            "distill": asdict(runner.distill_cfg) if runner.teacher else None,
             "env": asdict(env_cfg) if dataclasses.is_dataclass(env_cfg) else None,
             "versions": {"nonprehensile": __version__, "torch": torch.__version__, "python": sys.version.split()[0]},
         }

@@ -14,7 +14,7 @@ import torch
 from rich.console import Console
 
 from nonprehensile import __version__
-from nonprehensile.config import PPOConfig, RunnerConfig
+from nonprehensile.config import DistillConfig, PPOConfig, RunnerConfig
 from nonprehensile.distributed import Distributed, merge_rank_stats
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.ppo import PPO
@@ -28,6 +28,7 @@ from nonprehensile.train.checkpoint import (
     save_atomic,
     set_rng_state,
 )
+from nonprehensile.train.distill import Distiller, bc_coefficient, make_teacher
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
@@ -63,6 +64,8 @@ class Runner:
         env_config=None,
         console: Console | None = None,
         dist: Distributed | None = None,
+        teacher: str | None = None,
+        distill_cfg: DistillConfig | None = None,
     ):
         self.env = env
         self.device = torch.device(env.device)
@@ -80,6 +83,29 @@ class Runner:
         self.target_iterations = runner_cfg.num_iterations
         self.env_steps = 0
         self.resumed = False
+        self.teacher = teacher
+        """``train --teacher``: the scripted teacher distilled into the actor first, then kickstarting PPO."""
+        self.distill_cfg = distill_cfg or DistillConfig()
+        self.distiller = None
+        if teacher is not None:
+            self.distiller = Distiller(self.distill_cfg, make_teacher(teacher, env), self.algo.policy.actor,
+                                       env.num_envs, self.device)  # fmt: skip
+
+    def phase(self, iteration: int) -> str:
+        """What iteration ``iteration`` (from 0) does: "distill", "critic" (PPO's critic warm-up) or "ppo"."""
+        if self.distiller is None:
+            return "ppo"
+        cfg = self.distill_cfg
+        if iteration < cfg.iterations:
+            return "distill"
+        return "critic" if iteration < cfg.iterations + cfg.critic_warmup_iterations else "ppo"
+
+    def bc_coef(self, iteration: int) -> float:
+        """The behaviour-cloning weight of PPO iteration ``iteration`` (0 without a teacher)."""
+        if self.distiller is None:
+            return 0.0
+        cfg = self.distill_cfg
+        return bc_coefficient(cfg, iteration - cfg.iterations - cfg.critic_warmup_iterations)
 
     @property
     def checkpoint_dir(self) -> Path:
@@ -101,6 +127,17 @@ class Runner:
             "ppo_config": asdict(self.ppo_cfg),
             "runner_config": asdict(self.cfg),
             **({"env_config": asdict(self.env_config)} if self.env_config is not None else {}),
+            **(
+                {
+                    "distill": {
+                        "teacher": self.teacher,
+                        "config": asdict(self.distill_cfg),
+                        **self.distiller.state_dict(),
+                    }
+                }
+                if self.distiller is not None
+                else {}
+            ),  # fmt: skip
             "run": self.run_info,
             "rng": rng_state(),
             "saved_at": datetime.now().isoformat(timespec="seconds"),
@@ -130,6 +167,8 @@ class Runner:
         self.target_iterations = int(ckpt.get("target_iterations", self.target_iterations))
         self.env_steps = int(ckpt.get("env_steps", 0))
         self.resumed = True
+        if self.distiller is not None and "distill" in ckpt:
+            self.distiller.load_state_dict(ckpt["distill"])
         if restore_rng:
             set_rng_state(ckpt["rng"])
 
@@ -163,19 +202,33 @@ class Runner:
                 obs = env.reset()
                 for it in range(start, self.target_iterations):
                     t0 = time.perf_counter()
+                    phase, bc = self.phase(it), self.bc_coef(it)
+                    if phase != "distill" and self.phase(it - 1) == "distill":
+                        algo.policy.start_std_(self.distill_cfg.ppo_init_std)  # PPO from the student, narrow
                     algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
                     with torch.inference_mode():
                         for step in range(steps):
+                            if phase == "distill":
+                                obs, reward, done, time_out, info = env.step(self.distiller.act(obs, it))
+                                episode.step(reward, done, info)
+                                continue
+                            if bc > 0.0:  # the teacher's label of the observation the policy acts on
+                                algo.storage.teacher_actions[step].copy_(self.distiller.label(obs))
                             actions = algo.act(obs)
                             obs, reward, done, time_out, info = env.step(actions)
                             algo.record(reward, done, time_out, info.get("final_obs"))
                             episode.step(algo.storage.rewards[step], done, info)
-                        algo.compute_returns(obs)
+                        if phase != "distill":
+                            algo.compute_returns(obs)
                     if self.device.type == "cuda":
                         torch.cuda.synchronize(self.device)  # once per iteration, for honest timings
                     t1 = time.perf_counter()
                     with defer_sigint():  # an interrupt here saves after the update and its count
-                        losses = algo.update(it)
+                        if phase == "distill":
+                            losses = self.distiller.update(it, dist)
+                        else:
+                            losses = algo.update(it, value_only=phase == "critic", bc_coef=bc)
+                        losses["train/phase"] = float(("distill", "critic", "ppo").index(phase))
                         self.iteration = it + 1
                         self.env_steps += steps * total_envs
                     t2 = time.perf_counter()

@@ -1,0 +1,94 @@
+"""train --teacher: DAgger distillation into the actor, then PPO kickstarted from it (nonprehensile/train/distill.py),
+on the toy env of test_runner, whose best action is known (``ToyReachEnv.desired``): a teacher that knows it."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (a fixture)
+
+from nonprehensile.config import ConfigError, DistillConfig, RunnerConfig
+from nonprehensile.train import Runner, read_checkpoint
+from nonprehensile.train import runner as runner_module
+from nonprehensile.train.distill import bc_coefficient
+
+
+class ToyTeacher:
+    def __init__(self, env: ToyReachEnv):
+        self.env, self.calls = env, 0
+
+    def __call__(self, obs):
+        self.calls += 1
+        return self.env.desired().clamp(-1.0, 1.0)
+
+
+CFG = DistillConfig(iterations=12, beta_iterations=4, buffer_size=2048, batch_size=256, updates_per_iteration=30,
+                    critic_warmup_iterations=2, ppo_init_std=0.1, bc_coef=1.0, bc_anneal_iterations=3)  # fmt: skip
+
+
+def make(tmp_path, monkeypatch, cfg: DistillConfig = CFG) -> Runner:
+    monkeypatch.setattr(runner_module, "make_teacher", lambda name, env: ToyTeacher(env))
+    torch.manual_seed(0)
+    env = ToyReachEnv(32, seed=0)
+    return Runner(env, SMALL, RunnerConfig(num_iterations=2, save_interval=100), tmp_path / "run", console=None,
+                  teacher="expert", distill_cfg=cfg)  # fmt: skip
+
+
+def _imitation_error(runner: Runner) -> float:
+    env = runner.env
+    obs = env.reset()
+    with torch.no_grad():
+        return float((runner.algo.policy.actor(obs) - env.desired()).square().mean())
+
+
+def test_distillation_teaches_the_actor_the_teachers_actions(tmp_path, monkeypatch):
+    runner = make(tmp_path, monkeypatch)
+    before = _imitation_error(runner)
+    result = runner.learn(CFG.iterations)
+    after = _imitation_error(runner)
+    assert after < 0.1 * before, (before, after)
+    labelled = CFG.iterations * SMALL.steps_per_env * runner.env.num_envs
+    assert result.stats["distill/beta"] == 0.0 and result.stats["distill/buffer"] == min(labelled, CFG.buffer_size)
+    # the student acted: β fell to 0, and the teacher labelled every step
+    assert runner.distiller.teacher.calls == CFG.iterations * SMALL.steps_per_env
+
+
+def test_the_phases_and_the_switch_to_ppo(tmp_path, monkeypatch):
+    runner = make(tmp_path, monkeypatch)
+    phases = [runner.phase(i) for i in range(CFG.iterations + CFG.critic_warmup_iterations + 2)]
+    assert phases == ["distill"] * 12 + ["critic"] * 2 + ["ppo"] * 2
+    runner.learn(CFG.iterations + 1)  # one critic iteration: the std is set, the actor held
+    assert runner.algo.policy.std.mean().item() == pytest.approx(CFG.ppo_init_std, rel=1e-5)
+    held = [p.detach().clone() for p in runner.algo.policy.actor.parameters()]
+    runner.learn(CFG.iterations + 2)
+    for p, q in zip(runner.algo.policy.actor.parameters(), held, strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    result = runner.learn(CFG.iterations + 4)  # PPO with the behaviour-cloning term
+    assert result.stats["policy/bc_coef"] > 0.0 and math.isfinite(result.stats["loss/behaviour_cloning"])
+    ckpt = read_checkpoint(result.checkpoint)
+    assert ckpt["distill"]["teacher"] == "expert" and ckpt["distill"]["config"]["iterations"] == CFG.iterations
+
+
+def test_resume_goes_on_across_the_switch(tmp_path, monkeypatch):
+    first = make(tmp_path, monkeypatch)
+    result = first.learn(CFG.iterations - 1)
+    again = make(tmp_path / "again", monkeypatch)
+    again.load(result.checkpoint)
+    assert again.iteration == CFG.iterations - 1
+    assert again.distiller.optimizer.state_dict()["state"]  # the student's optimizer came back
+    out = again.learn(CFG.iterations + 1)
+    assert out.iteration == CFG.iterations + 1 and out.stats["train/phase"] == 1.0  # now warming the critic
+
+
+def test_bc_coefficient_anneals_to_zero():
+    cfg = DistillConfig(bc_coef=2.0, bc_anneal_iterations=4)
+    assert [bc_coefficient(cfg, i) for i in range(-1, 6)] == [2.0, 2.0, 1.5, 1.0, 0.5, 0.0, 0.0]
+
+
+def test_distill_config_checks_itself():
+    with pytest.raises(ConfigError, match="distill.batch_size"):
+        DistillConfig(batch_size=0)
+    with pytest.raises(ConfigError, match="distill.ppo_init_std"):
+        DistillConfig(ppo_init_std=0.0)
