@@ -45,10 +45,16 @@ CARRY, SETTLE, PUSH, DONE = 0, 1, 2, 3
 """The phases of the expert's TB."""
 CARRY_WAYPOINTS = 32
 """Levelled waypoints of the TB carry's joint-space path."""
-CARRY_SPEED_SHARE = 0.7
+CARRY_SPEED_SHARE = 0.85
 """The TB carry moves each joint at most at this share of the law's top speed (0.9 outran the ball servo)."""
 """The TB carry moves each joint at most at this share of the law's top speed."""
 CARRY_RAMP = 0.5
+CARRY_SETTLE_TIME = 0.15
+"""The TB carry's last approach to the wind-up pose converges with this time constant, s."""
+CARRY_LOOKAHEAD = 2
+"""The TB carry pursues the path's waypoint this many beyond the nearest."""
+CARRY_ARRIVED = 0.02
+"""The TB carry ends this close to the wind-up pose, in seconds of the slowest joint at top speed."""
 """Length of the TB carry's speed ramps at its start and end, s."""
 
 
@@ -86,6 +92,8 @@ class ExpertConfig:
     """TB: the shortest carry to the wind-up pose, s."""
     settle_tolerance: float = 0.05
     """TB: the push starts once every joint is this close to the wind-up pose, rad, …"""
+    settle_joint_speed: float = 0.1
+    """… every joint this slow, rad/s (the reference throw starts from rest), …"""
     settle_ball_speed: float = 0.1
     """… and the ball this slow relative to the tray, m/s, …"""
     settle_ball_offset: float = 0.03
@@ -108,6 +116,7 @@ class ExpertConfig:
             "settle_tolerance",
             "settle_ball_speed",
             "settle_ball_offset",
+            "settle_joint_speed",
         ):
             if not getattr(self, name) > 0.0:
                 raise ConfigError(f"expert.{name}: must be > 0, got {getattr(self, name)}")
@@ -284,18 +293,30 @@ class Expert:
         self.phase = torch.where(entering, CARRY, self.phase)
         self.phase_step = torch.where(entering, 0, self.phase_step)
 
-        # carry: the joints' targets straight from the path, one step ahead; the wrist (joints 5, 6) turned on top
-        # towards the ball servo's tilt (a waiter's feed-forward of the path's acceleration made it worse: the
-        # levelled path's small kinks)
-        t = self.phase_step.float() * dt
-        ahead = self._on_path(self._carry_progress(t + dt))
+        # carry: pursue the path from where the arm is (a function of the state, so that a student can clone it):
+        # towards the waypoint a few ahead of the nearest one, the slowest joint at the carry's speed, slowing down
+        # near the wind-up and speeding up from the last action no faster than the ramp allows; the wrist (joints 5,
+        # 6) turned on top
+        # towards the ball servo's tilt
+        path, top = self.carry_path, self.top
+        away = ((path - q[:, None]) / top).abs().amax(dim=2)  # (N, K + 1): seconds at top speed to each waypoint
+        nearest = away.argmin(dim=1)
+        rows = torch.arange(q.shape[0], device=self.device)
+        goal = path[rows, (nearest + CARRY_LOOKAHEAD).clamp(max=CARRY_WAYPOINTS)]
+        step = goal - q
+        needs = (step / top).abs().amax(dim=1, keepdim=True).clamp(min=1e-9)  # s at top speed
+        remaining = ((self.windup - q) / top).abs().amax(dim=1, keepdim=True)
+        moving = v.action.abs().amax(dim=1, keepdim=True)  # the last action (the observation has it)
+        share = torch.minimum(torch.full_like(moving, CARRY_SPEED_SHARE), moving + CARRY_SPEED_SHARE * dt / CARRY_RAMP)
+        share = torch.minimum(share, remaining / CARRY_SETTLE_TIME)  # near the end: converge with that time constant
+        qd = step / needs * share  # rad/s: the slowest joint at share x its top speed
         _, _, tray, rot = self.arm.forward(q)
         normal = self._tilt(tray + self.radius * rot[:, :, 2], v.tray_vel, v.ball_pos, v.ball_vel)
         tilted = self._level_wrist(q, normal, iterations=2)
-        target = ahead.clone()
-        target[:, 4:6] = ahead[:, 4:6] + (tilted - q)[:, 4:6]
-        carry = ((target - q) / self.step_rad).clamp(-1.0, 1.0)
-        progress = self._carry_progress(t + dt)
+        qd[:, 4:6] = qd[:, 4:6] + cfg.tilt_gain * (tilted - q)[:, 4:6]
+        # the law settles at a joint speed of a x its top speed under an action a
+        carry = (qd / top).clamp(-1.0, 1.0)
+        arrived = (nearest == CARRY_WAYPOINTS) | (remaining[:, 0] < CARRY_ARRIVED)
         # settle: the hover servo at the wind-up pose (the tray there, the ball brought to rest on its centre)
         windup_tray = self.windup_tray.expand_as(tray)
         ball_ref = windup_tray + torch.tensor([0.0, 0.0, self.radius], device=self.device)
@@ -306,10 +327,11 @@ class Expert:
 
         settled = (
             ((q - self.windup).abs().amax(dim=1) < cfg.settle_tolerance)
+            & (v.arm_qd.abs().amax(dim=1) < cfg.settle_joint_speed)
             & ((v.ball_vel - v.tray_vel).norm(dim=1) < cfg.settle_ball_speed)
             & ((v.ball_pos - ball_ref)[:, :2].norm(dim=1) < cfg.settle_ball_offset)
         )
-        to_settle = (self.phase == CARRY) & (progress >= 1.0)
+        to_settle = (self.phase == CARRY) & arrived
         to_push = (self.phase == SETTLE) & settled
         to_done = (self.phase == PUSH) & (self.phase_step >= self.push_steps)
         new = torch.where(to_settle, SETTLE, torch.where(to_push, PUSH, torch.where(to_done, DONE, self.phase)))
