@@ -20,8 +20,10 @@ What it does, stage by stage (the method and numbers of ``docs/results.md``, "Th
 - **TB**: carry the ball to the release reference's wind-up pose, let it settle, then the reference throw (one action
   held for some steps, found in the simulator by ``examples/release_reference.py``; ``_throw``).
 
-From H on the servo is a function of what the observation holds (hover point, target, ball, tray and joint
-states, the stage), so a student network can clone it; C and S depend on the throw's plan and the first touch.
+From H to HT the servo is a function of what the observation holds (hover point, target, ball, tray and joint
+states, the stage), so a student network can clone it; TB's carry pursues a path planned from the pose TB began in
+(close to a function of the state), its push is open loop from rest; C and S depend on the throw's plan and the
+first touch.
 """
 
 from __future__ import annotations
@@ -46,16 +48,15 @@ CARRY, SETTLE, PUSH, DONE = 0, 1, 2, 3
 CARRY_WAYPOINTS = 32
 """Levelled waypoints of the TB carry's joint-space path."""
 CARRY_SPEED_SHARE = 0.85
-"""The TB carry moves each joint at most at this share of the law's top speed (0.9 outran the ball servo)."""
-"""The TB carry moves each joint at most at this share of the law's top speed."""
+"""The TB carry moves its slowest joint at this share of the law's top speed."""
 CARRY_RAMP = 0.5
+"""The TB carry speeds up from rest to its speed in this time at the least, s."""
 CARRY_SETTLE_TIME = 0.15
 """The TB carry's last approach to the wind-up pose converges with this time constant, s."""
 CARRY_LOOKAHEAD = 2
 """The TB carry pursues the path's waypoint this many beyond the nearest."""
 CARRY_ARRIVED = 0.02
 """The TB carry ends this close to the wind-up pose, in seconds of the slowest joint at top speed."""
-"""Length of the TB carry's speed ramps at its start and end, s."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,8 +89,6 @@ class ExpertConfig:
     """C after the first touch: largest tilt against the ball's relative velocity, rad."""
     carry_posture_gain: float = 6.0
     """TB carry: pull of the redundant joints (elbow swivel, tray yaw) towards the carry path's, 1/s."""
-    carry_min_time: float = 0.6
-    """TB: the shortest carry to the wind-up pose, s."""
     settle_tolerance: float = 0.05
     """TB: the push starts once every joint is this close to the wind-up pose, rad, …"""
     settle_joint_speed: float = 0.1
@@ -111,7 +110,6 @@ class ExpertConfig:
             "carrot",
             "move_speed",
             "damping",
-            "carry_min_time",
             "carry_posture_gain",
             "settle_tolerance",
             "settle_ball_speed",
@@ -163,10 +161,6 @@ class Expert:
         self.carry_path = self.home.repeat(n, CARRY_WAYPOINTS + 1, 1)
         """TB: the carry's levelled joint-space waypoints, (N, CARRY_WAYPOINTS + 1, 7)."""
         self.windup_tray = self.arm.forward(self.windup[None])[2][0]
-        self.carry_knots = torch.linspace(0.0, 1.0, CARRY_WAYPOINTS + 1, device=dev).repeat(n, 1)
-        """TB: the share of the carry's time at which it passes each waypoint."""
-        self.carry_time = torch.ones(n, device=dev)
-        """TB: the carry's duration, s."""
 
     # --- C: the catch plan -----------------------------------------------------------------------------------
 
@@ -232,9 +226,8 @@ class Expert:
     def _plan_carry(self, worlds: torch.Tensor, q: torch.Tensor) -> None:
         """TB entry of ``worlds``: the carry from ``q`` (their joint positions) to the wind-up pose as a joint-space
         path that keeps the tray level (the straight joint interpolation, each waypoint levelled by inverse kinematics
-        where it puts the tray, from the waypoint before, its redundancy pulled to the straight path's joints), and its
-        schedule: each segment takes its slowest joint's travel at ``CARRY_SPEED_SHARE`` of the law's top speed, with
-        ramps at the ends (the elbow's swing of about 2.4 rad decides: 4–5 s)."""
+        where it puts the tray, from the waypoint before, its redundancy pulled to the straight path's joints). The
+        carry pursues it from wherever the arm is (``_throw``); the elbow's swing of about 2.4 rad makes it 4–5 s."""
         k = CARRY_WAYPOINTS
         q0 = q[worlds]
         span = self.windup - q0
@@ -249,42 +242,13 @@ class Expert:
             path.append(self.arm.solve_tray_pose(pos, up, path[-1], iterations=30, q_rest=straight))
         path = torch.stack(path, dim=1)
         path[:, 0], path[:, -1] = q0, self.windup  # both ends are level already
-        # each segment takes the time of its slowest joint at the carry's speed: the schedule runs in that time
-        segment = ((path[:, 1:] - path[:, :-1]).abs() / (CARRY_SPEED_SHARE * self.top)).amax(dim=2)
-        cruise = segment.sum(dim=1)
-        knots = torch.cat((torch.zeros_like(cruise)[:, None], segment.cumsum(dim=1)), dim=1) / cruise[:, None]
         self.carry_path[worlds] = path
-        self.carry_knots[worlds] = knots
-        self.carry_time[worlds] = (cruise + CARRY_RAMP).clamp(min=self.cfg.carry_min_time)
-
-    def _carry_progress(self, t: torch.Tensor) -> torch.Tensor:
-        """The share of the carry's path done at time ``t`` (s): constant speed between half-cosine ramps of
-        ``CARRY_RAMP`` s at the ends."""
-        d, r = self.carry_time, CARRY_RAMP
-        speed = 1.0 / (d - r)
-
-        def ramp(u):  # the area under the rising ramp up to u (< r)
-            return speed * (0.5 * u - r / (2.0 * math.pi) * torch.sin(math.pi * u / r))
-
-        t = t.clamp(min=0.0)
-        mid = speed * (0.5 * r + (t - r))
-        out = torch.where(t < r, ramp(t.clamp(max=r)), mid)
-        out = torch.where(t > d - r, 1.0 - ramp((d - t).clamp(min=0.0, max=r)), out)
-        return out.clamp(0.0, 1.0)
-
-    def _on_path(self, progress: torch.Tensor) -> torch.Tensor:
-        """The joints at ``progress`` (N,) in [0, 1] of each world's carry time along its carry path."""
-        knots = self.carry_knots
-        i = (torch.searchsorted(knots, progress[:, None].contiguous()) - 1)[:, 0].clamp(0, CARRY_WAYPOINTS - 1)
-        rows = torch.arange(progress.shape[0], device=self.device)
-        lo, hi = knots[rows, i], knots[rows, i + 1]
-        frac = ((progress - lo) / (hi - lo).clamp(min=1e-9)).clamp(0.0, 1.0)[:, None]
-        return self.carry_path[rows, i] + frac * (self.carry_path[rows, i + 1] - self.carry_path[rows, i])
 
     def _throw(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        """TB: carry the ball to the release reference's wind-up pose along a levelled joint-space path (joint targets
-        straight from the path, the wrist turned a share of the way to the ball servo's tilt), let it settle, then the
-        reference throw: its action held for its push steps, then zero (the law brakes; the ball is gone)."""
+        """TB: carry the ball to the release reference's wind-up pose along a levelled joint-space path (pursued from
+        where the arm is, the wrist turned towards the ball servo's tilt), let arm and ball settle there under the
+        hover servo, then the reference throw: its action held for its push steps, then zero (the law brakes; the
+        ball is gone)."""
         env, v, cfg = self.env, self.env.scene.views, self.cfg
         dt = env.control_dt
         entering = (stage == Stage.THROW_BACK) & (self.phase < 0)
@@ -296,8 +260,7 @@ class Expert:
         # carry: pursue the path from where the arm is (a function of the state, so that a student can clone it):
         # towards the waypoint a few ahead of the nearest one, the slowest joint at the carry's speed, slowing down
         # near the wind-up and speeding up from the last action no faster than the ramp allows; the wrist (joints 5,
-        # 6) turned on top
-        # towards the ball servo's tilt
+        # 6) turned on top towards the ball servo's tilt
         path, top = self.carry_path, self.top
         away = ((path - q[:, None]) / top).abs().amax(dim=2)  # (N, K + 1): seconds at top speed to each waypoint
         nearest = away.argmin(dim=1)
