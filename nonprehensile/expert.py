@@ -55,6 +55,10 @@ CARRY_SETTLE_TIME = 0.15
 """The TB carry's last approach to the wind-up pose converges with this time constant, s."""
 CARRY_LOOKAHEAD = 2
 """The TB carry pursues the path's waypoint this many beyond the nearest."""
+PUSH_CHECK_STEPS = 15
+"""After this many steps of the push the arm must be following it (else the push is given up)."""
+PUSH_FOLLOW_SHARE = 0.5
+"""… at least this share of the push's joint speeds."""
 CARRY_ARRIVED = 0.02
 """The TB carry ends this close to the wind-up pose, in seconds of the slowest joint at top speed."""
 
@@ -297,9 +301,16 @@ class Expert:
         to_settle = (self.phase == CARRY) & arrived
         to_push = (self.phase == SETTLE) & settled
         to_done = (self.phase == PUSH) & (self.phase_step >= self.push_steps)
+        # a push the arm does not follow (a student acting: the labels stay a function of the state) is given up,
+        # the ball settled again and the throw retried; so is a throw whose ball is still on the tray after it
+        along = ((v.arm_qd / top) * self.push_action).sum(dim=1) / self.push_action.square().sum()
+        aborted = (self.phase == PUSH) & (self.phase_step >= PUSH_CHECK_STEPS) & (along < PUSH_FOLLOW_SHARE)
         new = torch.where(to_settle, SETTLE, torch.where(to_push, PUSH, torch.where(to_done, DONE, self.phase)))
+        new = torch.where(aborted, SETTLE, new)
         self.phase_step = torch.where(new != self.phase, 0, self.phase_step + 1)
         self.phase = torch.where(stage == Stage.THROW_BACK, new, self.phase)
+        retry = (self.phase == DONE) & (self.phase_step >= PUSH_CHECK_STEPS)
+        self.phase = torch.where(retry, -1, self.phase)  # planned again from here at the next call
 
         push = self.push_action.expand_as(carry)
         out = torch.where((self.phase == PUSH)[:, None], push, carry)
