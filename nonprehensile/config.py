@@ -755,20 +755,25 @@ class DistillConfig(_Checked):
     critic learns first with the actor held, the action std starts low, and a behaviour-cloning term on the
     teacher's labels is annealed away (nonprehensile/train/distill.py)."""
 
-    iterations: int = 300
-    """Iterations of distillation (each one rollout of ``ppo.steps_per_env`` steps and ``updates_per_iteration``
-    gradient steps); PPO takes over after them."""
-    beta_iterations: int = 100
-    """The teacher's share β of the executed actions decays linearly from 1 to 0 over these first iterations (DAgger:
-    plain cloning of the teacher's own rollouts compounds the student's errors)."""
+    iterations: int = 192
+    """Iterations of distillation (each one rollout of ``ppo.steps_per_env`` steps); PPO takes over after them."""
+    round_iterations: int = 32
+    """Iterations of one DAgger round: the worlds run with the round's β, every step labelled, then the student is fit
+    to everything labelled so far (``updates_per_round`` Adam steps)."""
+    beta_rounds: int = 4
+    """The teacher's share β of the executed actions halves each round (1, 1/2, 1/4, …) and is 0 from this round on
+    (DAgger: plain cloning of the teacher's own rollouts compounds the student's errors)."""
     buffer_size: int = 1_000_000
     """The labelled observations kept for the regression, the most recent ones (per rank)."""
-    batch_size: int = 2048
+    batch_size: int = 512
     """Samples of one distillation gradient step."""
-    updates_per_iteration: int = 20
-    """Adam steps on the buffer per distillation iteration."""
+    updates_per_round: int = 2000
+    """Adam steps on the buffer at the end of each round."""
     learning_rate: float = 1e-3
-    """Adam's learning rate of the distillation."""
+    """Adam's learning rate at the start of each round's fit."""
+    learning_rate_final: float = 1e-4
+    """… falling to this one by a cosine over the fit (at a constant 1e-3 the student stayed too imprecise to hold the
+    ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
     gradients come from a value function fitted to the student's own returns."""
@@ -782,13 +787,14 @@ class DistillConfig(_Checked):
     """PPO iterations over which the behaviour-cloning term goes to 0 (counted after the critic's warm-up)."""
 
     def validate(self) -> None:
-        for name in ("iterations", "buffer_size", "batch_size", "updates_per_iteration"):
+        for name in ("iterations", "round_iterations", "buffer_size", "batch_size", "updates_per_round"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"distill.{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("beta_iterations", "critic_warmup_iterations", "bc_anneal_iterations"):
+        for name in ("beta_rounds", "critic_warmup_iterations", "bc_anneal_iterations"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"distill.{name}: must be >= 0, got {getattr(self, name)}")
         _check_positive("distill.learning_rate", self.learning_rate)
+        _check_positive("distill.learning_rate_final", self.learning_rate_final)
         _check_positive("distill.ppo_init_std", self.ppo_init_std)
         _check_nonnegative("distill.bc_coef", self.bc_coef)
 

@@ -59,6 +59,9 @@ PUSH_CHECK_STEPS = 15
 """After this many steps of the push the arm must be following it (else the push is given up)."""
 PUSH_FOLLOW_SHARE = 0.5
 """… at least this share of the push's joint speeds."""
+PUSH_BEGUN_TOLERANCE = 0.15
+"""A push begun (the last action at least ``PUSH_FOLLOW_SHARE`` along the push) this close to the wind-up pose (rad,
+every joint) is pushed on."""
 CARRY_ARRIVED = 0.02
 """The TB carry ends this close to the wind-up pose, in seconds of the slowest joint at top speed."""
 
@@ -298,13 +301,19 @@ class Expert:
             & ((v.ball_vel - v.tray_vel).norm(dim=1) < cfg.settle_ball_speed)
             & ((v.ball_pos - ball_ref)[:, :2].norm(dim=1) < cfg.settle_ball_offset)
         )
+        # a push already begun (the last action, which the observation holds, along the push) near the wind-up is
+        # pushed on: so the push's start is a function of what a student sees, not only of the settle's thresholds,
+        # which a student meets only roughly (a student that starts a push and is told to hold stops halfway)
+        pushed = (v.action * self.push_action).sum(dim=1) / self.push_action.square().sum()
+        begun = (pushed > PUSH_FOLLOW_SHARE) & ((q - self.windup).abs().amax(dim=1) < PUSH_BEGUN_TOLERANCE)
         to_settle = (self.phase == CARRY) & arrived
-        to_push = (self.phase == SETTLE) & settled
+        to_push = (self.phase == SETTLE) & (settled | begun)
         to_done = (self.phase == PUSH) & (self.phase_step >= self.push_steps)
         # a push the arm does not follow (a student acting: the labels stay a function of the state) is given up,
         # the ball settled again and the throw retried; so is a throw whose ball is still on the tray after it
         along = ((v.arm_qd / top) * self.push_action).sum(dim=1) / self.push_action.square().sum()
         aborted = (self.phase == PUSH) & (self.phase_step >= PUSH_CHECK_STEPS) & (along < PUSH_FOLLOW_SHARE)
+        aborted &= pushed < PUSH_FOLLOW_SHARE
         new = torch.where(to_settle, SETTLE, torch.where(to_push, PUSH, torch.where(to_done, DONE, self.phase)))
         new = torch.where(aborted, SETTLE, new)
         self.phase_step = torch.where(new != self.phase, 0, self.phase_step + 1)

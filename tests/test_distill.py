@@ -24,8 +24,9 @@ class ToyTeacher:
         return self.env.desired().clamp(-1.0, 1.0)
 
 
-CFG = DistillConfig(iterations=12, beta_iterations=4, buffer_size=2048, batch_size=256, updates_per_iteration=30,
-                    critic_warmup_iterations=2, ppo_init_std=0.1, bc_coef=1.0, bc_anneal_iterations=3)  # fmt: skip
+CFG = DistillConfig(iterations=12, round_iterations=3, beta_rounds=2, buffer_size=2048, batch_size=256,
+                    updates_per_round=120, critic_warmup_iterations=2, ppo_init_std=0.1, bc_coef=1.0,
+                    bc_anneal_iterations=3)  # fmt: skip
 
 
 def make(tmp_path, monkeypatch, cfg: DistillConfig = CFG) -> Runner:
@@ -53,6 +54,25 @@ def test_distillation_teaches_the_actor_the_teachers_actions(tmp_path, monkeypat
     assert result.stats["distill/beta"] == 0.0 and result.stats["distill/buffer"] == min(labelled, CFG.buffer_size)
     # the student acted: β fell to 0, and the teacher labelled every step
     assert runner.distiller.teacher.calls == CFG.iterations * SMALL.steps_per_env
+    assert result.stats["distill/round"] == CFG.iterations // CFG.round_iterations - 1
+
+
+def test_beta_halves_each_round_then_stops():
+    cfg = DistillConfig(round_iterations=2, beta_rounds=3)
+    d = runner_module.Distiller(cfg, None, torch.nn.Linear(52, 7), 4, torch.device("cpu"))
+    assert [d.beta(i) for i in range(8)] == [1.0, 1.0, 0.5, 0.5, 0.25, 0.25, 0.0, 0.0]
+
+
+def test_the_student_is_fit_at_the_end_of_each_round_only(tmp_path, monkeypatch):
+    runner = make(tmp_path, monkeypatch)
+    runner.learn(CFG.round_iterations - 1)
+    held = [p.detach().clone() for p in runner.algo.policy.actor.parameters()]
+    assert math.isnan(runner.distiller.loss)  # collected, not fit yet
+    runner.learn(CFG.round_iterations)
+    moved = any(not torch.equal(p, q) for p, q in zip(runner.algo.policy.actor.parameters(), held, strict=True))
+    assert moved and math.isfinite(runner.distiller.loss)
+    # the rate fell by the cosine to the final one over the fit
+    assert runner.distiller.optimizer.param_groups[0]["lr"] == pytest.approx(CFG.learning_rate_final, rel=0.01)
 
 
 def test_the_phases_and_the_switch_to_ppo(tmp_path, monkeypatch):

@@ -1,16 +1,21 @@
-"""``train --teacher expert``: DAgger distillation of a scripted teacher into the paper's actor, as rsl_rl's
-``Distillation`` does it, and the teacher's labels for the behaviour-cloning term that kickstarts PPO after it.
+"""``train --teacher expert``: DAgger distillation of a scripted teacher into the paper's actor, and the teacher's
+labels for the behaviour-cloning term that kickstarts PPO after it.
 
-Each distillation iteration runs one rollout in which every world executes, step by step, the teacher's action with
-probability β and the student's mean otherwise (β decays from 1 to 0: ``DistillConfig.beta_iterations``); the
-teacher labels every observation the student sees; the labelled observations go into a buffer of the most recent
-``buffer_size`` (aggregated, as DAgger does; all on the env's device), and the actor's mean (the Softsign head of Table
-II) regresses on them by mean squared error. The student sees only the 52 observations; the teacher reads the true
-state. Plain cloning of the teacher's own rollouts (β = 1 throughout) failed in the probe of
-``shared/reference/feasibility.md`` section 6: the student's errors compound where the teacher never went.
+DAgger in rounds (Ross et al. 2011, as the probe of ``shared/reference/feasibility.md`` section 6 ran it): in each
+round of ``DistillConfig.round_iterations`` iterations every world executes, step by step, the teacher's action with
+probability β and the student's mean otherwise (β halves each round and is 0 from ``beta_rounds`` on); the teacher
+labels every observation the student sees; the labelled observations are aggregated in a buffer (the most recent
+``buffer_size``, on the env's device), and at the round's end the actor's mean (the Softsign head of Table II)
+regresses on all of it by mean squared error, ``updates_per_round`` Adam steps with the learning rate falling by a
+cosine. The student sees only the 52 observations; the teacher reads the true state. Plain cloning (β = 1
+throughout) fails: the student's errors compound where the teacher never went. rsl_rl's ``Distillation`` instead
+takes a few gradient steps after every rollout at a constant rate; here that left the student too imprecise to hold
+the ball (docs/results.md, "Distillation").
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -40,12 +45,18 @@ class Distiller:
         self.optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.learning_rate)
         self._actions = torch.zeros(num_envs, ACTION_DIM, device=self.device)
         self.teacher_share = torch.zeros((), device=self.device)
+        self._acted = 0
+        self.loss = float("nan")
+        """The imitation loss of the last fit (NaN before the first round ends)."""
+
+    def round(self, iteration: int) -> int:
+        """The DAgger round of ``iteration``."""
+        return iteration // self.cfg.round_iterations
 
     def beta(self, iteration: int) -> float:
         """The teacher's share of the executed actions at ``iteration``."""
-        if self.cfg.beta_iterations <= 0:
-            return 0.0
-        return max(0.0, 1.0 - iteration / self.cfg.beta_iterations)
+        r = self.round(iteration)
+        return 0.0 if r >= self.cfg.beta_rounds else 0.5**r
 
     @torch.inference_mode()
     def label(self, obs: torch.Tensor) -> torch.Tensor:
@@ -63,6 +74,7 @@ class Distiller:
         take = torch.rand(obs.shape[0], 1, device=self.device) < beta
         self._actions.copy_(torch.where(take, label, student))
         self.teacher_share += take.float().mean()
+        self._acted += 1
         self._store(obs, label)
         return self._actions
 
@@ -75,29 +87,42 @@ class Distiller:
         self.filled = min(self.filled + n, size)
 
     def update(self, iteration: int, dist=None) -> dict[str, float]:
-        """``updates_per_iteration`` Adam steps of the actor's mean on random minibatches of the buffer; the mean
-        imitation loss (over the last step's minibatch of each) and β. With several ranks the gradients are averaged
-        so that every rank's student stays the same."""
+        """At the end of a round (or of the distillation), ``updates_per_round`` Adam steps of the actor's mean on
+        random minibatches of the buffer, the learning rate falling from ``learning_rate`` to ``learning_rate_final``
+        by a cosine; other iterations only collect. Returns the imitation loss (mean of the fit's last tenth of steps,
+        else the last fit's), β and the buffer's fill. With several ranks the gradients are averaged so that every
+        rank's student stays the same."""
         cfg = self.cfg
-        params = list(self.actor.parameters())
-        total = torch.zeros((), device=self.device)
-        for _ in range(cfg.updates_per_iteration):
-            idx = torch.randint(0, self.filled, (min(cfg.batch_size, self.filled),), device=self.device)
-            loss = (self.actor(self.obs[idx]) - self.labels[idx]).square().mean()
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if dist is not None and dist.enabled:
-                dist.average_gradients_(params, loss.detach())
-            self.optimizer.step()
-            total += loss.detach()
-        steps = max(cfg.updates_per_iteration, 1)
-        loss_mean, share = torch.stack((total / steps, self.teacher_share)).tolist()
+        last = iteration + 1 == cfg.iterations or (iteration + 1) % cfg.round_iterations == 0
+        if last and self.filled > 0:
+            params = list(self.actor.parameters())
+            steps, tail = cfg.updates_per_round, max(cfg.updates_per_round // 10, 1)
+            total = torch.zeros((), device=self.device)
+            for k in range(steps):
+                lr = cfg.learning_rate_final + 0.5 * (cfg.learning_rate - cfg.learning_rate_final) * (
+                    1.0 + math.cos(math.pi * k / steps)
+                )
+                for group in self.optimizer.param_groups:
+                    group["lr"] = lr
+                idx = torch.randint(0, self.filled, (min(cfg.batch_size, self.filled),), device=self.device)
+                loss = (self.actor(self.obs[idx]) - self.labels[idx]).square().mean()
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if dist is not None and dist.enabled:
+                    dist.average_gradients_(params, loss.detach())
+                self.optimizer.step()
+                if k >= steps - tail:
+                    total += loss.detach()
+            self.loss = float(total / tail)
+        share = float(self.teacher_share) / max(self._acted, 1)
         self.teacher_share.zero_()
+        self._acted = 0
         return {
-            "distill/imitation_loss": loss_mean,
+            "distill/imitation_loss": self.loss,
             "distill/beta": self.beta(iteration),
             "distill/teacher_share": share,
             "distill/buffer": float(self.filled),
+            "distill/round": float(self.round(iteration)),
         }
 
     def state_dict(self) -> dict:

@@ -195,7 +195,12 @@ class LiveView:
             rows += [
                 (
                     "imitation loss",
-                    f"{s['distill/imitation_loss']:.5f} (the teacher's share β {s['distill/beta']:.2f})",
+                    (
+                        "– (the student is fit at the end of each round)"
+                        if math.isnan(s["distill/imitation_loss"])
+                        else f"{s['distill/imitation_loss']:.5f}"
+                    )
+                    + f" (round {int(s.get('distill/round', 0)) + 1}, the teacher's share β {s['distill/beta']:.2f})",
                 ),
             ]
         else:
