@@ -755,7 +755,7 @@ class DistillConfig(_Checked):
     critic learns first with the actor held, the action std starts low, and a behaviour-cloning term on the
     teacher's labels is annealed away (nonprehensile/train/distill.py)."""
 
-    iterations: int = 192
+    iterations: int = 256
     """Iterations of distillation (each one rollout of ``ppo.steps_per_env`` steps); PPO takes over after them."""
     round_iterations: int = 32
     """Iterations of one DAgger round: the worlds run with the round's β, every step labelled, then the student is fit
@@ -767,13 +767,14 @@ class DistillConfig(_Checked):
     """The labelled observations kept for the regression, the most recent ones (per rank)."""
     batch_size: int = 512
     """Samples of one distillation gradient step."""
-    updates_per_round: int = 2000
-    """Adam steps on the buffer at the end of each round."""
+    updates_per_round: int = 6000
+    """Adam steps on the buffer at the end of each round (about three passes over a full buffer)."""
     learning_rate: float = 1e-3
     """Adam's learning rate at the start of each round's fit."""
     learning_rate_final: float = 1e-4
     """… falling to this one by a cosine over the fit (at a constant 1e-3 the student stayed too imprecise to hold the
-    ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation")."""
+    ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation: the shipped
+    policy")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
     gradients come from a value function fitted to the student's own returns."""

@@ -442,7 +442,7 @@ def evaluate(
     else:
         from nonprehensile.config import training_config
 
-        path, layout = None, LAYOUT_VERSION
+        path, layout, ckpt = None, LAYOUT_VERSION, {}
         cfg = config if config is not None else env_config(training_config(robot), stage, noise)
     cfg = with_env_overrides(cfg, overrides)
     robot = cfg.sim.robot
@@ -479,6 +479,7 @@ def evaluate(
         "overrides": list(overrides),
         "control_steps": steps,
         "wall_time_s": wall,
+        "trained": ckpt.get("record"),
         **summarize(records, env.control_dt),
     }
     print_report(result, console)
@@ -504,6 +505,14 @@ def print_report(r: dict, console: Console) -> None:
     s = r["success"]
     table.add_row("success", str(s["count"]), f"{s['rate']:.3f}", f"[{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}]")
     console.print(table)
+    trained = r.get("trained")
+    if trained:  # the shipped policy says how it was made
+        teacher = trained.get("teacher")
+        distilled = f" ({trained['distill_iterations']} of them distilling the {teacher})" if teacher else ""
+        console.print(
+            f"trained: {trained['iterations']} iterations{distilled}, {trained['env_steps']:,} env steps, "
+            f"{trained['wall_time_s'] / 60:.0f} min on {trained['machine']}"
+        )
     ends = Table(title="episode ends", title_justify="left")
     ends.add_column("end")
     ends.add_column("episodes", justify="right")

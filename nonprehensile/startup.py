@@ -139,5 +139,6 @@ def configure_cpu_threads(device: str) -> int | None:
         threads = max(1, int(wanted))
     except ValueError:
         threads = 1
+        print(f"warning: {CPU_TORCH_THREADS_ENV}={wanted!r} is neither a count nor 'auto'; using 1", file=sys.stderr)
     torch.set_num_threads(threads)
     return threads
