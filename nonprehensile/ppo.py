@@ -381,6 +381,11 @@ class PPO:
 
     # --- state -----------------------------------------------------------------------------------------------
 
+    def set_learning_rate(self, lr: float) -> None:
+        self.learning_rate = float(lr)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate
+
     def state_dict(self) -> dict:
         return {
             "model": self.policy.state_dict(),

@@ -164,6 +164,22 @@ def test_resume_continues_iteration_count_schedule_and_rng(tmp_path):
     assert names == ["model_000001.pt", "model_000002.pt", "model_000003.pt", "model_000004.pt"]
 
 
+def test_resume_with_another_learning_rate_or_a_fixed_schedule_takes_the_configs(tmp_path):
+    path = make_runner(tmp_path).learn(1).checkpoint
+    ckpt = read_checkpoint(path)
+    ckpt["learning_rate"] = 1e-5  # as adapted down in training
+    changed = make_runner(tmp_path / "a", dataclasses.replace(SMALL, learning_rate=3e-4))
+    changed.load(ckpt)
+    assert changed.algo.learning_rate == 3e-4
+    assert all(group["lr"] == 3e-4 for group in changed.algo.optimizer.param_groups)
+    fixed = make_runner(tmp_path / "b", dataclasses.replace(SMALL, adaptive_lr=False))
+    fixed.load(ckpt)
+    assert fixed.algo.learning_rate == SMALL.learning_rate
+    same = make_runner(tmp_path / "c")
+    same.load(ckpt)
+    assert same.algo.learning_rate == 1e-5  # the adapted rate goes on
+
+
 def test_checkpoint_for_another_layout_or_network_is_refused(tmp_path):
     path = make_runner(tmp_path).learn(1).checkpoint
     ckpt = torch.load(path, weights_only=True)

@@ -163,6 +163,10 @@ class Runner:
         except (KeyError, RuntimeError, ValueError) as e:
             first = (str(e).strip().splitlines() or [""])[0][:160]
             raise IncompatibleCheckpointError(f"{source}: state does not fit this network ({first})") from None
+        # the adapted learning rate goes on, unless the schedule is fixed or a resume asked for another rate
+        trained = (ckpt.get("ppo_config") or {}).get("learning_rate", self.algo.cfg.learning_rate)
+        if not self.algo.cfg.adaptive_lr or trained != self.algo.cfg.learning_rate:
+            self.algo.set_learning_rate(self.algo.cfg.learning_rate)
         self.iteration = int(ckpt["iteration"])
         self.target_iterations = int(ckpt.get("target_iterations", self.target_iterations))
         self.env_steps = int(ckpt.get("env_steps", 0))
