@@ -4,7 +4,8 @@
 
 Needs matplotlib (``pip install -e .[plots]``). The panels: mean episode return and mean step reward, the share
 of finished episodes that reached each stage (C…TB) and the full sequence, episode ends by cause, the dynamic
-entropy coefficient, the mean action std, the learning rate and env steps per second; against env steps (default),
+entropy coefficient (with ``--teacher``: the imitation loss), the mean action std (and the teacher's share β), the
+learning rate and env steps per second; against env steps (default),
 iterations or wall-clock minutes (``--x``). During training a share of episodes starts mid-task
 (``EnvConfig.mid_task_share``), so the training reach rates are not the evaluation's: ``nonprehensile eval``
 measures those on episodes that start with a throw (or, with ``--start-stage``, in one stage).
@@ -28,8 +29,8 @@ PANELS = (
     ("Episode ends", ("termination/ball_missed", "termination/ball_dropped", "termination/stage_timeout",
                       "termination/throw_failed", "termination/tray_too_low", "termination/joint_pos_limit"),
      "per iteration", False),
-    ("Entropy coefficient", ("policy/entropy_coef",), "", False),
-    ("Mean action std", ("policy/mean_std",), "", False),
+    ("Entropy coefficient; imitation loss (--teacher)", ("policy/entropy_coef", "distill/imitation_loss"), "", False),
+    ("Mean action std; the teacher's share β (--teacher)", ("policy/mean_std", "distill/beta"), "", False),
     ("Learning rate", ("policy/learning_rate",), "", True),
     ("Throughput", ("perf/steps_per_s",), "env steps / s", False),
 )  # fmt: skip
