@@ -373,15 +373,14 @@ class PPO:
         """rsl_rl's rule: KL above twice the target → lr / 1.5, below half of it → lr × 1.5, within bounds."""
         lo, hi = self.cfg.lr_bounds
         if kl > 2.0 * self.cfg.desired_kl:
-            self.learning_rate = max(lo, self.learning_rate / 1.5)
+            self.set_learning_rate(max(lo, self.learning_rate / 1.5))
         elif 0.0 < kl < 0.5 * self.cfg.desired_kl:
-            self.learning_rate = min(hi, self.learning_rate * 1.5)
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.learning_rate
+            self.set_learning_rate(min(hi, self.learning_rate * 1.5))
 
     # --- state -----------------------------------------------------------------------------------------------
 
     def set_learning_rate(self, lr: float) -> None:
+        """The rate of every later optimizer step (the schedule's state)."""
         self.learning_rate = float(lr)
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate
@@ -398,8 +397,6 @@ class PPO:
     def load_state_dict(self, state: dict) -> None:
         self.policy.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.learning_rate = float(state["learning_rate"])
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.learning_rate
+        self.set_learning_rate(state["learning_rate"])
         self.entropy_coef = float(state["entropy_coef"])
         self.skipped_updates = int(state.get("skipped_updates", 0))
