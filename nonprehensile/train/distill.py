@@ -22,6 +22,9 @@ import torch
 from nonprehensile.config import DistillConfig
 from nonprehensile.layout import ACTION_DIM, OBS_DIM
 
+PHASES = ("distill", "critic", "ppo")
+"""What an iteration of ``train --teacher`` does, in order (``Runner.phase``); logged as ``train/phase``, the index."""
+
 
 def make_teacher(name: str, env):
     """The teacher ``name`` on ``env`` (``config.TEACHERS``)."""

@@ -11,6 +11,7 @@ from rich.live import Live
 from rich.table import Table
 
 from nonprehensile.layout import STAGE_LABELS
+from nonprehensile.train.distill import PHASES
 
 
 class EpisodeStats:
@@ -211,7 +212,7 @@ class LiveView:
             ]
             if s.get("policy/bc_coef", 0.0) > 0.0:
                 rows.append(("behaviour cloning", f"{s['loss/behaviour_cloning']:.5f} × {s['policy/bc_coef']:.3f}"))
-            if s.get("train/phase") == 1.0:
+            if s.get("train/phase") == PHASES.index("critic"):
                 rows.append(("phase", "critic warm-up (the actor held)"))
         rows.append(("ETA", _fmt_eta(s["perf/eta_s"])))
         if s.get("robustness/skipped_updates", 0) or s.get("robustness/nonfinite_obs", 0):

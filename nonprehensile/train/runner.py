@@ -28,7 +28,7 @@ from nonprehensile.train.checkpoint import (
     save_atomic,
     set_rng_state,
 )
-from nonprehensile.train.distill import Distiller, bc_coefficient, make_teacher
+from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient, make_teacher
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
@@ -232,7 +232,7 @@ class Runner:
                             losses = self.distiller.update(it, dist)
                         else:
                             losses = algo.update(it, value_only=phase == "critic", bc_coef=bc)
-                        losses["train/phase"] = float(("distill", "critic", "ppo").index(phase))
+                        losses["train/phase"] = float(PHASES.index(phase))
                         self.iteration = it + 1
                         self.env_steps += steps * total_envs
                     t2 = time.perf_counter()
