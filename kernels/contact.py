@@ -28,6 +28,10 @@ import warp as wp
 from .task_math import tray_normal
 from .world import WorldKinematics, WorldLayout, ball_state, tray_frame
 
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
 CONTACT_ITERATIONS = wp.constant(4)
 """Fixed-point steps that find where (and when) the ball meets the disc within a physics step."""
 IMPACT_STEP_FRICTION = wp.constant(0.05)

@@ -154,7 +154,7 @@ def compute_joint_torques(
         tau_out[worldid, i] = t
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def eval_arm_dynamics(
     # In:
     p: ArmParams,
@@ -175,7 +175,7 @@ def eval_arm_dynamics(
         gravity_force_out[worldid, i] = g[i]
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def prepare_actions(
     # In:
     actions_in: wp.array2d(dtype=wp.float32),

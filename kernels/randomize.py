@@ -10,6 +10,10 @@ launch can sit inside a captured graph. Host twins of the deterministic parts ar
 
 import warp as wp
 
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
 NUM_ARM_JOINTS = wp.constant(7)
 TARGET_TRIES = wp.constant(16)
 """Rejection draws for a target far enough from the catch point before the farthest-corner fallback."""

@@ -20,6 +20,10 @@ from .task_math import tray_normal
 from .terminations import NUM_END_COUNTS, EpisodeEnds
 from .world import WorldLayout, set_ball_state
 
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def apply_world_resets(

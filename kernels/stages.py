@@ -79,6 +79,10 @@ from .task_math import (
 )
 from .world import WorldKinematics
 
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
 # the ids of layout.Stage and layout.ThrowResult, as constants a kernel can read
 STAGE_CATCH = wp.constant(int(Stage.CATCH))
 STAGE_STABILIZE = wp.constant(int(Stage.STABILIZE))
@@ -94,7 +98,7 @@ THROW_SUCCESS = wp.constant(int(ThrowResult.SUCCESS))
 THROW_FAILED = wp.constant(int(ThrowResult.FAILED))
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def update_stages(
     # In:
     params: TaskParams,
@@ -231,7 +235,7 @@ def update_stages(
     throw_result_out[worldid] = throw_result
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def reset_stages(
     # In:
     reset: wp.array(dtype=wp.int32),

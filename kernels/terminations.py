@@ -54,6 +54,10 @@ from .stages import STAGE_CATCH, STAGE_STABILIZE, THROW_FAILED, THROW_SUCCESS, S
 from .task_math import TaskParams, ball_height, ball_radial, tray_normal
 from .world import WorldKinematics
 
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
 
 class Termination(IntEnum):
     """Host mirror of the ``CAUSE_*`` constants (``cause_out``)."""
@@ -99,7 +103,7 @@ END_COUNT_LABELS: tuple[str, ...] = (
 JOINTS = wp.constant(7)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def evaluate_terminations(
     # In:
     params: TaskParams,

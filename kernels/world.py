@@ -9,6 +9,10 @@ import warp as wp
 
 from nonprehensile.robots import NUM_JOINTS
 
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
 
 @dataclass
 class WorldKinematics:
@@ -113,7 +117,7 @@ def set_ball_state(
         joint_qd[do + 3 + i] = 0.0
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def track_solver_pools(
     # In:
     nacon: wp.array(dtype=wp.int32),
