@@ -24,13 +24,12 @@ from rich.console import Console
 from rich.table import Table
 
 from nonprehensile.config import NonprehensileError, PPOConfig, SimConfig
-from nonprehensile.evaluate import check_writable
+from nonprehensile.inputs import check_writable, resolve_device
 from nonprehensile.layout import Stage
 from nonprehensile.memory import check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.robots import get_robot
-from nonprehensile.scene import Scene, resolve_device
+from nonprehensile.scene import Scene, warp_device
 from nonprehensile.train.launch import create_env
-from nonprehensile.train.launch import resolve_device as resolve_cli_device
 
 
 def rest_state(scene: Scene) -> None:
@@ -181,7 +180,7 @@ def run(
     get_robot(robot)  # an unknown name fails here, before anything is printed
     if json_out:
         check_writable(json_out, "--json")
-    dev = resolve_device(resolve_cli_device(device))  # the same device rules and messages as train/eval
+    dev = warp_device(resolve_device(device))  # the same device rules and messages as train/eval
     check_worlds_fit(max(counts), str(dev))
     if train_worlds:
         rollout = rollout_bytes_per_world(PPOConfig().steps_per_env)

@@ -210,9 +210,16 @@ def evaluate_deploy_sim(
     from nonprehensile import evaluate
     from nonprehensile.config import training_config
     from nonprehensile.env import make_env
+    from nonprehensile.inputs import (
+        EVAL_GPU_ENVS,
+        check_writable,
+        default_envs,
+        resolve_checkpoint,
+        resolve_device,
+        write_results,
+    )
     from nonprehensile.memory import check_worlds_fit
     from nonprehensile.startup import announce_compile
-    from nonprehensile.train.launch import resolve_device
 
     console = console or Console()
     sensing = sensing or SensingConfig()
@@ -221,14 +228,14 @@ def evaluate_deploy_sim(
     if num_envs is not None and num_envs < 1:
         raise DeployError(f"--envs must be at least 1, got {num_envs}")
     if json_out is not None:
-        evaluate.check_writable(json_out, "--json")
-    path = evaluate.resolve_checkpoint(policy)
+        check_writable(json_out, "--json")
+    path = resolve_checkpoint(policy)
     onnx_policy, tmp = load_policy_file(path)
     robot = onnx_policy.robot.name
     trained = onnx_policy.env_config or training_config(robot)  # a file exported before it held its env config
     cfg = config if config is not None else evaluate.env_config(trained)
     device = resolve_device(device)
-    n = min(num_envs or evaluate.default_envs(device), episodes)
+    n = min(num_envs or default_envs(device, EVAL_GPU_ENVS), episodes)
     check_worlds_fit(n, device)
     env_seed = seed + evaluate.EVAL_SEED_OFFSET
     announce_compile(device)
@@ -272,7 +279,7 @@ def evaluate_deploy_sim(
     evaluate.print_report(result, console)
     print_comparison(result, console)
     if json_out is not None:
-        evaluate.write_results(result, json_out)
+        write_results(result, json_out)
     return result
 
 

@@ -40,13 +40,9 @@ Rates are shares in [0, 1].
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -56,100 +52,34 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from nonprehensile.config import NonprehensileError
+from nonprehensile.inputs import (
+    EVAL_GPU_ENVS,
+    InputError,
+    check_writable,
+    default_envs,
+    resolve_checkpoint,
+    resolve_device,
+    write_results,
+)
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import LAYOUT_VERSION, NUM_STAGES, STAGE_LABELS, Stage
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
-from nonprehensile.train.launch import resolve_device
 
 POLICIES = ("checkpoint", "expert", "scripted")
 """``--policy``: a checkpoint's deterministic actor, the scripted expert of all six stages (``nonprehensile.expert``)
 or the scripted catcher (``nonprehensile.scripted``)."""
 EVAL_SEED_OFFSET = 10**6
 """Added to ``--seed`` for the env: training seeds are small (the run's seed plus its iterations)."""
-SHIPPED_POLICY = "policy.pt"
-"""File name of the policy shipped in ``nonprehensile/assets``."""
-CPU_DEFAULT_ENVS = 16
-GPU_DEFAULT_ENVS = 1024
 EPISODE_RECORD_BYTES = 108
 """What ``run_episodes`` keeps of one episode: three int64, five float32 (the throw's landing, distance and shortfall)
 and three flags (47 bytes), and as much again when the records are copied out at the end."""
 
 
-class EvalError(NonprehensileError):
-    """Bad input (a flag, a path); the CLI prints one line."""
+class EvalError(InputError):
+    """Bad input to ``eval`` (a flag, a path); the CLI prints one line."""
 
 
-# --- inputs shared by play, eval and export ------------------------------------------------------------------------
-
-
-def shipped_policy() -> Path | None:
-    """The policy shipped with the package (``nonprehensile/assets/policy.pt``), or None where there is none."""
-    path = resources.files("nonprehensile.assets").joinpath(SHIPPED_POLICY)
-    return Path(str(path)) if path.is_file() else None
-
-
-def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
-    """``--checkpoint``, or the shipped policy when not given; EvalError with one line if there is none."""
-    if checkpoint is not None:
-        return Path(checkpoint)
-    path = shipped_policy()
-    if path is None:
-        raise EvalError(
-            "no policy ships with this install yet (nonprehensile/assets/policy.pt); "
-            "pass --checkpoint runs/<run>/checkpoints/model_XXXXXX.pt"
-        )
-    return path
-
-
-def check_writable(path: str | Path, flag: str) -> Path:
-    """``path`` can be written: an existing file opened for appending (nothing changes in it), or a new file made
-    and removed again in its folder; EvalError naming ``flag`` otherwise. Checked before anything is built, by
-    trying: ``os.access`` says yes to root in /proc or on a read-only mount."""
-    path = Path(path)
-    if path.is_dir():
-        raise EvalError(f"{flag} {path}: is a folder, not a file")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not path.exists() and not parent.is_dir():
-        what = "is a file, not a folder" if parent.exists() else "does not exist"
-        raise EvalError(f"{flag} {path}: the folder {parent} {what}")
-    try:
-        if path.exists():
-            with open(path, "ab"):
-                pass
-        else:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            os.close(fd)
-            path.unlink()
-    except OSError as e:
-        raise EvalError(f"{flag} {path}: cannot write there ({e.strerror or e})") from None
-    return path
-
-
-def write_results(result: dict, path: str | Path, flag: str = "--json") -> Path:
-    """Write ``result`` as JSON to ``path``; where that fails after the work (the disk filled, the folder went), to
-    a file in the temporary folder instead, and EvalError naming both, so that no result is lost."""
-    text = json.dumps(result, indent=2) + "\n"
-    path = Path(path)
-    try:
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            tmp.write_text(text)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
-        return path
-    except OSError as e:
-        try:
-            fd, spare = tempfile.mkstemp(prefix="nonprehensile-results-", suffix=".json")
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-        except OSError:
-            raise EvalError(f"{flag} {path}: could not be written ({e.strerror or e}), nor a temporary file; the "
-                            "tables above hold the results") from None  # fmt: skip
-        raise EvalError(
-            f"{flag} {path}: could not be written ({e.strerror or e}); the results are in {spare}"
-        ) from None
+# --- the env a policy runs in -------------------------------------------------------------------------------------
 
 
 def env_config(trained, start_stage: Stage = Stage.CATCH, noise: bool = False):
@@ -192,10 +122,6 @@ def parse_stage(label: str) -> Stage:
     if key not in START_STAGES:
         raise EvalError(f"--start-stage {label!r}: use one of {', '.join(START_STAGES)}")
     return Stage(STAGE_LABELS.index(key))
-
-
-def default_envs(device: str) -> int:
-    return GPU_DEFAULT_ENVS if device.startswith("cuda") else CPU_DEFAULT_ENVS
 
 
 # --- statistics ----------------------------------------------------------------------------------------------------
@@ -448,7 +374,7 @@ def evaluate(
     robot = cfg.sim.robot
     device = resolve_device(device)
     actor = load_policy(path, device) if path is not None else None
-    num_envs = min(envs or default_envs(device), episodes)
+    num_envs = min(envs or default_envs(device, EVAL_GPU_ENVS), episodes)
 
     from nonprehensile.env import make_env
     from nonprehensile.memory import check_fits, check_worlds_fit

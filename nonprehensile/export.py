@@ -31,7 +31,8 @@ from pathlib import Path
 
 import torch
 
-from nonprehensile import __version__, evaluate
+from nonprehensile import __version__
+from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, OBS_PARTS, STAGE_LABELS
 from nonprehensile.robots import get_robot
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint, trained_env_config
@@ -43,7 +44,7 @@ METADATA_VERSION = 1
 ONNX_OPSET = 17
 
 
-class ExportError(evaluate.EvalError):
+class ExportError(InputError):
     """Bad input to ``export``; the CLI prints one line."""
 
 
@@ -173,10 +174,10 @@ def export(*, checkpoint: str | Path | None = None, fmt: str = "onnx", out: str 
     fmt = fmt.strip().lower()
     if fmt not in FORMATS:
         raise ExportError(f"--format {fmt!r}: use onnx or torchscript")
-    path = evaluate.resolve_checkpoint(checkpoint)
+    path = resolve_checkpoint(checkpoint)
     ckpt = read_checkpoint(path)
     out_path = Path(out) if out is not None else default_out(path, fmt)
-    evaluate.check_writable(out_path, "--out")
+    check_writable(out_path, "--out")
     metadata = policy_metadata(ckpt, path)
     actor = load_policy(path, "cpu")
     try:

@@ -27,7 +27,7 @@ MIN_IMPACT_SPEED = 0.15
 """Closing speeds (m/s) below which the ball–tray contact is left to MuJoCo (inelastic)."""
 
 
-def resolve_device(device: str | None) -> wp.context.Device:
+def warp_device(device: str | None) -> wp.context.Device:
     """The Warp device called ``device`` (default: Warp's default device, cuda:0 where present, else cpu);
     ValueError if unknown."""
     if device is None or device == "auto":
@@ -74,7 +74,7 @@ class Scene:
             raise ValueError(f"the number of worlds must be at least 1, got {num_worlds}")
         self.num_worlds = n = int(num_worlds)
         self.robot: RobotSpec = get_robot(self.sim_cfg.robot)
-        self.device = resolve_device(device)
+        self.device = warp_device(device)
 
         with wp.ScopedDevice(self.device):
             self._build_model(requires_grad)

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 
 from nonprehensile.config import NonprehensileError
-from nonprehensile.evaluate import check_writable
+from nonprehensile.inputs import check_writable
 from nonprehensile.layout import STAGE_LABELS
 
 VIDEO_SUFFIXES = (".mp4", ".gif")

@@ -41,12 +41,11 @@ from rich.console import Console
 
 from nonprehensile import evaluate
 from nonprehensile.config import training_config
-from nonprehensile.evaluate import EvalError, check_writable
+from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint, resolve_device
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS
 from nonprehensile.throwback import release_reference
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
-from nonprehensile.train.launch import resolve_device
 
 WORLD_SPACING = 2.0
 """Distance between shown worlds along y, m."""
@@ -66,7 +65,7 @@ _MARKERS = {  # name: (radius m, colour)
 }
 
 
-class PlayError(EvalError):
+class PlayError(InputError):
     """Bad input to ``play`` (a flag, a path); the CLI prints one line."""
 
 
@@ -573,7 +572,7 @@ def play(
         check_writable(usd_path, "--usd")
     path, cfg = None, config
     if policy == "checkpoint":
-        path = evaluate.resolve_checkpoint(checkpoint)
+        path = resolve_checkpoint(checkpoint)
         ckpt = read_checkpoint(path)
         cfg = cfg or evaluate.checkpoint_env_config(ckpt, source=str(path))
     cfg = evaluate.with_env_overrides(cfg or evaluate.env_config(training_config("iiwa7")), overrides)

@@ -14,7 +14,7 @@ import warp as wp
 from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
 from test_viz import short_config
 
-from nonprehensile import evaluate
+from nonprehensile import evaluate, inputs
 from nonprehensile.config import ConfigError, training_config
 from nonprehensile.env import make_env
 from nonprehensile.kernels.stages import StageEvents
@@ -172,7 +172,7 @@ def test_eval_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--json", str(tmp_path / "nope" / "e.json")), "--json")
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--json", str(tmp_path)), "is a folder")
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--device", "tpu"), "tpu")
-    monkeypatch.setattr(evaluate, "shipped_policy", lambda: None)
+    monkeypatch.setattr(inputs, "shipped_policy", lambda: None)
     assert_one_line_error(invoke("eval"), "pass --checkpoint")
 
 

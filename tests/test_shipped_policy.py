@@ -12,11 +12,11 @@ import torch
 from rich.console import Console
 from test_export import invoke
 
-from nonprehensile import evaluate
+from nonprehensile import evaluate, inputs
 from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 
-SHIPPED = evaluate.shipped_policy()
+SHIPPED = inputs.shipped_policy()
 pytestmark = pytest.mark.skipif(SHIPPED is None, reason="no policy ships with this install")
 
 

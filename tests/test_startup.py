@@ -21,7 +21,7 @@ from nonprehensile.train import signals
 
 def test_asking_for_the_cpu_keeps_warps_driver_line_off_the_terminal():
     code = ("import warp as wp; wp.config.log_level = wp.LOG_WARNING  # as the command line sets it\n"
-            "from nonprehensile.train.launch import resolve_device; print(resolve_device('cpu'))")  # fmt: skip
+            "from nonprehensile.inputs import resolve_device; print(resolve_device('cpu'))")  # fmt: skip
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0 and result.stdout.strip() == "cpu", result.stderr
     assert startup.CUDA_DRIVER_LINE not in result.stderr and result.stderr.strip() == ""
@@ -69,7 +69,7 @@ def test_export_and_bench_refuse_unwritable_outputs(tmp_path):
 
 
 def test_an_existing_output_file_is_checked_without_changing_it(tmp_path):
-    from nonprehensile.evaluate import check_writable
+    from nonprehensile.inputs import check_writable
 
     path = tmp_path / "keep.json"
     path.write_text("old results")
@@ -80,9 +80,9 @@ def test_an_existing_output_file_is_checked_without_changing_it(tmp_path):
 
 
 def test_checkpoint_help_says_what_happens_without_the_flag(monkeypatch):
-    from nonprehensile import evaluate
+    from nonprehensile import inputs
 
-    shipped = evaluate.shipped_policy() is not None
+    shipped = inputs.shipped_policy() is not None
     text = _checkpoint_help()
     assert ("default: the policy shipped" in text) == shipped
     assert ("no policy ships with this install yet" in text) == (not shipped)

@@ -17,7 +17,7 @@ import torch
 from test_runner import ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse fixture)
 from typer.testing import CliRunner
 
-from nonprehensile import train
+from nonprehensile import inputs, train
 from nonprehensile.cli import app
 from nonprehensile.layout import LAYOUT_VERSION
 from nonprehensile.train import launch, lock
@@ -70,7 +70,7 @@ def test_train_smoke_writes_checkpoints_config_and_events(tmp_path, toy_env):
 def test_train_defaults_to_few_worlds_on_the_cpu_with_a_warning(tmp_path, toy_env):
     result = invoke("--iterations", "1", "--log-dir", str(tmp_path), "--run-name", "cpu")
     assert result.exit_code == 0, result.output
-    assert made[0].num_envs == train.CPU_DEFAULT_ENVS and str(made[0].device) == "cpu"
+    assert made[0].num_envs == inputs.CPU_DEFAULT_ENVS and str(made[0].device) == "cpu"
     assert "warning:" in result.stderr and "--envs" in result.stderr
 
 

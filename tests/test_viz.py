@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
 
-from nonprehensile import evaluate, viz
+from nonprehensile import inputs, viz
 from nonprehensile.config import EnvConfig, TerminationConfig
 
 TIME_OUT = 40
@@ -120,7 +120,7 @@ def test_play_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
     assert_one_line_error(invoke("play", "--checkpoint", ck, "--rrd", str(rrd)), "--rrd", "does not exist")
     assert_one_line_error(invoke("play", "--checkpoint", ck, "--usd", str(tmp_path)), "--usd")
     assert_one_line_error(invoke("play", "--checkpoint", ck, "--usd", str(tmp_path / "a.obj")), ".usda")
-    monkeypatch.setattr(evaluate, "shipped_policy", lambda: None)
+    monkeypatch.setattr(inputs, "shipped_policy", lambda: None)
     assert_one_line_error(invoke("play"), "--checkpoint runs/<run>/checkpoints/model_XXXXXX.pt")
 
 

@@ -3,7 +3,7 @@ progress view; ``train`` is what ``nonprehensile train`` calls, ``load_policy`` 
 
 Modules: ``runner`` (the loop), ``checkpoint`` (format, atomic writes, compatibility, the trained env config, RNG
 state), ``logger`` (episode statistics, counters, the live view), ``signals`` (Ctrl-C and SIGTERM save; exit codes
-130 and 143), ``lock`` (one writer per run folder), ``launch`` (flags, device, run folder, ranks: ``train``).
+130 and 143), ``lock`` (one writer per run folder), ``launch`` (flags, run folder, ranks: ``train``).
 
 The env contract (``nonprehensile.env.make_env(num_envs, device, seed, config)``; the tests' ``ToyReachEnv``)::
 
@@ -50,12 +50,9 @@ from nonprehensile.train.checkpoint import (
     trained_env_config,
 )
 from nonprehensile.train.launch import (
-    CPU_DEFAULT_ENVS,
-    GPU_DEFAULT_ENVS,
     TrainSetupError,
     check_train,
     create_env,
-    resolve_device,
     resolve_resume,
     train,
 )
@@ -65,8 +62,6 @@ from nonprehensile.train.runner import Runner, TrainResult
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
-    "CPU_DEFAULT_ENVS",
-    "GPU_DEFAULT_ENVS",
     "CheckpointError",
     "EnvCounters",
     "EpisodeStats",
@@ -81,7 +76,6 @@ __all__ = [
     "latest_checkpoint",
     "load_policy",
     "read_checkpoint",
-    "resolve_device",
     "resolve_resume",
     "save_atomic",
     "train",

@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import re
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
@@ -24,7 +22,6 @@ from nonprehensile.config import (
     DistillConfig,
     EnvConfig,
     NetworkSpec,
-    NonprehensileError,
     PPOConfig,
     RunnerConfig,
     apply_overrides,
@@ -32,9 +29,18 @@ from nonprehensile.config import (
     training_config,
 )
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
+from nonprehensile.inputs import (
+    TRAIN_GPU_ENVS,
+    InputError,
+    check_device_name,
+    check_folder_writable,
+    cuda_missing,
+    default_envs,
+    resolve_device,
+)
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
 from nonprehensile.memory import OutOfMemoryError, check_worlds_fit, rollout_bytes_per_world
-from nonprehensile.startup import announce_compile, configure_cpu_threads
+from nonprehensile.startup import announce_compile
 from nonprehensile.train.checkpoint import (
     CheckpointError,
     check_compatible,
@@ -50,57 +56,9 @@ from nonprehensile.train.lock import RunFolderBusyError, RunLock
 from nonprehensile.train.runner import Runner, TrainResult
 from nonprehensile.train.signals import sigterm_interrupts
 
-CPU_DEFAULT_ENVS = 16
-"""Worlds trained on the CPU when ``--envs`` is not given (the CPU is for smoke runs, not for learning)."""
-GPU_DEFAULT_ENVS = 4096
 
-
-class TrainSetupError(NonprehensileError):
+class TrainSetupError(InputError):
     """Bad input found before anything is written (a flag, a device, a run name); the CLI prints one line."""
-
-
-_DEVICE_RE = re.compile(r"cuda(?::(\d+))?")
-
-
-def cuda_missing() -> str | None:
-    """Why there is no CUDA device for training here (Warp's or PyTorch's side), or None where there is one. Warp
-    starts here, its own missing-driver line kept off the terminal (``startup.init_warp``)."""
-    import warp as wp
-
-    from nonprehensile.startup import init_warp
-
-    init_warp()
-    if not wp.is_cuda_available():
-        return "Warp finds no NVIDIA CUDA driver"
-    if not torch.cuda.is_available():
-        return "this PyTorch build has no CUDA"
-    return None
-
-
-def resolve_device(device: str | None, local_rank: int = 0) -> str:
-    """``cpu`` or ``cuda:N``; None picks ``cuda:<local_rank>`` where Warp and PyTorch both see a CUDA device, else
-    the CPU, and ``cuda`` alone means ``cuda:<local_rank>`` (the GPU torchrun gives the rank; 0 without it). The CPU
-    also gets its PyTorch threads set (``startup.configure_cpu_threads``: one per process unless asked otherwise),
-    since every command that runs the env resolves its device here."""
-    import warp as wp
-
-    why = cuda_missing()
-    if device is None:
-        device = "cuda" if why is None else "cpu"
-    d = device.strip().lower()
-    if d == "cpu":
-        configure_cpu_threads("cpu")
-        return "cpu"
-    m = _DEVICE_RE.fullmatch(d)
-    if m is None:
-        raise TrainSetupError(f"unknown device {device!r}; use cpu, cuda or cuda:N")
-    if why is not None:
-        raise TrainSetupError(f"device {device!r} is not available here ({why}); use --device cpu")
-    index = int(m.group(1)) if m.group(1) is not None else local_rank
-    count = min(wp.get_cuda_device_count(), torch.cuda.device_count())
-    if index >= count:
-        raise TrainSetupError(f"device {device!r} is not available: this machine has {count} CUDA device(s)")
-    return f"cuda:{index}"
 
 
 def create_env(num_envs: int, device: str, seed: int, cfg: EnvConfig):
@@ -135,21 +93,6 @@ def resolve_resume(resume: str, log_root: str | Path) -> Path:
 def _check_run_name(name: str) -> None:
     if not name or name in (".", "..") or not re.fullmatch(r"[A-Za-z0-9._+=@-]+", name):
         raise TrainSetupError(f"--run-name {name!r}: use letters, digits and . _ - + = @ only (no spaces or /)")
-
-
-def _check_folder_writable(folder: Path, flag: str) -> None:
-    """``folder`` (or, where it does not exist yet, the nearest folder above it) is a folder this process can write
-    in, found by making and removing a folder there (``os.access`` says yes to root even on a read-only mount or
-    in /proc)."""
-    probe = folder
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    if not probe.is_dir():
-        raise TrainSetupError(f"{flag} {folder}: {probe} is a file, not a folder")
-    try:
-        os.rmdir(tempfile.mkdtemp(prefix=".nonprehensile-probe-", dir=probe))
-    except OSError as e:
-        raise TrainSetupError(f"{flag} {folder}: cannot write in {probe} ({e.strerror or e})") from None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -236,7 +179,7 @@ def train(
             device = resolve_device(device, dist.local_rank)
             envs = plan.envs
             if envs is None:
-                envs = GPU_DEFAULT_ENVS if device.startswith("cuda") else CPU_DEFAULT_ENVS
+                envs = default_envs(device, TRAIN_GPU_ENVS)
                 if not device.startswith("cuda"):
                     why = "" if asked is not None else f"no CUDA device ({cuda_missing()}); "
                     err_console.print(f"warning: {why}training on the CPU with {envs} worlds (a smoke run; pass "
@@ -281,7 +224,7 @@ def train(
                 close = getattr(env, "close", None)
                 if callable(close):
                     close()
-    except (TrainSetupError, CheckpointError, ConfigError, RunFolderBusyError, OutOfMemoryError):
+    except (InputError, CheckpointError, ConfigError, RunFolderBusyError, OutOfMemoryError):
         if dist.is_main:
             raise
         raise QuietExit(2) from None
@@ -330,9 +273,7 @@ def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist:
             get_robot(robot)
         except ValueError as e:
             raise TrainSetupError(str(e)) from None
-    d = None if device is None else device.strip().lower()
-    if d is not None and d != "cpu" and not _DEVICE_RE.fullmatch(d):
-        raise TrainSetupError(f"unknown device {device!r}; use cpu, cuda or cuda:N")
+    d = check_device_name(device)
     if dist.enabled and d is not None and d not in ("cpu", "cuda"):
         raise TrainSetupError(f"--device {device!r} under torchrun: each rank takes cuda:LOCAL_RANK; pass cuda or cpu")
     if run_name is not None:
@@ -419,13 +360,13 @@ def _plan_run(
     new_folder = not (ckpt_path is not None and run_name is None and ckpt_path.parent.name == "checkpoints")
     if not new_folder:
         run_dir = ckpt_path.parent.parent
-        _check_folder_writable(run_dir, "--resume")
+        check_folder_writable(run_dir, "--resume")
     else:
         run_name = run_name or datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
         run_dir = log_root / run_name
         if run_dir.exists():
             raise TrainSetupError(f"run folder {run_dir} already exists; pick another --run-name or --resume it")
-        _check_folder_writable(log_root, "--log-dir")
+        check_folder_writable(log_root, "--log-dir")
     return _RunPlan(
         run_dir=run_dir,
         new_folder=new_folder,
