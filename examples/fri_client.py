@@ -36,7 +36,7 @@ from typing import Protocol
 
 import numpy as np
 
-from nonprehensile.deploy import OnnxPolicy, PolicyRunner, SensingConfig, export_untrained_policy, throw_back_velocity
+from nonprehensile.deploy import OnnxPolicy, PolicyRunner, SensingConfig, throw_back_velocity
 
 
 class SessionState(IntEnum):
@@ -224,7 +224,11 @@ def main() -> int:
     if not args.dry_run:
         parser.error("only --dry-run is implemented here: bind TrayPolicyClient to the FRI Client SDK for a robot")
     with tempfile.TemporaryDirectory() as tmp:
-        path = args.policy or export_untrained_policy(Path(tmp) / "untrained.onnx")
+        path = args.policy
+        if path is None:  # torch and onnx make it; a robot PC given an exported policy needs neither
+            from nonprehensile.export import export_untrained_policy
+
+            path = export_untrained_policy(Path(tmp) / "untrained.onnx")
         r = dry_run(path, args.seconds)
     print(
         f"dry run: {r['cycles']} commanded cycles, stage {r['stage']}, ball estimate {1000 * r['ball_error_m']:.1f} mm "

@@ -158,10 +158,10 @@ def time_deploy_cycle(cycles: int = 5000) -> dict:
     import tempfile
     from pathlib import Path
 
-    from nonprehensile import deploy
+    from nonprehensile import deploy, export
 
     with tempfile.TemporaryDirectory() as tmp:
-        onnx_path = deploy.export_untrained_policy(Path(tmp) / "policy.onnx")
+        onnx_path = export.export_untrained_policy(Path(tmp) / "policy.onnx")
         return deploy.time_runner_cycle(onnx_path, cycles=cycles)
 
 

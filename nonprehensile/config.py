@@ -376,6 +376,10 @@ def _check_box3(name: str, lo: _Vec3, hi: _Vec3) -> None:
         _check_range(f"{name} {axis}", (a, b))
 
 
+DEFAULT_GRAVITY: _Vec3 = (0.0, 0.0, -9.81)
+"""Nominal gravity, m/s²: the simulator's before its per-world perturbation, and the robot side's."""
+
+
 def _box3_corners(lo: _Vec3, hi: _Vec3) -> list[_Vec3]:
     return [tuple((lo, hi)[(k >> i) & 1][i] for i in range(3)) for k in range(8)]
 
@@ -387,7 +391,7 @@ class RandomizationConfig(_Checked):
 
     ball_mass_scale: tuple[float, float] = (0.8, 1.2)
     """Factor on the ball's nominal mass (and inertia), uniform."""
-    gravity: _Vec3 = (0.0, 0.0, -9.81)
+    gravity: _Vec3 = DEFAULT_GRAVITY
     """Nominal gravity, m/s²; each world gets this plus the perturbation."""
     gravity_noise: float = 0.05
     """Gravity perturbation, m/s², uniform in ±this on each axis."""

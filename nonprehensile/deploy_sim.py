@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nonprehensile.config import SensingConfig
-from nonprehensile.deploy import ArmModel, DeployError, OnnxPolicy, PolicyRunner, load_policy_file
+from nonprehensile.config import DEFAULT_GRAVITY, SensingConfig
+from nonprehensile.deploy import ArmModel, DeployError, OnnxPolicy, PolicyRunner
 from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
-from nonprehensile.task_np import DEFAULT_GRAVITY
 
 
 class TrackerSim:
@@ -210,6 +209,7 @@ def evaluate_deploy_sim(
     from nonprehensile import evaluate
     from nonprehensile.config import training_config
     from nonprehensile.env import make_env
+    from nonprehensile.export import load_policy_file
     from nonprehensile.inputs import (
         EVAL_GPU_ENVS,
         check_writable,

@@ -26,14 +26,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import tempfile
 import warnings
 from pathlib import Path
 
 import torch
 
 from nonprehensile import __version__
+from nonprehensile.config import NetworkSpec
+from nonprehensile.deploy.policy import OnnxPolicy
 from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, OBS_PARTS, STAGE_LABELS
+from nonprehensile.ppo import ActorCritic
 from nonprehensile.robots import get_robot
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint, trained_env_config
 
@@ -185,3 +189,30 @@ def export(*, checkpoint: str | Path | None = None, fmt: str = "onnx", out: str 
     except OSError as e:
         raise ExportError(f"--out {out_path}: {e.strerror or e}") from None
     return out_path
+
+
+def export_untrained_policy(out: str | Path, seed: int = 0, robot: str = "iiwa7") -> Path:
+    """Write an untrained (randomly initialised) policy as ONNX with full metadata: for tests, the bench and
+    the FRI dry run where no trained policy exists. Needs torch and onnx."""
+    out = Path(out)
+    spec = NetworkSpec()
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        policy = ActorCritic(spec)
+    ckpt = {"network": spec.to_dict(), "run": {"robot": robot, "seed": seed}, "iteration": 0, "saved_at": None}
+    metadata = policy_metadata(ckpt, Path(f"untrained-seed{seed}"))
+    export_onnx(policy.actor.eval(), metadata, out)
+    return out
+
+
+def load_policy_file(policy: str | Path) -> tuple[OnnxPolicy, tempfile.TemporaryDirectory | None]:
+    """An ``OnnxPolicy`` from an ``.onnx`` file, or from a training checkpoint exported to ONNX in a temporary
+    folder (returned, so that the caller keeps it alive; None for an ONNX file)."""
+    path = Path(policy)
+    if path.suffix == ".onnx":
+        return OnnxPolicy(path), None
+    ckpt = read_checkpoint(path)
+    tmp = tempfile.TemporaryDirectory(prefix="nonprehensile-deploy-")
+    out = Path(tmp.name) / (path.stem + ".onnx")
+    export_onnx(load_policy(path, "cpu"), policy_metadata(ckpt, path), out)
+    return OnnxPolicy(out), tmp

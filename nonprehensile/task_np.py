@@ -11,11 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nonprehensile.config import TaskConfig
+from nonprehensile.config import DEFAULT_GRAVITY, TaskConfig
 from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, Stage, ThrowResult
-
-DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
-"""The nominal gravity, m/s² (the simulator draws each world's around it)."""
 
 
 # --- the stage machine (kernels/stages.py) -----------------------------------------------------------------------

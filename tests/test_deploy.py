@@ -17,6 +17,7 @@ from task_twin import Task, World, quat_from_axis_angle, quat_rotate
 
 from nonprehensile import deploy, deploy_sim
 from nonprehensile.config import ConfigError, TaskConfig, TerminationConfig
+from nonprehensile.export import export_untrained_policy
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, STAGE_LABELS, Stage, ThrowResult
 from nonprehensile.robots import IIWA7
 
@@ -26,7 +27,7 @@ DT = 0.004
 
 @pytest.fixture(scope="module")
 def policy_path(tmp_path_factory) -> Path:
-    return deploy.export_untrained_policy(tmp_path_factory.mktemp("policy") / "untrained.onnx", seed=3)
+    return export_untrained_policy(tmp_path_factory.mktemp("policy") / "untrained.onnx", seed=3)
 
 
 @pytest.fixture(scope="module")

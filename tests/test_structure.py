@@ -1,18 +1,91 @@
-"""The code's shape: which kernels compile a backward pass."""
+"""The code's shape: the import graph (every import, those inside functions too), and which kernels compile a
+backward pass."""
 
+import ast
+import functools
 import importlib
 import pkgutil
+from pathlib import Path
 
 import warp as wp
 
 import nonprehensile.kernels
 
+REPO = Path(__file__).resolve().parents[1]
 TAPED_KERNELS = {
     "nonprehensile.kernels.control": {"compute_joint_torques"},
     "nonprehensile.kernels.observations": {"compute_observations", "add_observation_noise"},
     "nonprehensile.kernels.rewards": {"compute_rewards"},
 }
 """The kernels a ``wp.Tape`` runs through (tests/test_differentiable.py, test_observations.py, test_rewards.py)."""
+
+
+def _modules() -> dict[str, Path]:
+    found = {"nonprehensile.cli": REPO / "cli.py"}
+    for folder, package in ((REPO / "nonprehensile", "nonprehensile"), (REPO / "kernels", "nonprehensile.kernels")):
+        for path in folder.rglob("*.py"):
+            parts = [package, *path.relative_to(folder).with_suffix("").parts]
+            found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+MODULES = _modules()
+
+
+def _imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names |= {node.module, *(f"{node.module}.{a.name}" for a in node.names)}
+        elif isinstance(node, ast.ImportFrom):  # relative: kernels/ import each other as .world etc.
+            names.add(f"nonprehensile.kernels.{node.module}")
+    return names
+
+
+def _own(name: str) -> str | None:
+    while name and name not in MODULES:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+GRAPH = {
+    m: {o for n in _imports(p) if n.startswith("nonprehensile") and (o := _own(n)) not in (None, m)}
+    for m, p in MODULES.items()
+}
+THIRD_PARTY = {
+    m: {n.split(".")[0] for n in _imports(p) if not n.startswith("nonprehensile")} for m, p in MODULES.items()
+}
+
+
+@functools.cache
+def _level(module: str, path: tuple[str, ...] = ()) -> int:
+    assert module not in path, "import cycle: " + " -> ".join((*path[path.index(module) :], module))
+    return 1 + max((_level(d, (*path, module)) for d in GRAPH[module]), default=0)
+
+
+def _reaches(module: str) -> set[str]:
+    seen, todo = set(), [module]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo += GRAPH[m]
+    return seen
+
+
+def test_the_import_graph_has_no_cycle():
+    assert max(_level(m) for m in MODULES) >= 5  # the graph was read at all
+
+
+def test_deploy_imports_nothing_that_imports_warp_or_torch_and_stands_below_evaluate_and_train():
+    deploy = [m for m in MODULES if m.split(".")[:2] == ["nonprehensile", "deploy"]]
+    assert len(deploy) >= 4
+    for m in deploy:
+        heavy = {r: THIRD_PARTY[r] & {"warp", "torch", "newton"} for r in _reaches(m)}
+        assert not any(heavy.values()), {r: h for r, h in heavy.items() if h}
+        assert _level(m) < min(_level("nonprehensile.evaluate"), _level("nonprehensile.train.runner"))
 
 
 def test_only_the_taped_kernels_compile_a_backward_pass():

@@ -35,11 +35,11 @@ observation. This package imports neither Warp nor torch at import time: a robot
 onnxruntime only.
 """
 
-from nonprehensile.config import SensingConfig
+from nonprehensile.config import DEFAULT_GRAVITY, SensingConfig
 from nonprehensile.deploy.estimation import ArmModel, BallFilter, JointVelocityEstimator, TrayHistory, TrayState
-from nonprehensile.deploy.policy import DeployError, OnnxPolicy, export_untrained_policy, load_policy_file
+from nonprehensile.deploy.policy import DeployError, OnnxPolicy
 from nonprehensile.deploy.runner import Estimates, PolicyRunner, RunnerStep, throw_back_velocity, time_runner_cycle
-from nonprehensile.task_np import DEFAULT_GRAVITY, StageTracker, build_observation
+from nonprehensile.task_np import StageTracker, build_observation
 
 __all__ = [
     "DEFAULT_GRAVITY",
@@ -56,8 +56,6 @@ __all__ = [
     "TrayHistory",
     "TrayState",
     "build_observation",
-    "export_untrained_policy",
-    "load_policy_file",
     "throw_back_velocity",
     "time_runner_cycle",
 ]

@@ -11,9 +11,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from nonprehensile.config import SensingConfig, TaskConfig
+from nonprehensile.config import DEFAULT_GRAVITY, SensingConfig, TaskConfig
 from nonprehensile.robots import NUM_JOINTS, RobotSpec
-from nonprehensile.task_np import DEFAULT_GRAVITY
 
 TRAY_BODY = "tray"
 """MJCF body whose frame is the tray frame (centre of the top face, +z its normal); as throws.TRAY_BODY."""

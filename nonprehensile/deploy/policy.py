@@ -4,7 +4,6 @@ an untrained one for dry runs, and a training checkpoint exported on the fly."""
 from __future__ import annotations
 
 import json
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -77,39 +76,3 @@ class OnnxPolicy:
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         obs = np.ascontiguousarray(obs, dtype=np.float32)
         return self.session.run([self.output_name], {self.input_name: obs.reshape(-1, OBS_DIM)})[0]
-
-
-def export_untrained_policy(out: str | Path, seed: int = 0, robot: str = "iiwa7") -> Path:
-    """Write an untrained (randomly initialised) policy as ONNX with full metadata: for tests, the bench and
-    the FRI dry run where no trained policy exists. Needs torch and onnx."""
-    import torch
-
-    from nonprehensile import export
-    from nonprehensile.config import NetworkSpec
-    from nonprehensile.ppo import ActorCritic
-
-    out = Path(out)
-    spec = NetworkSpec()
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        policy = ActorCritic(spec)
-    ckpt = {"network": spec.to_dict(), "run": {"robot": robot, "seed": seed}, "iteration": 0, "saved_at": None}
-    metadata = export.policy_metadata(ckpt, Path(f"untrained-seed{seed}"))
-    export.export_onnx(policy.actor.eval(), metadata, out)
-    return out
-
-
-def load_policy_file(policy: str | Path) -> tuple[OnnxPolicy, tempfile.TemporaryDirectory | None]:
-    """An ``OnnxPolicy`` from an ``.onnx`` file, or from a training checkpoint exported to ONNX in a temporary
-    folder (returned, so that the caller keeps it alive; None for an ONNX file)."""
-    path = Path(policy)
-    if path.suffix == ".onnx":
-        return OnnxPolicy(path), None
-    from nonprehensile import export
-    from nonprehensile.train.checkpoint import load_policy, read_checkpoint
-
-    ckpt = read_checkpoint(path)
-    tmp = tempfile.TemporaryDirectory(prefix="nonprehensile-deploy-")
-    out = Path(tmp.name) / (path.stem + ".onnx")
-    export.export_onnx(load_policy(path, "cpu"), export.policy_metadata(ckpt, path), out)
-    return OnnxPolicy(out), tmp

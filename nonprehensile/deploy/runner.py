@@ -5,18 +5,19 @@ from __future__ import annotations
 
 import os
 import statistics
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from nonprehensile.config import ControlConfig, SensingConfig, TaskConfig
+from nonprehensile.config import DEFAULT_GRAVITY, ControlConfig, SensingConfig, TaskConfig
 from nonprehensile.deploy.estimation import ArmModel, BallFilter, JointVelocityEstimator, TrayHistory, TrayState
 from nonprehensile.deploy.policy import OnnxPolicy
 from nonprehensile.layout import ACTION_DIM, OBS_DIM
 from nonprehensile.robots import NUM_JOINTS, RobotSpec, get_robot
-from nonprehensile.task_np import DEFAULT_GRAVITY, StageTracker, build_observation
+from nonprehensile.task_np import StageTracker, build_observation
 from nonprehensile.throwback import release_reference, required_velocity
 
 # --- the throw-back velocity -------------------------------------------------------------------------------------
@@ -258,12 +259,9 @@ def time_runner_cycle(
     kinematics, filter, stage, observation), inference_median_us (ONNX and the joint targets), cycles, core}.
     The synthetic ball never lands, so the filter's contact update (a 2-row measurement more) is not timed."""
     sensing = sensing or SensingConfig()
-    try:
-        import torch
-
+    torch = sys.modules.get("torch")  # only where this process already has it (the bench); a robot PC has none
+    if torch is not None:
         torch.set_num_threads(1)
-    except ImportError:  # a robot PC without torch
-        pass
     pinned = None
     if core is not None and hasattr(os, "sched_setaffinity"):
         pinned = os.sched_getaffinity(0)
