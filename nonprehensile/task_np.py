@@ -14,7 +14,6 @@ import numpy as np
 from nonprehensile.config import DEFAULT_GRAVITY, TaskConfig
 from nonprehensile.layout import NUM_STAGES, OBS, OBS_DIM, OBS_SCALE, Stage, ThrowResult
 
-
 # --- the stage machine (kernels/stages.py) -----------------------------------------------------------------------
 
 

@@ -1,0 +1,195 @@
+"""PPO, the distillation, the network and the training loop (nonprehensile/ppo.py, nonprehensile/train/)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from nonprehensile.config.checks import Checked, ConfigError, check_nonnegative, check_positive, check_range
+from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM
+
+
+@dataclass(frozen=True, kw_only=True)
+class PPOConfig(Checked):
+    """PPO and the network (paper Tables II and III). The paper's PPO table is blank; the
+    defaults are rsl_rl's, except γ."""
+
+    steps_per_env: int = 24
+    """Control steps each world runs per iteration (rollout length)."""
+    num_epochs: int = 5
+    """Passes over one rollout per iteration."""
+    num_minibatches: int = 4
+    """Minibatches per epoch."""
+    gamma: float = 0.999
+    """Discount per control step. At 250 Hz, γ = 0.99 looks only 1/(1-γ) = 100 steps = 0.4 s ahead, shorter
+    than one hover (250 steps = 1 s) whose completion bonus the policy must work towards. 0.999 looks 1000 steps =
+    4 s ahead: the throw-back, which carries the ball to a wind-up pose for about 3 s before it throws (the arm's
+    wrist is slow under the paper's law), pays its success 4 s after TB begins, and a stage time-out can cost what
+    failing at once costs with a penalty of 10/γ^B = 27 for TB's 1000 steps (0.995 would need 1,490: SPEC section 6,
+    property 4). Sessions 1–5 used 0.995 (docs/results.md)."""
+    lam: float = 0.95
+    """GAE λ."""
+    clip_ratio: float = 0.2
+    """Clip range of the policy ratio and of the value change."""
+    value_coef: float = 1.0
+    """Weight of the value loss."""
+    clip_value_loss: bool = True
+    """Clip the value loss (rsl_rl's ``use_clipped_value_loss``)."""
+    learning_rate: float = 1e-3
+    """Initial Adam learning rate."""
+    adaptive_lr: bool = True
+    """Adapt the learning rate to ``desired_kl`` (rsl_rl's "adaptive" schedule) after each minibatch."""
+    desired_kl: float = 0.01
+    """KL target: above 2× it the learning rate is divided by 1.5, below 1/2 of it multiplied by 1.5."""
+    lr_bounds: tuple[float, float] = (1e-5, 1e-2)
+    """Range of the adaptive learning rate."""
+    max_grad_norm: float = 1.0
+    """Gradients are clipped to this global norm."""
+    normalize_advantages: bool = True
+    """Normalize the advantages over the whole rollout (zero mean, unit std)."""
+    init_std: float = 0.3
+    """Initial action standard deviation (actions span [-1, 1]; an action a moves the joint target by
+    a·k_a·Δt = 0.072 a rad per control step). Below rsl_rl's 1.0, which moves the tray too much to keep a ball on
+    it: docs/results.md, "The action std", has the runs."""
+    std_bounds: tuple[float, float] = (0.05, 0.4)
+    """The action std is clamped to this range (its log-std parameter too): the surrogate and the entropy bonus
+    widen the std early on, and under a bound of 1.0 it grew past what lets a ball rest on the tray
+    (docs/results.md, "The action std")."""
+    entropy_coef_min: float = 0.001
+    """c_min of the dynamic entropy coefficient (paper IV-G): its value at a large std."""
+    entropy_coef_max: float = 0.01
+    """c_max: its value as the std approaches 0."""
+    entropy_std_center: float = 0.75
+    """Mean std at which the coefficient is halfway between c_min and c_max."""
+    entropy_std_sharpness: float = 10.0
+    """Slope of the logistic in the mean std: c = c_min + (c_max - c_min) / (1 + exp(k (std - center)))."""
+    entropy_cutoff_iteration: int = 3500
+    """The coefficient is 0 for iterations after this one (iterations count from 0)."""
+    hidden_sizes: tuple[int, ...] = (256, 128, 64, 64)
+    """Hidden layers of the actor and of the critic (ELU)."""
+    stage_embedding_size: int = 9
+    """Width of the linear embedding of the stage one-hot."""
+
+    def validate(self) -> None:
+        for name in ("steps_per_env", "num_epochs", "num_minibatches", "stage_embedding_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"ppo.{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ConfigError(f"ppo.gamma: must lie in (0, 1], got {self.gamma}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise ConfigError(f"ppo.lam: must lie in [0, 1], got {self.lam}")
+        for name in ("clip_ratio", "learning_rate", "desired_kl", "max_grad_norm", "init_std"):
+            check_positive(f"ppo.{name}", getattr(self, name))
+        check_nonnegative("ppo.value_coef", self.value_coef)
+        check_range("ppo.lr_bounds", self.lr_bounds, 0.0)
+        check_range("ppo.std_bounds", self.std_bounds, 0.0)
+        if self.lr_bounds[0] <= 0.0 or self.std_bounds[0] <= 0.0:
+            raise ConfigError("ppo.lr_bounds / ppo.std_bounds: the lower bound must be > 0")
+        if not self.std_bounds[0] <= self.init_std <= self.std_bounds[1]:
+            raise ConfigError(f"ppo.init_std: {self.init_std} lies outside ppo.std_bounds {self.std_bounds}")
+        check_range("ppo.entropy_coef_min/max", (self.entropy_coef_min, self.entropy_coef_max), 0.0)
+        check_nonnegative("ppo.entropy_std_sharpness", self.entropy_std_sharpness)
+        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
+            raise ConfigError(f"ppo.hidden_sizes: need at least one layer, all >= 1, got {self.hidden_sizes}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DistillConfig(Checked):
+    """``train --teacher expert``: DAgger distillation of the scripted expert into the actor (the student acts, the
+    teacher labels every step, the actor's mean regresses on the labels), then PPO kickstarted from the student: the
+    critic learns first with the actor held, the action std starts low, and a behaviour-cloning term on the
+    teacher's labels is annealed away (nonprehensile/train/distill.py)."""
+
+    iterations: int = 256
+    """Iterations of distillation (each one rollout of ``ppo.steps_per_env`` steps); PPO takes over after them."""
+    round_iterations: int = 32
+    """Iterations of one DAgger round: the worlds run with the round's β, every step labelled, then the student is fit
+    to everything labelled so far (``updates_per_round`` Adam steps)."""
+    beta_rounds: int = 4
+    """The teacher's share β of the executed actions halves each round (1, 1/2, 1/4, …) and is 0 from this round on
+    (DAgger: plain cloning of the teacher's own rollouts compounds the student's errors)."""
+    buffer_size: int = 1_000_000
+    """The labelled observations kept for the regression, the most recent ones (per rank)."""
+    batch_size: int = 512
+    """Samples of one distillation gradient step."""
+    updates_per_round: int = 6000
+    """Adam steps on the buffer at the end of each round (about three passes over a full buffer)."""
+    learning_rate: float = 1e-3
+    """Adam's learning rate at the start of each round's fit."""
+    learning_rate_final: float = 1e-4
+    """… falling to this one by a cosine over the fit (at a constant 1e-3 the student stayed too imprecise to hold the
+    ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation: the shipped
+    policy")."""
+    critic_warmup_iterations: int = 50
+    """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
+    gradients come from a value function fitted to the student's own returns."""
+    ppo_init_std: float = 0.1
+    """The action std PPO starts from after distillation (the student's mean is already good; a wide std would
+    undo it)."""
+    bc_coef: float = 1.0
+    """Weight of the behaviour-cloning term (mean squared error of the actor's mean to the teacher's label) in the
+    PPO loss when PPO starts; annealed linearly to 0 over ``bc_anneal_iterations``."""
+    bc_anneal_iterations: int = 500
+    """PPO iterations over which the behaviour-cloning term goes to 0 (counted after the critic's warm-up)."""
+
+    def validate(self) -> None:
+        for name in ("iterations", "round_iterations", "buffer_size", "batch_size", "updates_per_round"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"distill.{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("beta_rounds", "critic_warmup_iterations", "bc_anneal_iterations"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"distill.{name}: must be >= 0, got {getattr(self, name)}")
+        check_positive("distill.learning_rate", self.learning_rate)
+        check_positive("distill.learning_rate_final", self.learning_rate_final)
+        check_positive("distill.ppo_init_std", self.ppo_init_std)
+        check_nonnegative("distill.bc_coef", self.bc_coef)
+
+
+TEACHERS = ("expert",)
+"""What ``train --teacher`` takes: the scripted expert of all six stages (``nonprehensile.expert``)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class NetworkSpec:
+    """What a checkpoint must match to be loaded into a network: sizes and the fixed choices of Table II."""
+
+    obs_dim: int = OBS_DIM
+    action_dim: int = ACTION_DIM
+    num_stages: int = NUM_STAGES
+    stage_embedding_size: int = 9
+    hidden_sizes: tuple[int, ...] = (256, 128, 64, 64)
+    activation: str = "elu"
+    actor_output: str = "softsign"
+
+    @classmethod
+    def from_config(cls, cfg: PPOConfig) -> NetworkSpec:
+        return cls(stage_embedding_size=cfg.stage_embedding_size, hidden_sizes=tuple(cfg.hidden_sizes))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> NetworkSpec:
+        d = dict(d)
+        d["hidden_sizes"] = tuple(d["hidden_sizes"])
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunnerConfig(Checked):
+    """The training loop around PPO: length, checkpoints, logging."""
+
+    num_iterations: int = 5000
+    """Iterations a run trains for in total (a resumed run counts the iterations it already has)."""
+    save_interval: int = 100
+    """A checkpoint every this many iterations, and one at the end."""
+    log_root: str = "runs"
+    """Folder holding one folder per run (``<log_root>/<run-name>/``)."""
+    print_interval: int = 10
+    """When the console is not a terminal (a log file), one progress line every this many iterations."""
+
+    def validate(self) -> None:
+        for name in ("num_iterations", "save_interval", "print_interval"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"runner.{name}: must be >= 1, got {getattr(self, name)}")
+        if not self.log_root:
+            raise ConfigError("runner.log_root: must not be empty")
