@@ -171,22 +171,22 @@ def reward_weight_table(cfg: RewardConfig | None = None) -> np.ndarray:
     rows = dict(REWARD_TABLE)
     for name, weights in (cfg or RewardConfig()).weight_overrides:
         if name not in rows:
-            raise ConfigError(f"rewards.weight_overrides: unknown term {name!r}; known: {', '.join(TERM_NAMES)}")
+            raise ConfigError(f"env.reward.weight_overrides: unknown term {name!r}; known: {', '.join(TERM_NAMES)}")
         if len(weights) != NUM_STAGES:
-            raise ConfigError(f"rewards.weight_overrides[{name!r}]: need {NUM_STAGES} weights, got {len(weights)}")
+            raise ConfigError(f"env.reward.weight_overrides[{name!r}]: need {NUM_STAGES} weights, got {len(weights)}")
         rows[name] = tuple(weights)
     table = np.asarray([rows[name] for name in TERM_NAMES], dtype=np.float64).T
     n_quality = len(STATE_TERM_NAMES) - len(PROGRESS_TERM_NAMES)
     sums = table[:, :n_quality].sum(axis=1)
     if not np.allclose(sums, 1.0, atol=1e-6):
         raise ConfigError(
-            f"rewards.weight_overrides: the state-term weights of each stage must sum to 1, got {np.round(sums, 4)}"
+            f"env.reward.weight_overrides: the state-term weights of each stage must sum to 1, got {np.round(sums, 4)}"
         )
     for name in PROGRESS_TERM_NAMES:
         column = table[:, TERM_NAMES.index(name)]
         if not np.all(column == column[0]) or column[0] < 0.0:
             raise ConfigError(
-                f"rewards.weight_overrides[{name!r}]: a progress term needs one weight >= 0 in every "
+                f"env.reward.weight_overrides[{name!r}]: a progress term needs one weight >= 0 in every "
                 f"stage (else Φ jumps at a transition), got {column.tolist()}"
             )
     return table.astype(np.float32)

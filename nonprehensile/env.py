@@ -64,7 +64,8 @@ class Env:
         for name in ("ball_radius", "tray_radius"):
             if not np.isclose(getattr(cfg.task, name), getattr(self.scene, name)):
                 raise ConfigError(
-                    f"task.{name}: {getattr(cfg.task, name)} differs from the robot model's {getattr(self.scene, name)}"
+                    f"env.task.{name}: {getattr(cfg.task, name)} differs from the robot model's "
+                    f"{getattr(self.scene, name)}"
                 )
         self.num_envs = n = self.scene.num_worlds
         self.wp_device = self.scene.device

@@ -1,5 +1,6 @@
 """The environment contract (nonprehensile/env.py) on Warp's CPU device."""
 
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -16,6 +17,7 @@ from nonprehensile.config import (
     SimConfig,
     TaskConfig,
     TerminationConfig,
+    apply_overrides,
     training_config,
 )
 from nonprehensile.env import make_env
@@ -93,21 +95,32 @@ def test_same_seed_same_throws_and_worlds_differ():
 @pytest.mark.parametrize(
     "make, field",
     [
-        (lambda: EnvConfig(contact=replace(ContactConfig(), restitution=(0.4, 0.2))), "contact.restitution"),
-        (lambda: EnvConfig(contact=replace(ContactConfig(), restitution=(0.2, 1.5))), "contact.restitution"),
+        (lambda: EnvConfig(contact=replace(ContactConfig(), restitution=(0.4, 0.2))), "env.contact.restitution"),
+        (lambda: EnvConfig(contact=replace(ContactConfig(), restitution=(0.2, 1.5))), "env.contact.restitution"),
         (
             lambda: EnvConfig(randomization=replace(RandomizationConfig(), ball_mass_scale=(-1.0, 1.0))),
-            "ball_mass_scale",
+            "env.randomization.ball_mass_scale",
         ),
-        (lambda: EnvConfig(task=replace(TaskConfig(), stable_speed=0.0)), "stable_speed"),
-        (lambda: EnvConfig(action_noise_std=-0.1), "action_noise_std"),
-        (lambda: EnvConfig(sim=SimConfig(solver="featherstone")), "sim.solver"),
-        (lambda: EnvConfig(task=replace(TaskConfig(), ball_radius=0.05)), "task.ball_radius"),
+        (lambda: EnvConfig(task=replace(TaskConfig(), stable_speed=0.0)), "env.task.stable_speed"),
+        (lambda: EnvConfig(action_noise_std=-0.1), "env.action_noise_std"),
+        (lambda: EnvConfig(sim=SimConfig(solver="featherstone")), "env.sim.solver"),
+        (lambda: EnvConfig(task=replace(TaskConfig(), ball_radius=0.05)), "env.task.ball_radius"),
     ],
 )
 def test_impossible_configs_are_refused_naming_the_field(make, field):
-    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+    with pytest.raises(ConfigError, match="^" + field.replace(".", r"\.")):
         make_env(2, device="cpu", config=make())
+
+
+@pytest.mark.parametrize(
+    "path, value",
+    [("termination.time_out_steps", "0"), ("termination.stage_budget_steps", "(500, 375, 100, 625, 250, 1500)"),
+     ("reward.gamma", "1.5"), ("observation.joint_pos_noise", "-1"), ("throw.release_speed_share", "0"),
+     ("control.target_limit_fraction", "2"), ("mid_task_share", "2")],
+)  # fmt: skip
+def test_a_bad_set_names_the_path_the_user_typed(path, value):
+    with pytest.raises(ConfigError, match="^" + re.escape(f"env.{path}: ")):
+        apply_overrides(EnvConfig(), "env", [(path, value)])
 
 
 def test_bad_world_count_robot_and_device_are_one_clear_error():

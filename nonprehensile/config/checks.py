@@ -34,6 +34,11 @@ def check_nonnegative(name: str, value: float) -> None:
         raise ConfigError(f"{name}: must be >= 0, got {value}")
 
 
+def check_fraction(name: str, value: float) -> None:
+    if not 0.0 < value <= 1.0:
+        raise ConfigError(f"{name}: must lie in (0, 1], got {value}")
+
+
 class Checked:
     """A config checks itself when it is made, so a ``dataclasses.replace`` with an impossible value fails at
     once, naming the field."""

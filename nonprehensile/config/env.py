@@ -50,20 +50,20 @@ class EnvConfig:
         ):
             if budget[stage] <= held:
                 raise ConfigError(
-                    f"terminations.stage_budget_steps: {STAGE_LABELS[stage]} gets {budget[stage]} steps but must be "
+                    f"env.termination.stage_budget_steps: {STAGE_LABELS[stage]} gets {budget[stage]} steps but must be "
                     f"held for {held}"
                 )
 
     def _check_fields(self) -> None:
         if not (np.isfinite(self.action_noise_std) and self.action_noise_std >= 0.0):
-            raise ConfigError(f"action_noise_std: must be >= 0, got {self.action_noise_std}")
+            raise ConfigError(f"env.action_noise_std: must be >= 0, got {self.action_noise_std}")
         if self.sim.solver != "mujoco":
             # Featherstone is there for gradients through short scene rollouts; it has no calibrated ball contact
-            raise ConfigError(f"sim.solver: the task env needs 'mujoco', got {self.sim.solver!r}")
+            raise ConfigError(f"env.sim.solver: the task env needs 'mujoco', got {self.sim.solver!r}")
         if not 0.0 <= self.mid_task_share <= 1.0:
-            raise ConfigError(f"mid_task_share: must lie in [0, 1], got {self.mid_task_share}")
+            raise ConfigError(f"env.mid_task_share: must lie in [0, 1], got {self.mid_task_share}")
         if not self.mid_task_stages or any(not 0 < s < NUM_STAGES for s in self.mid_task_stages):
-            raise ConfigError(f"mid_task_stages: need stage ids in 1..{NUM_STAGES - 1}, got {self.mid_task_stages}")
+            raise ConfigError(f"env.mid_task_stages: need stage ids in 1..{NUM_STAGES - 1}, got {self.mid_task_stages}")
 
 
 TRAINING_ACTION_NOISE = 0.05

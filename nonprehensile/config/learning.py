@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from nonprehensile.config.checks import Checked, ConfigError, check_nonnegative, check_positive, check_range
+from nonprehensile.config.checks import (
+    Checked,
+    ConfigError,
+    check_fraction,
+    check_nonnegative,
+    check_positive,
+    check_range,
+)
 from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM
 
 
@@ -73,8 +80,7 @@ class PPOConfig(Checked):
         for name in ("steps_per_env", "num_epochs", "num_minibatches", "stage_embedding_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"ppo.{name}: must be >= 1, got {getattr(self, name)}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ConfigError(f"ppo.gamma: must lie in (0, 1], got {self.gamma}")
+        check_fraction("ppo.gamma", self.gamma)
         if not 0.0 <= self.lam <= 1.0:
             raise ConfigError(f"ppo.lam: must lie in [0, 1], got {self.lam}")
         for name in ("clip_ratio", "learning_rate", "desired_kl", "max_grad_norm", "init_std"):

@@ -7,7 +7,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nonprehensile.config.checks import Checked, ConfigError, check_nonnegative, check_positive, check_range
+from nonprehensile.config.checks import (
+    Checked,
+    ConfigError,
+    check_fraction,
+    check_nonnegative,
+    check_positive,
+    check_range,
+)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -39,18 +46,18 @@ class SimConfig(Checked):
         return self.physics_dt * self.decimation
 
     def validate(self) -> None:
-        check_positive("sim.physics_dt", self.physics_dt)
+        check_positive("env.sim.physics_dt", self.physics_dt)
         if self.decimation < 1:
-            raise ConfigError(f"sim.decimation: must be >= 1, got {self.decimation}")
+            raise ConfigError(f"env.sim.decimation: must be >= 1, got {self.decimation}")
         if self.decimation % 2:
             # Newton swaps two State objects each physics step; an even count keeps the current state in
             # the same object after every control step, which the captured graph relies on.
-            raise ConfigError(f"sim.decimation: must be even (state swap), got {self.decimation}")
+            raise ConfigError(f"env.sim.decimation: must be even (state swap), got {self.decimation}")
         if self.solver not in ("mujoco", "featherstone"):
-            raise ConfigError(f"sim.solver: must be 'mujoco' or 'featherstone', got {self.solver!r}")
+            raise ConfigError(f"env.sim.solver: must be 'mujoco' or 'featherstone', got {self.solver!r}")
         if self.njmax < 1 or self.nconmax < 1:
-            raise ConfigError("sim.njmax / sim.nconmax: must be >= 1")
-        check_nonnegative("sim.contact_gap", self.contact_gap)
+            raise ConfigError("env.sim.njmax / env.sim.nconmax: must be >= 1")
+        check_nonnegative("env.sim.contact_gap", self.contact_gap)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,14 +74,13 @@ class ControlConfig(Checked):
     """Joint targets are clamped to this fraction of the position limits."""
 
     def validate(self) -> None:
-        check_positive("control.action_scale", self.action_scale)
+        check_positive("env.control.action_scale", self.action_scale)
         if len(self.stiffness) != 7 or len(self.damping) != 7:
-            raise ConfigError("control.stiffness / control.damping: need 7 values each")
+            raise ConfigError("env.control.stiffness / env.control.damping: need 7 values each")
         for i, (k, d) in enumerate(zip(self.stiffness, self.damping, strict=True)):
-            check_nonnegative(f"control.stiffness[{i}]", k)
-            check_nonnegative(f"control.damping[{i}]", d)
-        if not 0.0 < self.target_limit_fraction <= 1.0:
-            raise ConfigError(f"control.target_limit_fraction: must lie in (0, 1], got {self.target_limit_fraction}")
+            check_nonnegative(f"env.control.stiffness[{i}]", k)
+            check_nonnegative(f"env.control.damping[{i}]", d)
+        check_fraction("env.control.target_limit_fraction", self.target_limit_fraction)
 
     def top_joint_speed(self, control_dt: float) -> np.ndarray:
         """The joint speeds the law settles at under a full action (a = ±1), rad/s (7).
@@ -101,7 +107,7 @@ class ContactConfig(Checked):
     the same value, drawn from the union of the paper's static [0.7, 1.0] and dynamic [0.5, 0.8]."""
 
     def validate(self) -> None:
-        check_range("contact.restitution", self.restitution, 0.0, 1.0)
-        check_range("contact.friction", self.friction, 0.0)
+        check_range("env.contact.restitution", self.restitution, 0.0, 1.0)
+        check_range("env.contact.friction", self.friction, 0.0)
         if self.restitution[1] >= 1.0:
-            raise ConfigError("contact.restitution: a soft contact cannot return all the energy; max must be < 1")
+            raise ConfigError("env.contact.restitution: a soft contact cannot return all the energy; max must be < 1")

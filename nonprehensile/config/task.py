@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from nonprehensile.config.checks import Checked, ConfigError, check_nonnegative, check_positive
+from nonprehensile.config.checks import Checked, ConfigError, check_fraction, check_nonnegative, check_positive
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,19 +65,19 @@ class TaskConfig(Checked):
             "throw_angle_tolerance",
             "throw_speed_fraction",
         ):
-            check_positive(f"task.{name}", getattr(self, name))
-        check_nonnegative("task.catch_gap", self.catch_gap)
+            check_positive(f"env.task.{name}", getattr(self, name))
+        check_nonnegative("env.task.catch_gap", self.catch_gap)
         if self.hover_steps < 1 or self.target_hover_steps < 1:
-            raise ConfigError("task.hover_steps / task.target_hover_steps: must be >= 1")
+            raise ConfigError("env.task.hover_steps / env.task.target_hover_steps: must be >= 1")
         if not self.throw_angle_tolerance < 180.0:
             raise ConfigError(
-                f"task.throw_angle_tolerance: must be below 180 degrees, got {self.throw_angle_tolerance}"
+                f"env.task.throw_angle_tolerance: must be below 180 degrees, got {self.throw_angle_tolerance}"
             )
         if not self.throw_speed_fraction <= 1.0:
-            raise ConfigError(f"task.throw_speed_fraction: must lie in (0, 1], got {self.throw_speed_fraction}")
+            raise ConfigError(f"env.task.throw_speed_fraction: must lie in (0, 1], got {self.throw_speed_fraction}")
         if not (math.isfinite(self.throw_min_distance) and self.throw_min_distance >= 0.3):
             raise ConfigError(
-                f"task.throw_min_distance: must be at least 0.3 m (a real throw), got {self.throw_min_distance}"
+                f"env.task.throw_min_distance: must be at least 0.3 m (a real throw), got {self.throw_min_distance}"
             )
 
 
@@ -111,16 +111,14 @@ class TerminationConfig(Checked):
 
     def validate(self) -> None:
         for name in ("joint_pos_fraction", "joint_vel_fraction"):
-            value = getattr(self, name)
-            if not 0.0 < value <= 1.0:
-                raise ConfigError(f"terminations.{name}: must lie in (0, 1], got {value}")
-        check_nonnegative("terminations.min_tray_height", self.min_tray_height)
-        check_nonnegative("terminations.drop_depth", self.drop_depth)
-        check_nonnegative("terminations.miss_margin", self.miss_margin)
+            check_fraction(f"env.termination.{name}", getattr(self, name))
+        check_nonnegative("env.termination.min_tray_height", self.min_tray_height)
+        check_nonnegative("env.termination.drop_depth", self.drop_depth)
+        check_nonnegative("env.termination.miss_margin", self.miss_margin)
         if self.time_out_steps < 1:
-            raise ConfigError(f"terminations.time_out_steps: must be >= 1, got {self.time_out_steps}")
+            raise ConfigError(f"env.termination.time_out_steps: must be >= 1, got {self.time_out_steps}")
         if len(self.stage_budget_steps) != 6 or min(self.stage_budget_steps) < 1:
-            raise ConfigError(f"terminations.stage_budget_steps: need 6 values >= 1, got {self.stage_budget_steps}")
+            raise ConfigError(f"env.termination.stage_budget_steps: need 6 values >= 1, got {self.stage_budget_steps}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -156,18 +154,15 @@ class RewardConfig(Checked):
 
     def validate(self) -> None:
         for name in ("joint_pos_fraction", "joint_vel_fraction"):
-            value = getattr(self, name)
-            if not 0.0 < value <= 1.0:
-                raise ConfigError(f"rewards.{name}: must lie in (0, 1], got {value}")
-        check_nonnegative("rewards.softshrink", self.softshrink)
-        check_nonnegative("rewards.target_sharpness", self.target_sharpness)
-        check_nonnegative("rewards.release_sharpness", self.release_sharpness)
-        check_nonnegative("rewards.potential_scale", self.potential_scale)
-        if not 0.0 < self.gamma <= 1.0:
-            raise ConfigError(f"rewards.gamma: must lie in (0, 1], got {self.gamma}")
+            check_fraction(f"env.reward.{name}", getattr(self, name))
+        check_nonnegative("env.reward.softshrink", self.softshrink)
+        check_nonnegative("env.reward.target_sharpness", self.target_sharpness)
+        check_nonnegative("env.reward.release_sharpness", self.release_sharpness)
+        check_nonnegative("env.reward.potential_scale", self.potential_scale)
+        check_fraction("env.reward.gamma", self.gamma)
         for row in self.weight_overrides:
             if len(row) != 2 or len(row[1]) != 6 or not all(math.isfinite(w) for w in row[1]):
-                raise ConfigError(f"rewards.weight_overrides: need (name, 6 finite weights), got {row!r}")
+                raise ConfigError(f"env.reward.weight_overrides: need (name, 6 finite weights), got {row!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -218,4 +213,4 @@ class ObservationConfig(Checked):
     def validate(self) -> None:
         for name in ("noise_scale", "joint_pos_noise", "joint_vel_noise", "ball_pos_noise", "ball_vel_noise",
                      "tray_pos_noise", "tray_vel_noise", "tray_quat_noise"):  # fmt: skip
-            check_nonnegative(f"observations.{name}", getattr(self, name))
+            check_nonnegative(f"env.observation.{name}", getattr(self, name))

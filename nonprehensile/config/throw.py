@@ -5,7 +5,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from nonprehensile.config.checks import Checked, ConfigError, check_nonnegative, check_positive, check_range
+from nonprehensile.config.checks import (
+    Checked,
+    ConfigError,
+    check_fraction,
+    check_nonnegative,
+    check_positive,
+    check_range,
+)
 
 _Vec3 = tuple[float, float, float]
 
@@ -48,24 +55,24 @@ class RandomizationConfig(Checked):
     """Ball launch velocity perturbation, m/s, uniform in ±this per axis, added after the ballistic solve."""
 
     def validate(self) -> None:
-        check_range("randomization.ball_mass_scale", self.ball_mass_scale, 0.0)
+        check_range("env.randomization.ball_mass_scale", self.ball_mass_scale, 0.0)
         if self.ball_mass_scale[0] <= 0.0:
-            raise ConfigError(f"randomization.ball_mass_scale: min must be > 0, got {self.ball_mass_scale[0]}")
+            raise ConfigError(f"env.randomization.ball_mass_scale: min must be > 0, got {self.ball_mass_scale[0]}")
         if len(self.gravity) != 3 or not all(math.isfinite(g) for g in self.gravity):
-            raise ConfigError(f"randomization.gravity: need 3 finite values, got {self.gravity}")
-        check_nonnegative("randomization.gravity_noise", self.gravity_noise)
+            raise ConfigError(f"env.randomization.gravity: need 3 finite values, got {self.gravity}")
+        check_nonnegative("env.randomization.gravity_noise", self.gravity_noise)
         if math.sqrt(3.0) * self.gravity_noise >= math.hypot(*self.gravity):
             raise ConfigError(
-                f"randomization.gravity: |g| {math.hypot(*self.gravity):.3f} must exceed the perturbation "
+                f"env.randomization.gravity: |g| {math.hypot(*self.gravity):.3f} must exceed the perturbation "
                 f"(gravity_noise {self.gravity_noise} per axis); the throws are ballistic"
             )
-        check_nonnegative("randomization.joint_q_noise", self.joint_q_noise)
+        check_nonnegative("env.randomization.joint_q_noise", self.joint_q_noise)
         for name in ("launch_pos_noise", "launch_vel_noise"):
             value = getattr(self, name)
             if len(value) != 3:
-                raise ConfigError(f"randomization.{name}: need 3 values, got {value}")
+                raise ConfigError(f"env.randomization.{name}: need 3 values, got {value}")
             for axis, v in zip("xyz", value, strict=True):
-                check_nonnegative(f"randomization.{name} {axis}", v)
+                check_nonnegative(f"env.randomization.{name} {axis}", v)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,26 +134,26 @@ class ThrowConfig(Checked):
         )
 
     def validate(self) -> None:
-        _check_box3("throw.workspace", self.workspace_lo, self.workspace_hi)
-        _check_box3("throw.catch", self.catch_lo, self.catch_hi)
-        _check_box3("throw.launch", self.launch_lo, self.launch_hi)
-        _check_box3("throw.target", self.target_lo, self.target_hi)
-        check_positive("throw.workspace_reach", self.workspace_reach)
+        _check_box3("env.throw.workspace", self.workspace_lo, self.workspace_hi)
+        _check_box3("env.throw.catch", self.catch_lo, self.catch_hi)
+        _check_box3("env.throw.launch", self.launch_lo, self.launch_hi)
+        _check_box3("env.throw.target", self.target_lo, self.target_hi)
+        check_positive("env.throw.workspace_reach", self.workspace_reach)
         if len(self.workspace_cut) != 4 or not all(math.isfinite(v) for v in self.workspace_cut):
-            raise ConfigError(f"throw.workspace_cut: need 4 finite values (a, b, c, d), got {self.workspace_cut}")
+            raise ConfigError(f"env.throw.workspace_cut: need 4 finite values (a, b, c, d), got {self.workspace_cut}")
         for name, lo, hi in (("catch", self.catch_lo, self.catch_hi), ("target", self.target_lo, self.target_hi)):
             # The workspace is convex, so the box is inside when its corners are.
             for x, y, z in _box3_corners(lo, hi):
                 for p in ((x, y, z), (x, y, z - _TRAY_BELOW_BALL)):
                     if not self.in_workspace(p):
                         raise ConfigError(
-                            f"throw.{name}_lo/hi: the point {tuple(round(v, 4) for v in p)} (a corner of the box, "
+                            f"env.throw.{name}_lo/hi: the point {tuple(round(v, 4) for v in p)} (a corner of the box, "
                             "or the tray under it) lies outside the workspace"
                         )
-        check_range("throw.flight_time", self.flight_time, 0.0)
-        check_positive("throw.flight_time min", self.flight_time[0])
+        check_range("env.throw.flight_time", self.flight_time, 0.0)
+        check_positive("env.throw.flight_time min", self.flight_time[0])
         if self.launch_lo[0] <= self.workspace_hi[0]:
-            raise ConfigError("throw.launch_lo: the launch box must lie in front of (+x) the workspace")
+            raise ConfigError("env.throw.launch_lo: the launch box must lie in front of (+x) the workspace")
         # The ball must come down onto the tray: at the catch point, v_z = Δz/T - g T/2 < 0. Checked for the
         # highest catch point, the lowest launch point and the shortest flight, with g = 9 m/s² (below any
         # gravity the randomization gives) and 1 m/s to spare for the launch perturbations.
@@ -154,17 +161,16 @@ class ThrowConfig(Checked):
         vz = (self.catch_hi[2] - self.launch_lo[2]) / t0 - 0.5 * 9.0 * t0
         if vz > -1.0:
             raise ConfigError(
-                f"throw.flight_time: the ball would reach the catch point rising or flat (v_z = {vz:.2f} m/s); "
+                f"env.throw.flight_time: the ball would reach the catch point rising or flat (v_z = {vz:.2f} m/s); "
                 "lengthen the flight or lower the catch box"
             )
-        check_positive("throw.target_min_distance", self.target_min_distance)
+        check_positive("env.throw.target_min_distance", self.target_min_distance)
         half_diagonal = 0.5 * math.dist(self.target_lo, self.target_hi)
         if self.target_min_distance > half_diagonal:
             # The sampler's fallback, the target-box corner farthest from the catch point, is always at least
             # half the box diagonal away; a larger minimum could not be guaranteed.
             raise ConfigError(
-                f"throw.target_min_distance: {self.target_min_distance} exceeds half the target box diagonal "
+                f"env.throw.target_min_distance: {self.target_min_distance} exceeds half the target box diagonal "
                 f"{half_diagonal:.3f}"
             )
-        if not 0.0 < self.release_speed_share <= 1.0:
-            raise ConfigError(f"throw.release_speed_share: must lie in (0, 1], got {self.release_speed_share}")
+        check_fraction("env.throw.release_speed_share", self.release_speed_share)
