@@ -220,17 +220,17 @@ def play(
     """Run a policy (its deterministic mean action, or a scripted one) and show selected worlds: robot, tray,
     ball and its trail, launch point, target, release point, the stage and every reward term, in Rerun and/or as a
     USD stage, or as a video file rendered offscreen (the stage as a caption)."""
+    from nonprehensile import play as play_mod
     from nonprehensile import video as video_mod
-    from nonprehensile import viz
 
     try:
         indices = [int(s) for s in worlds.split(",") if s.strip()]
     except ValueError:
         fail(f"--worlds must be a comma-separated list of world indices, got {worlds!r}")
     size = video_mod.parse_size(video_size)
-    viz.play(checkpoint=checkpoint, policy=policy, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
-             video=video, fps=fps, video_size=size, episodes=episodes, device=device, seed=seed,
-             max_steps=max_steps, overrides=tuple(set_ or ()))  # fmt: skip
+    play_mod.play(checkpoint=checkpoint, policy=policy, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd,
+                  usd=usd, video=video, fps=fps, video_size=size, episodes=episodes, device=device, seed=seed,
+                  max_steps=max_steps, overrides=tuple(set_ or ()))  # fmt: skip
 
 
 @command(name="eval")

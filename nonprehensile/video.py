@@ -36,7 +36,7 @@ and slow down anything faster than 50."""
 DEFAULT_SIZE = (480, 360)
 """Width × height of one world's tile, pixels."""
 TRAIL_EVERY = 4
-"""Control steps between ball trail points."""
+"""Control steps between ball trail points (in the video and in Rerun, which re-logs the whole trail with each)."""
 TRAIL_LENGTH = 125
 """Ball trail points kept (2 s)."""
 END_CAPTION_S = 1.0
@@ -394,8 +394,9 @@ class VideoRecorder:
     def frames(self) -> int:
         return self.writer.count
 
-    def episode_end(self, j: int, step: int, text: str) -> None:
-        self.ended[j] = (text, step)
+    def episode_end(self, j: int, step: int, end) -> None:
+        """A shown world's episode ended (a ``viz.EpisodeEnd``): its caption stays on the tile a while."""
+        self.ended[j] = (end.caption, step)
 
     def add(self, f) -> None:
         """One control step of the selected worlds (a ``viz.Frame``); renders it when a frame is due."""

@@ -1,6 +1,7 @@
-"""``nonprehensile play``: a policy's deterministic episodes (or the scripted catcher's, ``scripted.py``), shown in
-Rerun (a spawned viewer or an ``.rrd`` file), written as a USD stage with time samples, and/or rendered offscreen
-into an MP4 or GIF (``video.py``: the worlds side by side, no display needed).
+"""What ``nonprehensile play`` (``play.py``) shows the selected worlds with: their bodies and shapes read from the
+Newton model, one ``Frame`` of them per control step, and two of its outputs, Rerun (a spawned viewer or an ``.rrd``
+file) and a USD stage with time samples; the third, the video, is ``video.py``. Every output takes ``add(frame)``,
+``episode_end(j, step, end)`` and ``close()``.
 
 Only the selected worlds are copied to the host, once per control step (one gathered tensor): this is a viewer
 path, not the training loop. Worlds share the origin in the simulation; here the j-th selected world is shifted
@@ -27,7 +28,6 @@ step, ``timeCodesPerSecond`` = the control rate); capsules, cylinders, cubes and
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import shutil
 import sys
@@ -37,24 +37,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import warp as wp
-from rich.console import Console
 
-from nonprehensile import evaluate
-from nonprehensile.config import training_config
-from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint, resolve_device
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS
-from nonprehensile.throwback import release_reference
-from nonprehensile.train.checkpoint import load_policy, read_checkpoint
+from nonprehensile.video import TRAIL_EVERY, TRAIL_LENGTH
 
 WORLD_SPACING = 2.0
 """Distance between shown worlds along y, m."""
-TRAIL_EVERY = 4
-"""Control steps between ball trail points (the whole trail is re-logged with each new point)."""
-TRAIL_LENGTH = 125
-"""Ball trail points kept (2 s)."""
-DEFAULT_RRD = "play.rrd"
-"""Written by ``--log-rerun`` where no viewer can open and no ``--rrd`` was given."""
 USD_SUFFIXES = (".usd", ".usda", ".usdc")
 
 _COLORS = {"link": (235, 120, 30), "tray": (190, 190, 205), "ball": (30, 150, 240)}
@@ -63,10 +52,6 @@ _MARKERS = {  # name: (radius m, colour)
     "target": (0.05, (60, 200, 80)),
     "release_point": (0.04, (240, 200, 40)),
 }
-
-
-class PlayError(InputError):
-    """Bad input to ``play`` (a flag, a path); the CLI prints one line."""
 
 
 # --- geometry of one world, read from the Newton model -------------------------------------------------------------
@@ -237,12 +222,6 @@ def viewer_available() -> bool:
     return has_display and viewer_executable() is not None
 
 
-def _require(module: str, package: str, flag: str) -> None:
-    """The package behind a viewer flag (the extra ``viewer``), found before anything is built."""
-    if importlib.util.find_spec(module) is None:
-        raise PlayError(f"{flag} needs {package}, which is not installed: pip install 'nonprehensile[viewer]'")
-
-
 class RerunLogger:
     """Logs frames of the selected worlds to one Rerun recording (a spawned viewer and/or an ``.rrd`` file)."""
 
@@ -308,7 +287,7 @@ class RerunLogger:
         r = s.size[0]
         return rr.Ellipsoids3D(half_sizes=[(r, r, r)], centers=[s.pos], colors=[color], fill_mode="solid")
 
-    def log(self, f: Frame) -> None:
+    def add(self, f: Frame) -> None:
         rr, rec = self.rr, self.rec
         rec.set_time("step", sequence=f.step)
         rec.set_time("sim_time", duration=f.step * self.control_dt)
@@ -350,10 +329,10 @@ class RerunLogger:
             rr.Arrows3D(origins=[self.release_point], vectors=[0.2 * f.v_req[j]], colors=[(240, 200, 40)], radii=0.01),
         )
 
-    def episode_end(self, j: int, step: int, text: str, success: bool) -> None:
+    def episode_end(self, j: int, step: int, end: EpisodeEnd) -> None:
         rr = self.rr
         self.rec.set_time("step", sequence=step)
-        self.rec.log(f"world_{self.worlds[j]}/events", rr.TextLog(text, level="INFO" if success else "WARN"))
+        self.rec.log(f"world_{self.worlds[j]}/events", rr.TextLog(end.text, level="INFO" if end.success else "WARN"))
         self.episode[j] += 1
         self.prev_stage[j] = -1
 
@@ -450,27 +429,32 @@ class UsdRecorder:
                         op.Set(Gf.Vec3d(*point), t)
         self.last_step = f.step
 
+    def episode_end(self, j: int, step: int, end: EpisodeEnd) -> None:
+        pass  # the stage shows a new episode by its markers moving
+
     def close(self) -> None:
         self.stage.SetEndTimeCode(self.last_step)
         self.stage.GetRootLayer().Save()
 
 
-# --- `nonprehensile play` ------------------------------------------------------------------------------------------
+# --- how an episode ended, as the outputs say it -------------------------------------------------------------------
 
 
-@dataclass(frozen=True, kw_only=True)
-class PlayResult:
-    steps: int
-    """Control steps simulated."""
-    episodes: dict[int, int]
-    """Episodes finished per selected world."""
-    rrd: Path | None
-    usd: Path | None
-    spawned: bool
-    """Whether a Rerun viewer was spawned."""
-    video: Path | None = None
-    frames: int = 0
-    """Video frames written."""
+@dataclass(frozen=True)
+class EpisodeEnd:
+    """A shown world's episode end, worded once for every output."""
+
+    text: str
+    """The cause, the length, the stage reached and the throw-back's distance: the console's and Rerun's line."""
+    success: bool
+    caption: str
+    """The cause and the stage reached, short enough for a video caption."""
+
+
+def episode_end(ended: dict[str, np.ndarray], w: int, control_dt: float) -> EpisodeEnd:
+    """How selected world ``w``'s episode ended, from ``EpisodeTracker.update``'s arrays on the host."""
+    text, success = _end_text(ended, w, control_dt)
+    return EpisodeEnd(text=text, success=success, caption=_end_caption(ended, w))
 
 
 def _end_cause(ended: dict[str, np.ndarray], w: int) -> str:
@@ -495,215 +479,3 @@ def _end_text(ended: dict[str, np.ndarray], w: int, control_dt: float) -> tuple[
 def _end_caption(ended: dict[str, np.ndarray], w: int) -> str:
     """How an episode ended, short enough for a video caption."""
     return f"{_end_cause(ended, w).replace('_', ' ')}, reached {STAGE_LABELS[int(ended['reached'][w])]}"
-
-
-POLICIES = evaluate.POLICIES
-
-
-def play(
-    *,
-    checkpoint: str | Path | None = None,
-    policy: str = "checkpoint",
-    envs: int | None = None,
-    worlds: list[int] | tuple[int, ...] = (0,),
-    log_rerun: bool = False,
-    rrd: str | Path | None = None,
-    usd: str | Path | None = None,
-    video: str | Path | None = None,
-    fps: float | None = None,
-    video_size: tuple[int, int] | None = None,
-    episodes: int = 1,
-    device: str | None = None,
-    seed: int = 0,
-    max_steps: int | None = None,
-    overrides: tuple[str, ...] = (),
-    config=None,
-    console: Console | None = None,
-) -> PlayResult:
-    """``nonprehensile play``: check the inputs (PlayError / VideoError / CheckpointError / TrainSetupError, nothing
-    written yet), then run the policy (a checkpoint's deterministic actor, or with ``policy="scripted"`` the scripted
-    catcher on the iiwa 7) until each selected world has finished ``episodes`` episodes (or ``max_steps`` control
-    steps), logging them to Rerun, USD and/or a video file. Throws come from ``seed`` + EVAL_SEED_OFFSET (never seen
-    in training)."""
-    from nonprehensile import video as video_mod
-    from nonprehensile.memory import check_worlds_fit
-    from nonprehensile.startup import announce_compile
-
-    console = console or Console()
-    worlds = list(dict.fromkeys(int(w) for w in worlds))
-    if policy not in POLICIES:
-        raise PlayError(f"--policy {policy!r}: use {' or '.join(POLICIES)}")
-    if policy != "checkpoint" and checkpoint is not None:
-        raise PlayError(f"--policy {policy} takes no --checkpoint (it plans each throw itself)")
-    if not worlds:
-        raise PlayError("--worlds needs at least one world index")
-    if episodes < 1:
-        raise PlayError(f"--episodes must be at least 1, got {episodes}")
-    if envs is not None and envs < 1:
-        raise PlayError(f"--envs must be at least 1, got {envs}")
-    if max_steps is not None and max_steps < 1:
-        raise PlayError(f"--max-steps must be at least 1, got {max_steps}")
-    num_envs = envs if envs is not None else max(worlds) + 1
-    bad = [w for w in worlds if not 0 <= w < num_envs]
-    if bad:
-        raise PlayError(
-            f"--worlds {','.join(map(str, bad))}: outside the {num_envs} simulated worlds (0–{num_envs - 1}); "
-            "pass --envs to simulate more"
-        )
-    if log_rerun or rrd is not None:
-        _require("rerun", "rerun-sdk", "--log-rerun" if log_rerun else "--rrd")
-    if usd is not None:
-        _require("pxr", "usd-core", "--usd")
-    spawn = bool(log_rerun) and viewer_available()
-    rrd_path = Path(rrd) if rrd is not None else None
-    if log_rerun and not spawn and rrd_path is None:
-        rrd_path = Path(DEFAULT_RRD)
-        console.print(
-            f"no display for a Rerun viewer here: writing {rrd_path} (open it with `rerun {rrd_path}`)",
-            highlight=False,
-            soft_wrap=True,
-        )
-    if rrd_path is not None:
-        check_writable(rrd_path, "--rrd")
-    usd_path = Path(usd) if usd is not None else None
-    if usd_path is not None:
-        if usd_path.suffix.lower() not in USD_SUFFIXES:
-            raise PlayError(f"--usd {usd_path}: the file name must end in {', '.join(USD_SUFFIXES)}")
-        check_writable(usd_path, "--usd")
-    path, cfg = None, config
-    if policy == "checkpoint":
-        path = resolve_checkpoint(checkpoint)
-        ckpt = read_checkpoint(path)
-        cfg = cfg or evaluate.checkpoint_env_config(ckpt, source=str(path))
-    cfg = evaluate.with_env_overrides(cfg or evaluate.env_config(training_config("iiwa7")), overrides)
-    video_path = None
-    fps = video_mod.DEFAULT_FPS if fps is None else float(fps)
-    if video is not None:
-        video_path = video_mod.check_video(video, fps, cfg.sim.control_dt)
-    device = resolve_device(device)
-    check_worlds_fit(num_envs, device)
-    actor = load_policy(path, device) if path is not None else None
-
-    from nonprehensile.env import make_env
-    from nonprehensile.robots import get_robot
-
-    # the renderer first: no OpenGL here is one line before the simulation is built
-    filmer = None
-    if video_path is not None:
-        filmer = video_mod.VideoRecorder(video_path, worlds, get_robot(cfg.sim.robot).mjcf_path, cfg.sim.control_dt,
-                                         release_reference(cfg.sim.robot).point, fps=fps,
-                                         size=video_size or video_mod.DEFAULT_SIZE)  # fmt: skip
-    announce_compile(device)
-    try:
-        env = make_env(num_envs, device, seed + evaluate.EVAL_SEED_OFFSET, cfg)
-    except BaseException:
-        if filmer is not None:
-            filmer.close()
-        raise
-    if actor is None:
-        actor = evaluate.scripted_actor(policy, env)
-    bodies = world_bodies(env.scene)
-    release = env.release.point
-    if max_steps is None:
-        max_steps = episodes * int(cfg.termination.time_out_steps) + 1
-    logger = None
-    if spawn:
-        try:
-            logger = RerunLogger(worlds, bodies, env.term_names, env.control_dt, release, rrd=rrd_path, spawn=True)
-        except Exception as e:  # the viewer did not start (rerun raises several kinds): fall back to a file
-            spawn = False
-            rrd_path = rrd_path or Path(DEFAULT_RRD)
-            check_writable(rrd_path, "--rrd")
-            console.print(f"the Rerun viewer did not start ({e}): writing {rrd_path}", highlight=False, soft_wrap=True)
-    if logger is None and rrd_path is not None:
-        logger = RerunLogger(worlds, bodies, env.term_names, env.control_dt, release, rrd=rrd_path, spawn=False)
-    recorder = UsdRecorder(usd_path, worlds, bodies, env.control_dt, release) if usd_path is not None else None
-    if logger is None and recorder is None and filmer is None:
-        console.print(
-            "showing nothing: pass --log-rerun, --rrd FILE, --usd FILE or --video FILE to see the episodes",
-            highlight=False,
-        )
-    showing = logger is not None or recorder is not None or filmer is not None
-    grabber = FrameGrabber(env, worlds) if showing else None
-
-    def show(step: int, done: torch.Tensor | None) -> None:
-        if grabber is None:
-            return
-        frame = grabber.grab(step, done)
-        if logger is not None:
-            logger.log(frame)
-        if recorder is not None:
-            recorder.add(frame)
-        if filmer is not None:
-            filmer.add(frame)
-
-    tracker = evaluate.EpisodeTracker(env)
-    finished = dict.fromkeys(worlds, 0)
-    sel = torch.tensor(worlds, device=env.device)
-    step = 0
-    bar = _progress(console, max_steps) if showing else None
-    try:
-        obs = env.reset()
-        show(0, None)
-        with torch.inference_mode():
-            while step < max_steps and min(finished.values()) < episodes:
-                obs, _, done, time_out, _ = env.step(actor(obs))
-                step += 1
-                ended = tracker.update(done, time_out)
-                done_sel = done[sel].cpu().numpy()
-                if done_sel.any():
-                    host = {k: v[sel].cpu().numpy() for k, v in ended.items()}
-                    for j in np.flatnonzero(done_sel):
-                        k = worlds[j]
-                        finished[k] += 1
-                        text, success = _end_text(host, j, env.control_dt)
-                        console.print(f"world {k} episode {finished[k]}: {text}", highlight=False, soft_wrap=True)
-                        if logger is not None:
-                            logger.episode_end(j, step, text, success)
-                        if filmer is not None:
-                            filmer.episode_end(j, step, _end_caption(host, j))
-                show(step, done)
-                if bar is not None:
-                    bar.update(step, filmer.frames if filmer is not None else None)
-    finally:
-        if bar is not None:
-            bar.stop()
-        if logger is not None:
-            logger.close()
-        if recorder is not None:
-            recorder.close()
-        if filmer is not None:
-            filmer.close()
-    if min(finished.values()) < episodes:
-        console.print(f"stopped at the step cap ({max_steps} control steps)", highlight=False)
-    for what, p in (("Rerun recording", rrd_path), ("USD stage", usd_path)):
-        if p is not None:
-            console.print(f"{what}: {p}", highlight=False, soft_wrap=True)
-    if filmer is not None:
-        console.print(f"video: {video_path} ({filmer.frames} frames at {fps:g} fps)", highlight=False, soft_wrap=True)
-    return PlayResult(steps=step, episodes=finished, rrd=rrd_path, usd=usd_path, spawned=spawn, video=video_path,
-                      frames=filmer.frames if filmer is not None else 0)  # fmt: skip
-
-
-class _PlayProgress:
-    """The control steps simulated against the step cap (where the episodes end first, the bar stops short of it)
-    and the frames written: a terminal only, redrawn by rich a few times a second."""
-
-    def __init__(self, console: Console, total: int):
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.bar = Progress(TextColumn("control steps"), BarColumn(), MofNCompleteColumn(),
-                            TextColumn("{task.fields[frames]}"), TimeElapsedColumn(), console=console,
-                            transient=True)  # fmt: skip
-        self.task = self.bar.add_task("play", total=total, frames="")
-        self.bar.start()
-
-    def update(self, step: int, frames: int | None) -> None:
-        self.bar.update(self.task, completed=step, frames="" if frames is None else f"{frames} frames")
-
-    def stop(self) -> None:
-        self.bar.stop()
-
-
-def _progress(console: Console, total: int) -> _PlayProgress | None:
-    return _PlayProgress(console, total) if console.is_terminal else None

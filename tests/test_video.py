@@ -18,6 +18,7 @@ from test_export import assert_one_line_error, invoke
 from test_viz import short_config
 
 from nonprehensile import evaluate, video, viz
+from nonprehensile import play as play_mod
 from nonprehensile.env import make_env
 from nonprehensile.layout import Stage
 from nonprehensile.robots import get_robot
@@ -39,12 +40,12 @@ def renderer():
 
 
 @pytest.fixture(scope="module")
-def mp4(renderer, tmp_path_factory) -> tuple[viz.PlayResult, list[np.ndarray]]:
+def mp4(renderer, tmp_path_factory) -> tuple[play_mod.PlayResult, list[np.ndarray]]:
     """Worlds 0 and 2 of 3 under the scripted catcher for STEPS control steps, as an MP4, and its frames read back."""
     imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg", reason="the extra video writes MP4")
 
     path = tmp_path_factory.mktemp("video") / "play.mp4"
-    result = viz.play(policy="scripted", envs=3, worlds=[0, 2], video=path, fps=FPS, video_size=(W, H),
+    result = play_mod.play(policy="scripted", envs=3, worlds=[0, 2], video=path, fps=FPS, video_size=(W, H),
                       device="cpu", max_steps=STEPS, config=short_config(1000))  # fmt: skip
     reader = imageio_ffmpeg.read_frames(str(path))
     meta = next(reader)
@@ -209,7 +210,7 @@ def test_scripted_policy_catches_and_replans_each_throw():
 def test_play_shows_progress_on_a_terminal(renderer, tmp_path):
     buf = io.StringIO()
     console = Console(file=buf, force_terminal=True, width=120)
-    result = viz.play(policy="scripted", video=tmp_path / "p.gif", fps=50, video_size=(W, H), device="cpu",
+    result = play_mod.play(policy="scripted", video=tmp_path / "p.gif", fps=50, video_size=(W, H), device="cpu",
                       max_steps=10, config=short_config(1000), console=console)  # fmt: skip
     assert result.frames == 3
     out = buf.getvalue()

@@ -13,6 +13,7 @@ import pytest
 from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
 
 from nonprehensile import inputs, viz
+from nonprehensile import play as play_mod
 from nonprehensile.config import EnvConfig, TerminationConfig
 
 TIME_OUT = 40
@@ -31,7 +32,7 @@ def checkpoint(tmp_path_factory) -> Path:
 def played(checkpoint, tmp_path_factory):
     """One episode (cut at TIME_OUT steps) of worlds 0 and 2 out of 3, to an .rrd and a USD stage."""
     out = tmp_path_factory.mktemp("play")
-    result = viz.play(checkpoint=checkpoint, envs=3, worlds=[0, 2], rrd=out / "play.rrd", usd=out / "play.usda",
+    result = play_mod.play(checkpoint=checkpoint, envs=3, worlds=[0, 2], rrd=out / "play.rrd", usd=out / "play.usda",
                       episodes=1, device="cpu", config=short_config())  # fmt: skip
     return result
 
@@ -102,8 +103,8 @@ def test_log_rerun_without_a_display_writes_an_rrd(checkpoint, tmp_path, monkeyp
     monkeypatch.setattr(viz.sys, "platform", "linux")
     assert not viz.viewer_available()
     monkeypatch.chdir(tmp_path)
-    result = viz.play(checkpoint=checkpoint, log_rerun=True, device="cpu", max_steps=2, config=short_config())
-    assert result.rrd == Path(viz.DEFAULT_RRD) and (tmp_path / viz.DEFAULT_RRD).stat().st_size > 0
+    result = play_mod.play(checkpoint=checkpoint, log_rerun=True, device="cpu", max_steps=2, config=short_config())
+    assert result.rrd == Path(play_mod.DEFAULT_RRD) and (tmp_path / play_mod.DEFAULT_RRD).stat().st_size > 0
     assert result.steps == 2 and result.episodes == {0: 0}
 
 
@@ -137,7 +138,7 @@ def test_play_refuses_unwritable_outputs_and_absurd_sizes_before_any_work(checkp
         assert_one_line_error(invoke(*ck, flag, path), f"{flag} {path}", "cannot write there")
     assert_one_line_error(invoke(*ck, "--max-steps", "0"), "--max-steps", "at least 1")
     assert_one_line_error(invoke(*ck, "--envs", "999999999999"), "--envs 999,999,999,999", "memory", "fit")
-    monkeypatch.setattr(viz.importlib.util, "find_spec", lambda name: None)  # an install without the viewer extra
+    monkeypatch.setattr(play_mod.importlib.util, "find_spec", lambda name: None)  # an install without the viewer extra
     for flag in (("--rrd", "a.rrd"), ("--log-rerun",)):
         assert_one_line_error(invoke(*ck, *flag), flag[0], "rerun-sdk", "nonprehensile[viewer]")
     assert_one_line_error(invoke(*ck, "--usd", "a.usda"), "--usd", "usd-core")
