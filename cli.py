@@ -136,20 +136,31 @@ def train(
     from nonprehensile import distributed
     from nonprehensile.train import launch
 
-    options = dict(envs=envs, device=device, iterations=iterations, seed=seed, run_name=run_name, resume=resume,
-                   robot=robot, log_root=log_dir, save_interval=save_interval,
-                   mid_task_share=mid_task_share, overrides=tuple(set_ or ()), teacher=teacher)  # fmt: skip
+    options = launch.TrainOptions(
+        envs=envs,
+        device=device,
+        iterations=iterations,
+        seed=seed,
+        run_name=run_name,
+        resume=resume,
+        robot=robot,
+        log_root=log_dir,
+        save_interval=save_interval,
+        mid_task_share=mid_task_share,
+        overrides=tuple(set_ or ()),
+        teacher=teacher,
+    )
     if gpus is not None:
         try:
             distributed.check_launch(gpus, device)
-            launch.check_train(**options)
+            launch.check_train(options)
         except ValueError as e:
             fail(str(e))
         raise typer.Exit(code=distributed.launch(gpus, ["train", *distributed.forwarded_options(ctx)]))
     from nonprehensile.train import signals
 
     try:
-        result = launch.train(**options)
+        result = launch.train(options)
     except distributed.QuietExit as e:  # a rank other than 0: rank 0 prints the error
         raise typer.Exit(code=e.code) from None
     except KeyboardInterrupt as e:  # before the training loop (the env was being built): no checkpoint to write

@@ -99,9 +99,17 @@ def _train_rank(rank: int, world_size: int, port: int, out: str, iterations: int
 
     launch.Runner = RecordedRunner
     console = io.StringIO()
-    result = train.train(envs=ENVS, device="cpu", iterations=iterations, seed=SEED, run_name="dist",
-                          log_root=out / "runs", save_interval=1, ppo_cfg=SMALL, env_factory=factory,
-                          console=Console(file=console, width=200))  # fmt: skip
+    options = train.TrainOptions(
+        envs=ENVS,
+        device="cpu",
+        iterations=iterations,
+        seed=SEED,
+        run_name="dist",
+        log_root=out / "runs",
+        save_interval=1,
+        ppo_cfg=SMALL,
+    )
+    result = train.train(options, env_factory=factory, console=Console(file=console, width=200))
     (r,) = made
     torch.save(
         {
@@ -173,9 +181,10 @@ def test_ctrl_c_on_one_rank_stops_every_rank_at_the_same_iteration(tmp_path):
 def test_resume_on_one_rank_continues_the_two_rank_run(two_rank_run, tmp_path):
     out, (r0, _) = two_rank_run
     resumed_from = out / "runs" / "dist" / "checkpoints" / "model_000002.pt"
-    result = train.train(envs=ENVS, device="cpu", iterations=ITERATIONS + 1, resume=str(resumed_from),
-                          run_name="one", log_root=tmp_path, env_factory=toy_env,
-                          console=Console(file=io.StringIO()))  # fmt: skip
+    options = train.TrainOptions(
+        envs=ENVS, device="cpu", iterations=ITERATIONS + 1, resume=str(resumed_from), run_name="one", log_root=tmp_path
+    )
+    result = train.train(options, env_factory=toy_env, console=Console(file=io.StringIO()))
     assert result.iteration == ITERATIONS + 1 and result.checkpoint.name == "model_000003.pt"
     ckpt = train.read_checkpoint(result.checkpoint)
     assert ckpt["env_steps"] == ITERATIONS * SMALL.steps_per_env * ENVS * 2 + SMALL.steps_per_env * ENVS
@@ -313,8 +322,8 @@ def test_torchrun_rank_refuses_an_explicit_cuda_index(monkeypatch, tmp_path):
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("RANK", "0")
     with pytest.raises(train.TrainSetupError, match="cuda:LOCAL_RANK"):
-        train.train(device="cuda:1", log_root=tmp_path, env_factory=toy_env)
+        train.train(train.TrainOptions(device="cuda:1", log_root=tmp_path), env_factory=toy_env)
     monkeypatch.setenv("RANK", "1")  # another rank: stops without a message of its own
     with pytest.raises(distributed.QuietExit):
-        train.train(device="cuda:1", log_root=tmp_path, env_factory=toy_env)
+        train.train(train.TrainOptions(device="cuda:1", log_root=tmp_path), env_factory=toy_env)
     assert not any(tmp_path.iterdir())

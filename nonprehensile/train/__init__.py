@@ -50,6 +50,7 @@ from nonprehensile.train.checkpoint import (
     trained_env_config,
 )
 from nonprehensile.train.launch import (
+    TrainOptions,
     TrainSetupError,
     check_train,
     create_env,
@@ -68,6 +69,7 @@ __all__ = [
     "IncompatibleCheckpointError",
     "Runner",
     "TrainResult",
+    "TrainOptions",
     "TrainSetupError",
     "check_compatible",
     "check_train",

@@ -124,35 +124,48 @@ class _RunPlan:
         return self.env_cfg.sim.robot
 
 
+@dataclass(frozen=True, kw_only=True)
+class TrainOptions:
+    """What ``nonprehensile train`` is asked for, one field per flag; None where the flag is left out (the default,
+    or a resumed run's own)."""
+
+    envs: int | None = None
+    """Worlds per rank (``--envs``)."""
+    device: str | None = None
+    iterations: int | None = None
+    """The total the run should reach (a resumed run keeps its target unless given)."""
+    seed: int | None = None
+    run_name: str | None = None
+    resume: str | None = None
+    """A checkpoint file, a run folder or the name of a run in ``log_root``."""
+    robot: str | None = None
+    log_root: str | Path = "runs"
+    """``--log-dir``: the folder of the run folders."""
+    save_interval: int | None = None
+    mid_task_share: float | None = None
+    overrides: tuple[str, ...] = ()
+    """``--set section.field=value`` strings for the sections ppo, runner, env and distill."""
+    ppo_cfg: PPOConfig | None = None
+    """A new run's PPO config before the ``--set ppo.…`` (default ``PPOConfig()``); not a flag: tests shrink it."""
+    teacher: str | None = None
+
+
 def train(
+    options: TrainOptions,
     *,
-    envs: int | None = None,
-    device: str | None = None,
-    iterations: int | None = None,
-    seed: int | None = None,
-    run_name: str | None = None,
-    resume: str | None = None,
-    robot: str | None = None,
-    log_root: str | Path = "runs",
-    save_interval: int | None = None,
-    mid_task_share: float | None = None,
-    overrides: tuple[str, ...] = (),
-    ppo_cfg: PPOConfig | None = None,
-    teacher: str | None = None,
     console: Console | None = None,
     err_console: Console | None = None,
     env_factory=None,
 ) -> TrainResult:
     """``nonprehensile train``: check every input (TrainSetupError / CheckpointError, nothing written yet), take the
-    run folder (its lock, ``nonprehensile.train.lock``), build the env, train. ``iterations`` is the total the run
-    should reach (a resumed run keeps its target unless given). A resumed run goes on as it was configured, from its
-    checkpoint: robot, env (every ``--set env.…``), PPO and runner configs, worlds, seed, curriculum; a flag that
-    changes what the policy learns on (``--robot``, ``--set env.sim.robot``, a network size) is refused, and the
-    flags and ``--set`` that may change are applied and printed, and recorded in ``config.json``. The env seed is
-    offset by the iterations done so the resumed run does not replay its first throws. ``env_factory`` (default
-    ``create_env``) makes the env from ``(num_envs, device, seed, env config)``.
+    run folder (its lock, ``nonprehensile.train.lock``), build the env, train. A resumed run goes on as it was
+    configured, from its checkpoint: robot, env (every ``--set env.…``), PPO and runner configs, worlds, seed,
+    curriculum; a flag that changes what the policy learns on (``--robot``, ``--set env.sim.robot``, a network size)
+    is refused, and the flags and ``--set`` that may change are applied and printed, and recorded in ``config.json``.
+    The env seed is offset by the iterations done so the resumed run does not replay its first throws.
+    ``env_factory`` (default ``create_env``) makes the env from ``(num_envs, device, seed, env config)``.
 
-    Under torchrun (WORLD_SIZE > 1) every rank calls this with the same arguments: ``envs`` worlds per rank on
+    Under torchrun (WORLD_SIZE > 1) every rank calls this with the same options: ``envs`` worlds per rank on
     ``cuda:LOCAL_RANK`` (or the CPU), seeds offset by ``RANK_SEED_STRIDE * rank``; rank 0 reads the checkpoint,
     decides, takes the lock and writes the run folder, the other ranks get its decisions and print nothing (an error
     there is ``QuietExit``; rank 0 reports it). SIGTERM before the training loop stops like one inside it
@@ -165,16 +178,12 @@ def train(
     locks: list[RunLock] = []
     try:
         with sigterm_interrupts():
-            _check_flags(envs, iterations, save_interval, robot, device, run_name, dist)
+            _check_flags(options, dist)
+            device = options.device
             if dist.enabled:
                 device = resolve_device(device, dist.local_rank)
                 dist.init_process_group(device)
-            plan = dist.run_on_main(
-                lambda: _plan_run(iterations=iterations, seed=seed, run_name=run_name, resume=resume,
-                                  log_root=log_root, save_interval=save_interval, ppo_cfg=ppo_cfg,
-                                  mid_task_share=mid_task_share, overrides=overrides, robot=robot, envs=envs,
-                                  teacher=teacher)
-            )  # fmt: skip
+            plan = dist.run_on_main(lambda: _plan_run(options))
             asked = device  # Warp starts only now, after the checks that need none
             device = resolve_device(device, dist.local_rank)
             envs = plan.envs
@@ -189,37 +198,15 @@ def train(
                         "robot": plan.robot, "ranks": dist.world_size, "mid_task_share": plan.env_cfg.mid_task_share,
                         "overrides": list(plan.overrides), "teacher": plan.teacher}  # fmt: skip
             changes = _resume_changes(plan, run_info) if plan.ckpt is not None else {}
-
-            def take_folder() -> None:
-                lock = RunLock.acquire(plan.run_dir, create=plan.new_folder)
-                locks.append(lock)
-                if lock.stale:
-                    console.print(f"note: {plan.run_dir} was locked by a run that is gone "
-                                  f"(PID {lock.stale.get('pid')} on {lock.stale.get('host')}); taking it over",
-                                  highlight=False, soft_wrap=True)  # fmt: skip
-
-            dist.run_on_main(take_folder)
+            dist.run_on_main(lambda: locks.append(_take_folder(plan, console)))
             if plan.ckpt is not None and dist.is_main:
                 _print_resume(console, plan, changes)
-
             rank_seed = plan.seed + RANK_SEED_STRIDE * dist.rank
             seed_everything(rank_seed + plan.done_iterations)  # rank 0 of a resumed run then restores its RNG state
             make_env = env_factory or create_env
             env = make_env(envs, device, rank_seed + plan.done_iterations, plan.env_cfg)
             try:
-                runner = Runner(env, plan.ppo_cfg, plan.runner_cfg, plan.run_dir, run_info=run_info,
-                                env_config=plan.env_cfg, console=console, dist=dist, teacher=plan.teacher,
-                                distill_cfg=plan.distill_cfg)  # fmt: skip
-                if plan.ckpt is not None:
-                    runner.load(plan.ckpt, restore_rng=dist.is_main)
-                    runner.target_iterations = plan.target
-                if dist.is_main:
-                    _write_run_config(runner, plan.ckpt_path, changes, overrides)
-                where = f"{envs} worlds on {device}" + (
-                    f", the same on each of {dist.world_size} ranks" if dist.enabled else ""
-                )
-                console.print(f"run folder {plan.run_dir} ({where})", highlight=False, soft_wrap=True)
-                return runner.learn(runner.target_iterations)
+                return _learn(env, plan, run_info, changes, options.overrides, console, dist)
             finally:
                 close = getattr(env, "close", None)
                 if callable(close):
@@ -234,61 +221,68 @@ def train(
         dist.close()
 
 
-def check_train(
-    *,
-    envs: int | None = None,
-    device: str | None = None,
-    iterations: int | None = None,
-    seed: int | None = None,
-    run_name: str | None = None,
-    resume: str | None = None,
-    robot: str | None = None,
-    log_root: str | Path = "runs",
-    save_interval: int | None = None,
-    mid_task_share: float | None = None,
-    overrides: tuple[str, ...] = (),
-    ppo_cfg: PPOConfig | None = None,
-    teacher: str | None = None,
-) -> None:
+def _take_folder(plan: _RunPlan, console: Console) -> RunLock:
+    lock = RunLock.acquire(plan.run_dir, create=plan.new_folder)
+    if lock.stale:
+        console.print(f"note: {plan.run_dir} was locked by a run that is gone "
+                      f"(PID {lock.stale.get('pid')} on {lock.stale.get('host')}); taking it over",
+                      highlight=False, soft_wrap=True)  # fmt: skip
+    return lock
+
+
+def _learn(env, plan: _RunPlan, run_info: dict, changes: dict, new_overrides, console: Console, dist) -> TrainResult:
+    runner = Runner(env, plan.ppo_cfg, plan.runner_cfg, plan.run_dir, run_info=run_info, env_config=plan.env_cfg,
+                    console=console, dist=dist, teacher=plan.teacher, distill_cfg=plan.distill_cfg)  # fmt: skip
+    if plan.ckpt is not None:
+        runner.load(plan.ckpt, restore_rng=dist.is_main)
+        runner.target_iterations = plan.target
+    if dist.is_main:
+        _write_run_config(runner, plan.ckpt_path, changes, new_overrides)
+    where = f"{run_info['num_envs']} worlds on {run_info['device']}" + (
+        f", the same on each of {dist.world_size} ranks" if dist.enabled else ""
+    )
+    console.print(f"run folder {plan.run_dir} ({where})", highlight=False, soft_wrap=True)
+    return runner.learn(runner.target_iterations)
+
+
+def check_train(options: TrainOptions) -> None:
     """The checks of ``train`` that need neither Warp nor the other ranks, writing nothing: ``--gpus`` runs them
     before it starts torchrun, so that a bad flag is one line rather than a failure report of every process."""
-    _check_flags(envs, iterations, save_interval, robot, device, run_name, Distributed())
-    _plan_run(iterations=iterations, seed=seed, run_name=run_name, resume=resume, log_root=log_root,
-              save_interval=save_interval, ppo_cfg=ppo_cfg, mid_task_share=mid_task_share, overrides=overrides,
-              robot=robot, envs=envs, teacher=teacher)  # fmt: skip
+    _check_flags(options, Distributed())
+    _plan_run(options)
 
 
-def _check_flags(envs, iterations, save_interval, robot, device, run_name, dist: Distributed) -> None:
+def _check_flags(options: TrainOptions, dist: Distributed) -> None:
     """The checks that need neither the file system nor Warp."""
     from nonprehensile.robots import get_robot
 
-    if envs is not None and envs < 1:
-        raise TrainSetupError(f"--envs must be at least 1, got {envs}")
-    if iterations is not None and iterations < 1:
-        raise TrainSetupError(f"--iterations must be at least 1, got {iterations}")
-    if save_interval is not None and save_interval < 1:
-        raise TrainSetupError(f"--save-interval must be at least 1, got {save_interval}")
-    if robot is not None:
+    for flag, value in (("--envs", options.envs), ("--iterations", options.iterations),
+                        ("--save-interval", options.save_interval)):  # fmt: skip
+        if value is not None and value < 1:
+            raise TrainSetupError(f"{flag} must be at least 1, got {value}")
+    if options.robot is not None:
         try:
-            get_robot(robot)
+            get_robot(options.robot)
         except ValueError as e:
             raise TrainSetupError(str(e)) from None
-    d = check_device_name(device)
+    d = check_device_name(options.device)
     if dist.enabled and d is not None and d not in ("cpu", "cuda"):
-        raise TrainSetupError(f"--device {device!r} under torchrun: each rank takes cuda:LOCAL_RANK; pass cuda or cpu")
-    if run_name is not None:
-        _check_run_name(run_name)
+        raise TrainSetupError(
+            f"--device {options.device!r} under torchrun: each rank takes cuda:LOCAL_RANK; pass cuda or cpu"
+        )
+    if options.run_name is not None:
+        _check_run_name(options.run_name)
 
 
-def _plan_run(
-    *, iterations, seed, run_name, resume, log_root, save_interval, ppo_cfg, mid_task_share, overrides, robot, envs,
-    teacher=None,
-) -> _RunPlan:  # fmt: skip
+def _plan_run(options: TrainOptions) -> _RunPlan:
     """The run folder, the checkpoint to resume and the configs; raises before anything is written. A new run: the
     defaults (``training_config`` for ``robot``) with the flags. A resumed run: the checkpoint's configs with the
     flags given now (``--robot`` only if it is the run's). ``overrides``: ``--set section.field=value`` strings for
     the sections ``ppo``, ``runner`` and ``env``, applied last."""
-    log_root = Path(log_root)
+    iterations, seed, run_name, resume = options.iterations, options.seed, options.run_name, options.resume
+    robot, envs, teacher, overrides = options.robot, options.envs, options.teacher, options.overrides
+    save_interval, ppo_cfg, mid_task_share = options.save_interval, options.ppo_cfg, options.mid_task_share
+    log_root = Path(options.log_root)
     if log_root.exists() and not log_root.is_dir():
         raise TrainSetupError(f"--log-dir {log_root}: is a file, not a folder")
     ckpt, ckpt_path, run = None, None, {}
@@ -356,17 +350,7 @@ def _plan_run(
     if ckpt is not None:
         check_compatible(ckpt, NetworkSpec.from_config(ppo_cfg), source=str(ckpt_path))
 
-    # Resuming a run's own checkpoint continues in its folder; otherwise a new folder that must not exist yet.
-    new_folder = not (ckpt_path is not None and run_name is None and ckpt_path.parent.name == "checkpoints")
-    if not new_folder:
-        run_dir = ckpt_path.parent.parent
-        check_folder_writable(run_dir, "--resume")
-    else:
-        run_name = run_name or datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-        run_dir = log_root / run_name
-        if run_dir.exists():
-            raise TrainSetupError(f"run folder {run_dir} already exists; pick another --run-name or --resume it")
-        check_folder_writable(log_root, "--log-dir")
+    run_dir, new_folder = _run_folder(ckpt_path, run_name, log_root)
     return _RunPlan(
         run_dir=run_dir,
         new_folder=new_folder,
@@ -383,6 +367,20 @@ def _plan_run(
         teacher=teacher,
         distill_cfg=distill_cfg,
     )
+
+
+def _run_folder(ckpt_path: Path | None, run_name: str | None, log_root: Path) -> tuple[Path, bool]:
+    """(the run folder, whether this run makes it). Resuming a run's own checkpoint continues in its folder;
+    otherwise a new folder that must not exist yet."""
+    if ckpt_path is not None and run_name is None and ckpt_path.parent.name == "checkpoints":
+        run_dir = ckpt_path.parent.parent
+        check_folder_writable(run_dir, "--resume")
+        return run_dir, False
+    run_dir = log_root / (run_name or datetime.now().strftime("%Y-%m-%d_%H-%M-%S"))
+    if run_dir.exists():
+        raise TrainSetupError(f"run folder {run_dir} already exists; pick another --run-name or --resume it")
+    check_folder_writable(log_root, "--log-dir")
+    return run_dir, True
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
