@@ -208,7 +208,6 @@ def evaluate_deploy_sim(
 
     from nonprehensile import evaluate
     from nonprehensile.config import training_config
-    from nonprehensile.env import make_env
     from nonprehensile.export import load_policy_file
     from nonprehensile.inputs import (
         EVAL_GPU_ENVS,
@@ -240,25 +239,11 @@ def evaluate_deploy_sim(
     env_seed = seed + evaluate.EVAL_SEED_OFFSET
     announce_compile(device)
     try:
-        runs, deploy_actor = {}, None
-        for name in ("ideal", "deploy"):
-            env = make_env(n, device, env_seed, cfg)
-            if name == "ideal":
-                actor = OnnxActor(onnx_policy, env.device)
-            else:
-                actor = deploy_actor = DeploySimActor(env, onnx_policy, sensing, seed, cfg.randomization.gravity)
-            t0 = time.perf_counter()
-            records, steps, *_ = evaluate.run_episodes(env, actor, episodes)
-            runs[name] = {
-                "control_steps": steps,
-                "wall_time_s": time.perf_counter() - t0,
-                **evaluate.summarize(records, env.control_dt),
-            }
-            del env
+        ideal, deploy, deploy_actor = _run_ideal_and_deploy(onnx_policy, cfg, sensing, n, device, env_seed, seed,
+                                                            episodes)  # fmt: skip
     finally:
         if tmp is not None:
             tmp.cleanup()
-    deploy, ideal = runs["deploy"], runs["ideal"]
     result = {
         "checkpoint": str(path),
         "robot": robot,
@@ -281,6 +266,31 @@ def evaluate_deploy_sim(
     if json_out is not None:
         write_results(result, json_out)
     return result
+
+
+def _run_ideal_and_deploy(onnx_policy: OnnxPolicy, cfg, sensing: SensingConfig, n: int, device: str, env_seed: int,
+                          seed: int, episodes: int):  # fmt: skip
+    """The same episodes twice, each in a fresh env of the same seed: with the simulator's observations, then with
+    one ``PolicyRunner`` per world on simulated sensors; (ideal summary, deploy summary, the deploy actor)."""
+    from nonprehensile import evaluate
+    from nonprehensile.env import make_env
+
+    runs, deploy_actor = {}, None
+    for name in ("ideal", "deploy"):
+        env = make_env(n, device, env_seed, cfg)
+        if name == "ideal":
+            actor = OnnxActor(onnx_policy, env.device)
+        else:
+            actor = deploy_actor = DeploySimActor(env, onnx_policy, sensing, seed, cfg.randomization.gravity)
+        t0 = time.perf_counter()
+        records, steps, *_ = evaluate.run_episodes(env, actor, episodes)
+        runs[name] = {
+            "control_steps": steps,
+            "wall_time_s": time.perf_counter() - t0,
+            **evaluate.summarize(records, env.control_dt),
+        }
+        del env
+    return runs["ideal"], runs["deploy"], deploy_actor
 
 
 def print_comparison(r: dict, console) -> None:
