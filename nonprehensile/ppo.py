@@ -107,6 +107,16 @@ def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) ->
     return (-0.5 * ((x - mean) / std).square() - std.log() - _LOG_SQRT_2PI).sum(-1)
 
 
+def gaussian_kl(old_mean: torch.Tensor, old_std: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """KL(old ‖ new) of diagonal Gaussians, summed over the action dimensions and averaged over the batch (what the
+    adaptive learning rate follows; rsl_rl's formula)."""
+    return (
+        (torch.log(std / old_std + 1e-5) + (old_std.square() + (old_mean - mean).square()) / (2.0 * std.square()) - 0.5)
+        .sum(-1)
+        .mean()
+    )
+
+
 def entropy_coefficient(mean_std: float, iteration: int, cfg: PPOConfig) -> float:
     """c = c_min + (c_max - c_min) / (1 + exp(k (mean_std - center))) for iteration <= cut-off, else 0 (paper
     IV-G): the bonus grows as the policy's std shrinks, then stops so the policy can settle."""
@@ -297,15 +307,7 @@ class PPO:
                 log_prob, entropy, value, mean, std = policy.evaluate(obs[idx], actions[idx])
 
                 with torch.no_grad():
-                    kl = (
-                        (
-                            torch.log(std / old_std + 1e-5)
-                            + (old_std.square() + (old_means[idx] - mean).square()) / (2.0 * std.square())
-                            - 0.5
-                        )
-                        .sum(-1)
-                        .mean()
-                    )
+                    kl = gaussian_kl(old_means[idx], old_std, mean, std)
 
                 ratio = torch.exp(log_prob - old_log_probs[idx])
                 adv = advantages[idx]

@@ -176,6 +176,28 @@ class Runner:
         if restore_rng:
             set_rng_state(ckpt["rng"])
 
+    def _rollout(self, obs: torch.Tensor, it: int, phase: str, bc: float, episode: EpisodeStats) -> torch.Tensor:
+        """One rollout of ``steps_per_env`` steps from ``obs``: the student (and the teacher's share) acting while
+        distilling, else the policy, recorded with its returns and, while ``bc`` > 0, the teacher's labels; the
+        observation it ends on."""
+        env, algo = self.env, self.algo
+        algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
+        with torch.inference_mode():
+            for step in range(self.ppo_cfg.steps_per_env):
+                if phase == "distill":
+                    obs, reward, done, time_out, info = env.step(self.distiller.act(obs, it))
+                    episode.step(reward, done, info)
+                    continue
+                if bc > 0.0:  # the teacher's label of the observation the policy acts on
+                    algo.storage.teacher_actions[step].copy_(self.distiller.label(obs))
+                actions = algo.act(obs)
+                obs, reward, done, time_out, info = env.step(actions)
+                algo.record(reward, done, time_out, info.get("final_obs"))
+                episode.step(algo.storage.rewards[step], done, info)
+            if phase != "distill":
+                algo.compute_returns(obs)
+        return obs
+
     def learn(self, num_iterations: int | None = None) -> TrainResult:
         """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
         resumed checkpoint's target). Ctrl-C or SIGTERM writes a checkpoint and returns with
@@ -209,21 +231,7 @@ class Runner:
                     phase, bc = self.phase(it), self.bc_coef(it)
                     if phase != "distill" and self.phase(it - 1) == "distill":
                         algo.policy.start_std_(self.distill_cfg.ppo_init_std)  # PPO from the student, narrow
-                    algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
-                    with torch.inference_mode():
-                        for step in range(steps):
-                            if phase == "distill":
-                                obs, reward, done, time_out, info = env.step(self.distiller.act(obs, it))
-                                episode.step(reward, done, info)
-                                continue
-                            if bc > 0.0:  # the teacher's label of the observation the policy acts on
-                                algo.storage.teacher_actions[step].copy_(self.distiller.label(obs))
-                            actions = algo.act(obs)
-                            obs, reward, done, time_out, info = env.step(actions)
-                            algo.record(reward, done, time_out, info.get("final_obs"))
-                            episode.step(algo.storage.rewards[step], done, info)
-                        if phase != "distill":
-                            algo.compute_returns(obs)
+                    obs = self._rollout(obs, it, phase, bc, episode)
                     if self.device.type == "cuda":
                         torch.cuda.synchronize(self.device)  # once per iteration, for honest timings
                     t1 = time.perf_counter()
