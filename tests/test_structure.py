@@ -1,5 +1,5 @@
-"""The code's shape: the import graph (every import, those inside functions too), and which kernels compile a
-backward pass."""
+"""The code's shape: module and function sizes, the import graph (every import, those inside functions too), and
+which kernels compile a backward pass."""
 
 import ast
 import functools
@@ -73,6 +73,27 @@ def _reaches(module: str) -> set[str]:
             seen.add(m)
             todo += GRAPH[m]
     return seen
+
+
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 100
+"""Outside kernels/: a kernel is one thread's whole work, read top to bottom."""
+
+
+def test_no_module_is_too_long_and_no_function_outside_the_kernels():
+    long_modules, long_functions = [], []
+    for name, path in MODULES.items():
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            long_modules.append(f"{name}: {len(text.splitlines())} lines")
+        if name.startswith("nonprehensile.kernels"):
+            continue
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long_functions.append(f"{name}.{node.name}: {lines} lines")
+    assert not long_modules and not long_functions, long_modules + long_functions
 
 
 def test_the_import_graph_has_no_cycle():
