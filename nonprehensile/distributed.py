@@ -174,42 +174,6 @@ def _picklable(obj: Any) -> bool:
     return True
 
 
-# --- statistics --------------------------------------------------------------------------------------------------
-
-_SUMMED = ("episode/finished", "perf/steps_per_s", "robustness/nonfinite_obs", "robustness/nonfinite_reward")
-_SLOWEST = ("perf/collection_s", "perf/learn_s")
-_RANK_0 = ("perf/eta_s", "perf/env_steps", "policy/learning_rate", "policy/entropy_coef", "policy/mean_std")
-
-
-def _per_episode(key: str) -> bool:
-    return key in ("episode/return", "episode/length", "success") or key.startswith("stage_reached/")
-
-
-def merge_rank_stats(per_rank: Sequence[dict[str, float]]) -> dict[str, float]:
-    """One iteration's statistics of all ranks as one dict: counts and throughput add up, timings take the
-    slowest rank, per-episode shares are weighted by the episodes each rank finished, the schedules (identical
-    on every rank) and the global counters are rank 0's, anything else is the mean over the ranks that have it."""
-    if len(per_rank) == 1:
-        return dict(per_rank[0])
-    keys = list(dict.fromkeys(k for stats in per_rank for k in stats))
-    out: dict[str, float] = {}
-    for key in keys:
-        have = [s for s in per_rank if key in s]
-        values = [s[key] for s in have]
-        if key in _SUMMED or key.startswith("termination/"):
-            out[key] = sum(values)
-        elif key in _SLOWEST:
-            out[key] = max(values)
-        elif key in _RANK_0 and key in per_rank[0]:
-            out[key] = per_rank[0][key]
-        elif _per_episode(key) and sum(s.get("episode/finished", 0.0) for s in have) > 0:
-            weights = [s.get("episode/finished", 0.0) for s in have]
-            out[key] = sum(w * v for w, v in zip(weights, values, strict=True)) / sum(weights)
-        else:
-            out[key] = sum(values) / len(values)
-    return out
-
-
 # --- `nonprehensile train --gpus K` --------------------------------------------------------------------------------
 
 

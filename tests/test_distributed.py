@@ -23,7 +23,8 @@ from typer.testing import CliRunner
 
 from nonprehensile import distributed, train
 from nonprehensile.cli import app
-from nonprehensile.distributed import Distributed, merge_rank_stats
+from nonprehensile.distributed import Distributed
+from nonprehensile.metrics import merge_rank_stats
 from nonprehensile.train import launch
 from nonprehensile.train import runner as train_runner
 

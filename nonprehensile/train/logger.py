@@ -11,16 +11,16 @@ from rich.live import Live
 from rich.table import Table
 
 from nonprehensile.layout import STAGE_LABELS
+from nonprehensile.metrics import EPISODES_FINISHED, is_count, is_episode_share
 from nonprehensile.train.distill import PHASES
 
 
 class EpisodeStats:
     """Per-iteration statistics accumulated on the device (no host sync per step) and read with one sync.
 
-    Env info keys (0-dim tensors or numbers; others are ignored) are reduced by their prefix:
-    ``termination/*`` are counts, summed over the iteration; ``stage_reached/*`` and ``success`` are shares of the
-    episodes that finished at that step, averaged weighted by how many finished; anything else (``reward/*``) is
-    averaged over the steps."""
+    Env info keys (0-dim tensors or numbers; others are ignored) are reduced by their prefix (``metrics``): counts
+    summed over the iteration, shares of the episodes that finished at that step averaged weighted by how many
+    finished, anything else (``reward/*``) averaged over the steps."""
 
     def __init__(self, num_envs: int, device: torch.device, vector_names: dict[str, tuple[str, ...]] | None = None):
         self.device = device
@@ -65,7 +65,7 @@ class EpisodeStats:
         key_set = tuple(keys)
         acc = self.info.get(key_set)
         if acc is None:
-            by_episode = torch.tensor([_by_episode(k) for k in keys], device=self.device)
+            by_episode = torch.tensor([is_episode_share(k) for k in keys], device=self.device)
             acc = self.info[key_set] = [torch.zeros_like(values), torch.zeros_like(values), by_episode]
         weight = torch.where(acc[2], finished, 1.0)
         acc[0] += values * weight
@@ -77,7 +77,7 @@ class EpisodeStats:
         flat = torch.cat([self.totals, *[torch.cat(acc[:2]) for _, acc in groups]]).tolist()
         finished, ret, length, step_reward = flat[:4]
         out = {
-            "episode/finished": finished,
+            EPISODES_FINISHED: finished,
             "train/mean_step_reward": step_reward / max(self.steps, 1),
         }
         if finished > 0:
@@ -93,7 +93,7 @@ class EpisodeStats:
                 total[1] += flat[pos + n + i]
             pos += 2 * n
         for key, (total, weight) in sums.items():
-            if key.startswith("termination/"):
+            if is_count(key):
                 out[key] = total
             elif weight > 0:
                 out[key] = total / weight
@@ -140,11 +140,6 @@ class EnvCounters:
             out["perf/contact_pool_peak"] = contacts / pools[0]
             out["perf/constraint_rows_peak"] = rows / pools[1]
         return out
-
-
-def _by_episode(key: str) -> bool:
-    """Info keys that are shares of the episodes finished at that step (averaged weighted by their number)."""
-    return key.startswith("stage_reached/") or key == "success"
 
 
 # --- the live view --------------------------------------------------------------------------------------------------

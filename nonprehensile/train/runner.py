@@ -15,8 +15,9 @@ from rich.console import Console
 
 from nonprehensile import __version__
 from nonprehensile.config import DistillConfig, PPOConfig, RunnerConfig
-from nonprehensile.distributed import Distributed, merge_rank_stats
+from nonprehensile.distributed import Distributed
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
+from nonprehensile.metrics import merge_rank_stats
 from nonprehensile.ppo import PPO
 from nonprehensile.train.checkpoint import (
     CHECKPOINT_FORMAT,
