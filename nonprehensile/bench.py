@@ -25,7 +25,7 @@ from rich.table import Table
 
 from nonprehensile.config import NonprehensileError, PPOConfig, SimConfig
 from nonprehensile.inputs import check_writable, resolve_device
-from nonprehensile.layout import Stage
+from nonprehensile.layout import ACTION_DIM, Stage
 from nonprehensile.memory import check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.robots import get_robot
 from nonprehensile.scene import Scene, warp_device
@@ -88,7 +88,7 @@ def _time_env(n: int, dev, robot: str, steps: int) -> float:
     cfg = dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE),))
     env = make_env(n, str(dev), 0, cfg)
     env.reset()
-    actions = torch.zeros((n, 7), device=env.device)
+    actions = torch.zeros((n, ACTION_DIM), device=env.device)
     for _ in range(10):
         env.step(actions)
     _sync(env.device)

@@ -285,7 +285,7 @@ def _chain_from_builder(robot: newton.ModelBuilder, labels: list[str], tray_body
     """The 7-joint chain of the robot builder as arrays for ``ArmParams``; the tray folded into link 7."""
     jt = list(robot.joint_type)
     revolute = [j for j, t in enumerate(jt) if t == newton.JointType.REVOLUTE]
-    assert len(revolute) == 7, f"expected 7 revolute joints, found {len(revolute)}"
+    assert len(revolute) == NUM_JOINTS, f"expected {NUM_JOINTS} revolute joints, found {len(revolute)}"
 
     def tf(x) -> np.ndarray:
         return np.asarray(x, dtype=np.float64).reshape(7)

@@ -26,6 +26,7 @@ import torch
 
 from nonprehensile import throws
 from nonprehensile.layout import Stage
+from nonprehensile.robots import NUM_JOINTS
 
 FLIGHT_STEPS = 400
 """Control steps of the flight searched for the intercept (1.6 s)."""
@@ -42,7 +43,7 @@ def plan(env, below: float, retreat: float, lead: float, face: float = 0.0, worl
     home = throws.tray_pose(sc.robot, sc.robot.home)[0]
     t = np.arange(1, FLIGHT_STEPS) * dt
     n = len(worlds)
-    q_goal, q_early, switch = np.zeros((n, 7)), np.zeros((n, 7)), np.zeros(n, dtype=np.int64)
+    q_goal, q_early, switch = np.zeros((n, NUM_JOINTS)), np.zeros((n, NUM_JOINTS)), np.zeros(n, dtype=np.int64)
     for i, w in enumerate(worlds):
         path = p0[w] + v0[w] * t[:, None] + 0.5 * g[w] * t[:, None] ** 2
         vel = v0[w] + g[w] * t[:, None]
@@ -125,7 +126,7 @@ class ScriptedCatcher:
         self.env = env
         self.below, self.retreat, self.lead, self.face = below, retreat, lead, face
         n = env.num_envs
-        self.q_goal, self.q_early = np.zeros((n, 7)), np.zeros((n, 7))
+        self.q_goal, self.q_early = np.zeros((n, NUM_JOINTS)), np.zeros((n, NUM_JOINTS))
         self.switch = np.zeros(n, dtype=np.int64)
         self.tracker = Tracker(env) if track else None
         self.touched = np.zeros(n, dtype=bool)

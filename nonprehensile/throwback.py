@@ -30,8 +30,7 @@ from importlib import resources
 
 import numpy as np
 
-NUM_JOINTS = 7
-
+from nonprehensile.robots import NUM_JOINTS
 
 # --- the linear programme: the tray's top speed along a direction ---------------------------------------------
 

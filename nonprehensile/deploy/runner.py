@@ -286,7 +286,7 @@ def time_runner_cycle(
             tf = t % 1.2  # a throw every 1.2 s
             if tf < dt:
                 r.reset(home, t)
-            q = home + 0.2 * np.sin(2.0 * np.pi * 0.7 * t + np.arange(7))
+            q = home + 0.2 * np.sin(2.0 * np.pi * 0.7 * t + np.arange(NUM_JOINTS))
             c0 = time.perf_counter_ns()
             while next_sample <= t - sensing.tracker_latency_s:
                 ft = next_sample % 1.2
