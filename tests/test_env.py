@@ -24,6 +24,7 @@ from nonprehensile.env import make_env
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, Stage
 from nonprehensile.scene import Scene
+from nonprehensile.vec_env import VecEnv
 
 N = 6
 
@@ -35,6 +36,7 @@ def env():
 
 
 def test_reset_and_step_follow_the_contract(env):
+    assert isinstance(env, VecEnv)
     obs = env.reset()
     assert obs.shape == (N, OBS_DIM) and obs.dtype == torch.float32
     assert torch.isfinite(obs).all()

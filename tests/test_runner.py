@@ -22,6 +22,7 @@ from nonprehensile.train import (
     load_policy,
     read_checkpoint,
 )
+from nonprehensile.vec_env import VecEnv
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -114,6 +115,10 @@ def make_runner(tmp_path, ppo_cfg: PPOConfig = SMALL, num_envs: int = 16, seed: 
     torch.manual_seed(seed)
     env = ToyReachEnv(num_envs, seed=seed, **env_kw)
     return Runner(env, ppo_cfg, RunnerConfig(num_iterations=2, save_interval=1), tmp_path / "run", console=None)
+
+
+def test_the_toy_env_keeps_the_env_contract():
+    assert isinstance(ToyReachEnv(2), VecEnv)
 
 
 def test_save_load_gives_identical_outputs(tmp_path):

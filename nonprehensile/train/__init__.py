@@ -5,16 +5,8 @@ Modules: ``runner`` (the loop), ``checkpoint`` (format, atomic writes, compatibi
 state), ``logger`` (episode statistics, counters, the live view), ``signals`` (Ctrl-C and SIGTERM save; exit codes
 130 and 143), ``lock`` (one writer per run folder), ``launch`` (flags, run folder, ranks: ``train``).
 
-The env contract (``nonprehensile.env.make_env(num_envs, device, seed, config)``; the tests' ``ToyReachEnv``)::
-
-    env.num_envs, env.device                   int, torch.device
-    env.reset() -> obs                         (N, 52) float32
-    env.step(actions (N, 7)) -> obs, reward (N,), done (N,) bool, time_out (N,) bool, info
-        done = terminated | time_out | success; done worlds are already reset and obs is their new first
-        observation; the tensors are views overwritten by the next step. info: 0-dim tensors or numbers
-        ("reward/<term>", "stage_reached/<stage>", "success", "termination/<cause>"), all optional; an
-        optional info["final_obs"] (N, 52) bootstraps the time-outs from where they were cut off.
-    env.close()                                optional
+The env a run trains on keeps the contract of ``nonprehensile.vec_env.VecEnv`` (``nonprehensile.env.make_env(num_envs,
+device, seed, config)``; the tests' ``ToyReachEnv``).
 
 A run lives in ``<log_root>/<run-name>/``: ``config.json`` (everything the run was started with, and each resume's
 changes), ``train.lock`` while a ``train`` writes there, the

@@ -33,6 +33,7 @@ from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient, make_
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
+from nonprehensile.vec_env import VecEnv
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,7 +57,7 @@ class Runner:
 
     def __init__(
         self,
-        env,
+        env: VecEnv,
         ppo_cfg: PPOConfig,
         runner_cfg: RunnerConfig,
         run_dir: str | Path,
