@@ -33,7 +33,7 @@ from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
 
 from .stages import NUM_STAGES, STAGE_HOVER, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK, StageState
 from .task_math import TaskParams
-from .world import WorldKinematics
+from .world import JOINTS, WorldKinematics
 
 O_PREV_ACTION = wp.constant(OBS["prev_action"].start)
 O_JOINT_POS = wp.constant(OBS["joint_pos"].start)
@@ -63,7 +63,6 @@ S_RELEASE = wp.constant(OBS_SCALE["release_minus_ball"])
 S_VREQ = wp.constant(OBS_SCALE["vreq_minus_ball_vel"])
 S_STAGE = wp.constant(OBS_SCALE["stage_onehot"])
 
-JOINTS = wp.constant(7)
 # Parts whose layout the kernel hard-codes (sizes); a test checks them against layout.OBS_PARTS.
 assert OBS["prev_action"].stop - OBS["prev_action"].start == 7
 assert OBS["tray_quat"].stop - OBS["tray_quat"].start == 4

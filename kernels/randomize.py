@@ -10,11 +10,12 @@ launch can sit inside a captured graph. Host twins of the deterministic parts ar
 
 import warp as wp
 
+from .world import JOINTS
+
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
 wp.set_module_options({"enable_backward": False})
 
-NUM_ARM_JOINTS = wp.constant(7)
 TARGET_TRIES = wp.constant(16)
 """Rejection draws for a target far enough from the catch point before the farthest-corner fallback."""
 
@@ -155,7 +156,7 @@ def sample_resets(
     )
     gravity_out[worldid] = gravity
 
-    for j in range(NUM_ARM_JOINTS):
+    for j in range(JOINTS):
         joint_q0_out[worldid, j] = home_q[j] + wp.randf(rng, -params.joint_q_noise, params.joint_q_noise)
 
     # The throw: solve the ballistic equation through a catch point for this world's gravity, then perturb

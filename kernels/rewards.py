@@ -75,7 +75,7 @@ from nonprehensile.layout import NUM_STAGES
 from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import TaskParams, tray_normal
 from .terminations import CAUSE_NON_FINITE, CAUSE_STAGE_TIMEOUT, EpisodeEnds
-from .world import NUM_JOINTS, WorldKinematics
+from .world import JOINTS, NUM_JOINTS, WorldKinematics
 
 # The stage × term weight table, the only place reward weights are typed (paper Table V, as amended by
 # docs/results.md, "Progress must pay"). Rows are the terms in the kernel's order (the columns of reward_terms_out); the
@@ -160,7 +160,6 @@ T_JOINT_ACC = wp.constant(TERM_NAMES.index("cost_joint_acc"))
 T_JOINT_JERK = wp.constant(TERM_NAMES.index("cost_joint_jerk"))
 assert STATE_TERM_NAMES[-len(PROGRESS_TERM_NAMES) :] == PROGRESS_TERM_NAMES  # state terms first, progress last
 
-JOINTS = wp.constant(7)
 state_terms_vec = wp.types.vector(length=len(STATE_TERM_NAMES), dtype=wp.float32)
 
 

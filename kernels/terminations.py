@@ -52,7 +52,7 @@ import warp as wp
 
 from .stages import STAGE_CATCH, STAGE_STABILIZE, THROW_FAILED, THROW_SUCCESS, StageEvents, StageState
 from .task_math import TaskParams, ball_height, ball_radial, tray_normal
-from .world import WorldKinematics
+from .world import JOINTS, WorldKinematics
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
@@ -99,8 +99,6 @@ END_COUNT_LABELS: tuple[str, ...] = (
     )
 )
 """Label of each slot of ``end_count_out``."""
-
-JOINTS = wp.constant(7)
 
 
 @wp.kernel

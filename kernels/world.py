@@ -7,11 +7,14 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from nonprehensile.robots import NUM_JOINTS
+from nonprehensile.layout import NUM_JOINTS
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
 wp.set_module_options({"enable_backward": False})
+
+JOINTS = wp.constant(NUM_JOINTS)
+"""The arm's joint count as a constant the kernels can loop over."""
 
 
 @dataclass

@@ -12,7 +12,8 @@ import mujoco
 import numpy as np
 import torch
 
-from nonprehensile.robots import NUM_JOINTS, RobotSpec
+from nonprehensile.layout import NUM_JOINTS
+from nonprehensile.robots import RobotSpec
 
 TRAY_BODY = "tray"
 

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from enum import IntEnum
 
-ACTION_DIM = 7
+NUM_JOINTS = 7
+"""The arm's joints (the iiwa's seven revolute joints)."""
+ACTION_DIM = NUM_JOINTS
 """Joint target rates, one per joint, in [-1, 1]."""
 
 

@@ -14,8 +14,7 @@ from importlib import resources
 import numpy as np
 
 from nonprehensile.config import ConfigError
-
-NUM_JOINTS = 7
+from nonprehensile.layout import NUM_JOINTS  # noqa: F401 (named here too: expert.py imports it from robots)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -25,8 +25,7 @@ import numpy as np
 import torch
 
 from nonprehensile import throws
-from nonprehensile.layout import Stage
-from nonprehensile.robots import NUM_JOINTS
+from nonprehensile.layout import NUM_JOINTS, Stage
 
 FLIGHT_STEPS = 400
 """Control steps of the flight searched for the intercept (1.6 s)."""

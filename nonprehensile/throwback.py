@@ -30,7 +30,7 @@ from importlib import resources
 
 import numpy as np
 
-from nonprehensile.robots import NUM_JOINTS
+from nonprehensile.layout import NUM_JOINTS
 
 # --- the linear programme: the tray's top speed along a direction ---------------------------------------------
 

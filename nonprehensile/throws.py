@@ -28,7 +28,8 @@ from nonprehensile.config import (
     ThrowConfig,
 )
 from nonprehensile.kernels.randomize import ResetParams, sample_resets
-from nonprehensile.robots import NUM_JOINTS, RobotSpec
+from nonprehensile.layout import NUM_JOINTS
+from nonprehensile.robots import RobotSpec
 from nonprehensile.throwback import ReleaseReference, release_reference
 
 TRAY_BODY = "tray"

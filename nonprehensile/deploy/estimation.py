@@ -12,7 +12,8 @@ import mujoco
 import numpy as np
 
 from nonprehensile.config import DEFAULT_GRAVITY, SensingConfig, TaskConfig
-from nonprehensile.robots import NUM_JOINTS, RobotSpec
+from nonprehensile.layout import NUM_JOINTS
+from nonprehensile.robots import RobotSpec
 
 TRAY_BODY = "tray"
 """MJCF body whose frame is the tray frame (centre of the top face, +z its normal); as throws.TRAY_BODY."""

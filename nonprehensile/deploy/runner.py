@@ -15,8 +15,8 @@ import numpy as np
 from nonprehensile.config import DEFAULT_GRAVITY, ControlConfig, SensingConfig, TaskConfig
 from nonprehensile.deploy.estimation import ArmModel, BallFilter, JointVelocityEstimator, TrayHistory, TrayState
 from nonprehensile.deploy.policy import OnnxPolicy
-from nonprehensile.layout import ACTION_DIM, OBS_DIM
-from nonprehensile.robots import NUM_JOINTS, RobotSpec, get_robot
+from nonprehensile.layout import ACTION_DIM, NUM_JOINTS, OBS_DIM
+from nonprehensile.robots import RobotSpec, get_robot
 from nonprehensile.task_np import StageTracker, build_observation
 from nonprehensile.throwback import release_reference, required_velocity
 
