@@ -23,10 +23,15 @@ MuJoCo's soft contact handles everything else: a ball resting, rolling or slidin
 touches (inelastic below ``min_impact_speed``), and the ball against the arm's links.
 """
 
+from typing import TYPE_CHECKING
+
 import warp as wp
 
 from .task_math import tray_normal
 from .world import WorldKinematics, WorldLayout, ball_state, tray_frame
+
+if TYPE_CHECKING:
+    import newton
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
@@ -229,7 +234,9 @@ def read_world_state(
     ball_vel_out[worldid] = v_b
 
 
-def launch_read_world_state(layout: WorldLayout, state, body_com: wp.array, kin: WorldKinematics) -> None:
+def launch_read_world_state(
+    layout: WorldLayout, state: "newton.State", body_com: wp.array, kin: WorldKinematics
+) -> None:
     """Copy Newton's ``state`` (body_q, body_qd, joint_q, joint_qd) into ``kin``, one thread per world."""
     wp.launch(
         read_world_state,

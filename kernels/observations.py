@@ -31,6 +31,7 @@ import warp as wp
 from nonprehensile.config import ObservationConfig
 from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
 
+from .randomize import ResetDraws
 from .stages import NUM_STAGES, STAGE_HOVER, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK, StageState
 from .task_math import TaskParams
 from .world import JOINTS, WorldKinematics
@@ -185,19 +186,19 @@ def launch_observations(
     last_action: wp.array,
     kin: WorldKinematics,
     q_limit: wp.array,
-    goals,
+    draws: ResetDraws,
     state: StageState,
     obs: wp.array,
     noise_std: wp.array | None = None,
     noise_counter: wp.array | None = None,
 ) -> None:
     """``compute_observations`` into ``obs`` (N, 52), then, where ``noise_std`` is given, the observation noise
-    and the advance of its counter. ``goals``: target and v_req per world (``throws.ResetDraws``)."""
+    and the advance of its counter. Of ``draws``: target and v_req."""
     n = obs.shape[0]
     wp.launch(
         compute_observations,
         dim=n,
-        inputs=[params, last_action, kin.arm_q, kin.arm_qd, q_limit, *kin.task_inputs(), goals.target, goals.v_req,
+        inputs=[params, last_action, kin.arm_q, kin.arm_qd, q_limit, *kin.task_inputs(), draws.target, draws.v_req,
                 state.hover_point, state.stage],
         outputs=[obs],
     )  # fmt: skip

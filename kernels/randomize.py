@@ -8,9 +8,13 @@ launch can sit inside a captured graph. Host twins of the deterministic parts ar
 ``nonprehensile/throws.py``.
 """
 
+from __future__ import annotations
+
+from dataclasses import dataclass
+
 import warp as wp
 
-from .world import JOINTS
+from .world import JOINTS, NUM_JOINTS
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
@@ -112,6 +116,63 @@ def draw_target(params: ResetParams, rng: wp.uint32, away_from: wp.vec3) -> wp.v
             target = t
             break
     return target
+
+
+@dataclass
+class ResetDraws:
+    """Outputs of ``sample_resets``, one row per world; allocate once, the kernel writes reset worlds only."""
+
+    restitution: wp.array
+    """(N,) float32, coefficient of restitution ball–tray."""
+    friction: wp.array
+    """(N,) float32, Coulomb friction for tray and ball shapes."""
+    ball_mass_scale: wp.array
+    """(N,) float32, factor on the ball's nominal mass and inertia."""
+    gravity: wp.array
+    """(N,) vec3, m/s²."""
+    joint_q0: wp.array
+    """(N, 7) float32, initial joint positions, rad."""
+    catch_point: wp.array
+    """(N,) vec3, m: the unperturbed flight's ball centre at flight_time."""
+    flight_time: wp.array
+    """(N,) float32, s."""
+    launch_nominal: wp.array
+    """(N,) vec3, m: launch point before the perturbation."""
+    launch_point: wp.array
+    """(N,) vec3, m: where the ball is thrown from (perturbed), its first position; also the throw-back goal."""
+    ball_vel: wp.array
+    """(N,) vec3, m/s: ball launch velocity (perturbed)."""
+    target: wp.array
+    """(N,) vec3, m: move-to-target point for the ball centre."""
+    v_req: wp.array
+    """(N,) vec3, m/s: throw-back velocity the ball should leave the tray with."""
+    v_req_capped: wp.array
+    """(N,) int32: 1 where v_req's speed was cut to κ times the reference throw's (always, with this arm: the slowest
+    throw that reaches the launch point asks for 4.9–5.9 m/s)."""
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> ResetDraws:
+        def scalars(dtype=wp.float32):
+            return wp.zeros(num_worlds, dtype=dtype, device=device)
+
+        def vectors():
+            return wp.zeros(num_worlds, dtype=wp.vec3, device=device)
+
+        return cls(
+            restitution=scalars(),
+            friction=scalars(),
+            ball_mass_scale=scalars(),
+            gravity=vectors(),
+            joint_q0=wp.zeros((num_worlds, NUM_JOINTS), dtype=wp.float32, device=device),
+            catch_point=vectors(),
+            flight_time=scalars(),
+            launch_nominal=vectors(),
+            launch_point=vectors(),
+            ball_vel=vectors(),
+            target=vectors(),
+            v_req=vectors(),
+            v_req_capped=scalars(wp.int32),
+        )
 
 
 @wp.kernel

@@ -11,14 +11,18 @@ scene's friction before every physics step (kernels/contact.py).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import warp as wp
 
-from .randomize import ResetParams, draw_target
+from .randomize import ResetDraws, ResetParams, draw_target
 from .stages import STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import tray_normal
 from .terminations import NUM_END_COUNTS, EpisodeEnds
 from .world import WorldLayout, set_ball_state
+
+if TYPE_CHECKING:
+    import newton
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
@@ -263,13 +267,31 @@ class NominalBall:
     """The ball's body index in MuJoCo Warp's model."""
 
 
+class ResetScene(Protocol):
+    """What the resets write of the scene (``nonprehensile.scene.Scene``, which imports these kernels and so is named
+    here by its shape): Newton's current state, MuJoCo Warp's model and the per-world buffers."""
+
+    layout: WorldLayout
+    state_0: newton.State
+    solver: newton.solvers.SolverMuJoCo
+    joint_target: wp.array
+    """(N, 7) float32."""
+    action: wp.array
+    """(N, 7) float32."""
+    restitution: wp.array
+    """(N,) float32; so are ``friction`` and ``ball_mass``."""
+    friction: wp.array
+    ball_mass: wp.array
+    gravity: wp.array
+    """(N,) vec3."""
+
+
 def launch_apply_world_resets(
-    flags: wp.array, draws, ball: NominalBall, scene, prev_action: wp.array, episode_step: wp.array,
-    world_mask: wp.array,
+    flags: wp.array, draws: ResetDraws, ball: NominalBall, scene: ResetScene, prev_action: wp.array,
+    episode_step: wp.array, world_mask: wp.array,
 ) -> None:  # fmt: skip
-    """``apply_world_resets`` for the worlds whose flag is set: the drawn state (``draws``:
-    ``throws.ResetDraws``) into the scene's Newton state and per-world buffers (``scene``:
-    ``nonprehensile.scene.Scene``) and into MuJoCo Warp's model."""
+    """``apply_world_resets`` for the worlds whose flag is set: the drawn state into the scene's Newton state and
+    per-world buffers and into MuJoCo Warp's model."""
     d, s, mjw = draws, scene.state_0, scene.solver.mjw_model
     wp.launch(
         apply_world_resets,
@@ -283,16 +305,15 @@ def launch_apply_world_resets(
 
 
 def launch_place_mid_task_starts(
-    flags: wp.array, share: float, seed: int, sampler, start_choices: wp.array, scene, ball_radius: float,
-    start_stage: wp.array, draws,
+    flags: wp.array, share: float, seed: int, reset_count: wp.array, params: ResetParams, start_choices: wp.array,
+    scene: ResetScene, ball_radius: float, start_stage: wp.array, draws: ResetDraws,
 ) -> None:  # fmt: skip
-    """``place_mid_task_starts`` after forward kinematics of the reset pose; ``sampler``:
-    ``throws.ResetSampler`` (its reset counter and parameters)."""
+    """``place_mid_task_starts`` after forward kinematics of the reset pose; ``reset_count`` and ``params``: the
+    reset sampler's (``throws.ResetSampler``), whose draws of this reset it repeats."""
     s = scene.state_0
     wp.launch(
         place_mid_task_starts,
         dim=flags.shape[0],
-        inputs=[flags, share, seed, sampler.reset_count, start_choices, scene.layout, s.body_q, ball_radius,
-                sampler.params],
+        inputs=[flags, share, seed, reset_count, start_choices, scene.layout, s.body_q, ball_radius, params],
         outputs=[start_stage, s.joint_q, s.joint_qd, draws.target],
     )  # fmt: skip

@@ -72,6 +72,7 @@ import warp as wp
 from nonprehensile.config import ConfigError, RewardConfig
 from nonprehensile.layout import NUM_STAGES
 
+from .randomize import ResetDraws
 from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import TaskParams, tray_normal
 from .terminations import CAUSE_NON_FINITE, CAUSE_STAGE_TIMEOUT, EpisodeEnds
@@ -475,18 +476,18 @@ def launch_compute_rewards(
     qd_limit: wp.array,
     action: wp.array,
     prev_action: wp.array,
-    goals,
+    draws: ResetDraws,
     state: StageState,
     events: StageEvents,
     ends: EpisodeEnds,
     buf: RewardBuffers,
 ) -> None:
-    """``compute_rewards`` on every world. ``goals``: target and v_req per world (``throws.ResetDraws``)."""
+    """``compute_rewards`` on every world; of ``draws``: target and v_req."""
     wp.launch(
         compute_rewards,
         dim=buf.reward.shape[0],
         inputs=[params, weights, kin.arm_q, kin.arm_qd, buf.qd_prev, buf.qdd_prev, q_limit, qd_limit, action,
-                prev_action, *kin.task_inputs(), goals.target, goals.v_req, state.stage, state.hold_steps,
+                prev_action, *kin.task_inputs(), draws.target, draws.v_req, state.stage, state.hold_steps,
                 state.frontier, events.stage_prev, events.completed, events.first_completion, events.reverted,
                 ends.terminated, ends.success, ends.cause, buf.phi],
         outputs=[buf.reward_terms, buf.reward, buf.phi_next, buf.qdd],
@@ -494,14 +495,14 @@ def launch_compute_rewards(
 
 
 def launch_update_potentials(
-    params: TaskParams, weights: wp.array, reset: wp.array, kin: WorldKinematics, goals, state: StageState,
-    buf: RewardBuffers,
+    params: TaskParams, weights: wp.array, reset: wp.array, kin: WorldKinematics, draws: ResetDraws,
+    state: StageState, buf: RewardBuffers,
 ) -> None:  # fmt: skip
     """``update_potentials``: Φ(s) of the next step, recomputed for the worlds just reset."""
     wp.launch(
         update_potentials,
         dim=buf.phi.shape[0],
-        inputs=[params, weights, reset, buf.phi_next, *kin.task_inputs(), goals.target, goals.v_req, state.stage,
+        inputs=[params, weights, reset, buf.phi_next, *kin.task_inputs(), draws.target, draws.v_req, state.stage,
                 state.hold_steps],
         outputs=[buf.phi],
     )  # fmt: skip

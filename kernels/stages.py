@@ -67,6 +67,7 @@ import warp as wp
 
 from nonprehensile.layout import Stage, ThrowResult
 
+from .randomize import ResetDraws
 from .task_math import (
     TaskParams,
     ball_in_contact,
@@ -326,14 +327,18 @@ class StageEvents:
 
 
 def launch_update_stages(
-    params: TaskParams, kin: WorldKinematics, goals, gravity: wp.array, state: StageState, events: StageEvents
+    params: TaskParams,
+    kin: WorldKinematics,
+    draws: ResetDraws,
+    gravity: wp.array,
+    state: StageState,
+    events: StageEvents,
 ) -> None:
-    """``update_stages`` on every world. ``goals``: the per-world task (``throws.ResetDraws``: target,
-    launch_point, v_req)."""
+    """``update_stages`` on every world; of ``draws`` the per-world task (target, launch_point, v_req)."""
     wp.launch(
         update_stages,
         dim=state.stage.shape[0],
-        inputs=[params, *kin.task_inputs(), goals.target, goals.launch_point, goals.v_req, gravity, state.stage,
+        inputs=[params, *kin.task_inputs(), draws.target, draws.launch_point, draws.v_req, gravity, state.stage,
                 state.hold_steps, state.hover_point, state.completed_mask, state.frontier, state.frontier_steps],
         outputs=[events.stage_prev, events.completed, events.first_completion, events.reverted,
                  events.throw_result, events.throw_landing, events.throw_distance, events.throw_short],

@@ -4,10 +4,14 @@ per-world read-out of that state (``WorldKinematics``) that the task kernels tak
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import warp as wp
 
 from nonprehensile.layout import NUM_JOINTS
+
+if TYPE_CHECKING:
+    import mujoco_warp
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
@@ -136,7 +140,7 @@ def track_solver_pools(
     wp.atomic_max(peak, 1, nefc[worldid])
 
 
-def launch_track_solver_pools(mjw_data, peak: wp.array) -> None:
+def launch_track_solver_pools(mjw_data: mujoco_warp.Data, peak: wp.array) -> None:
     """``track_solver_pools`` after the solver's step (``mjw_data``: MuJoCo Warp's Data, its nacon and nefc)."""
     wp.launch(track_solver_pools, dim=mjw_data.nefc.shape[0], inputs=[mjw_data.nacon, mjw_data.nefc],
               outputs=[peak])  # fmt: skip

@@ -27,6 +27,7 @@ from nonprehensile import throwback, throws
 from nonprehensile.config import ConfigError, EnvConfig
 from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import observations as obs_k
+from nonprehensile.kernels import randomize as randomize_k
 from nonprehensile.kernels import reset as reset_k
 from nonprehensile.kernels import rewards as reward_k
 from nonprehensile.kernels import stages as stage_k
@@ -43,7 +44,7 @@ class Env:
 
         scene.kin    WorldKinematics (kernels/world.py): arm, tray and ball after the step
         scene.views  the same as torch views, with the action, joint targets and torques
-        draws        throws.ResetDraws: the episode's draws (launch point, target, v_req, physics)
+        draws        ResetDraws (kernels/randomize.py): the episode's draws (launch point, target, v_req, physics)
         stages       StageState (kernels/stages.py): stage, hold count, hover point, completed stages
         events       StageEvents: this step's completion, reversion and throw result
         ends         EpisodeEnds (kernels/terminations.py): cause, terminated, time-out, success, done
@@ -107,7 +108,7 @@ class Env:
         self.sampler = throws.ResetSampler(sc.robot, n, seed=self.seed, contact=cfg.contact,
                                            randomization=cfg.randomization, throw=cfg.throw,
                                            device=self.wp_device)  # fmt: skip
-        self.draws = throws.ResetDraws.allocate(n, self.wp_device)
+        self.draws = randomize_k.ResetDraws.allocate(n, self.wp_device)
         self.world_mask = wp.zeros(n + 1, dtype=wp.bool)
         self.start_stage = zeros_i()
         self.start_choices = wp.array(np.asarray(cfg.mid_task_stages, np.int32), dtype=wp.int32)
@@ -167,9 +168,9 @@ class Env:
         reset_k.launch_apply_world_resets(flags, self.draws, self.ball0, sc, self.prev_action, self.episode_step,
                                           self.world_mask)  # fmt: skip
         newton.eval_fk(sc.model, sc.state_0.joint_q, sc.state_0.joint_qd, sc.state_0)
-        reset_k.launch_place_mid_task_starts(flags, self.cfg.mid_task_share, self.seed, self.sampler,
-                                             self.start_choices, sc, self.cfg.task.ball_radius, self.start_stage,
-                                             self.draws)  # fmt: skip
+        reset_k.launch_place_mid_task_starts(flags, self.cfg.mid_task_share, self.seed, self.sampler.reset_count,
+                                             self.sampler.params, self.start_choices, sc, self.cfg.task.ball_radius,
+                                             self.start_stage, self.draws)  # fmt: skip
         sc.solver.reset(sc.state_0, self.world_mask, flags=newton.StateFlags.NONE)
         sc.read_state()
         stage_k.launch_reset_stages(flags, sc.kin.ball_pos, self.start_stage, self.stages, self.events)

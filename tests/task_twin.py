@@ -3,8 +3,7 @@ and launches the task kernels on them (shared by the task tests)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
-from types import SimpleNamespace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import warp as wp
@@ -12,6 +11,7 @@ import warp as wp
 from nonprehensile import task_np
 from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
 from nonprehensile.kernels import observations, rewards, stages, terminations
+from nonprehensile.kernels.randomize import ResetDraws
 from nonprehensile.kernels.task_math import make_task_params
 from nonprehensile.kernels.world import WorldKinematics
 from nonprehensile.layout import OBS_DIM, Stage
@@ -249,9 +249,10 @@ def kinematics(d: dict[str, wp.array]) -> WorldKinematics:
                            ball_vel=d["ball_vel"])  # fmt: skip
 
 
-def goals(d: dict[str, wp.array]) -> SimpleNamespace:
-    """The per-world task of ``World.device()`` with the fields of ``throws.ResetDraws`` the launchers read."""
-    return SimpleNamespace(target=d["target"], launch_point=d["launch_point"], v_req=d["v_req"])
+def draws(d: dict[str, wp.array]) -> ResetDraws:
+    """The per-world task of ``World.device()`` as the reset draws the launchers take (the rest of them zero)."""
+    blank = ResetDraws.allocate(d["target"].shape[0], d["target"].device)
+    return replace(blank, target=d["target"], launch_point=d["launch_point"], v_req=d["v_req"])
 
 
 class Task:
@@ -309,7 +310,7 @@ class Task:
             st.completed_mask.assign(ints(completed_mask))
 
     def update_stages(self, d: dict[str, wp.array]):
-        stages.launch_update_stages(self.params, kinematics(d), goals(d), d["gravity"], self.stages, self.events)
+        stages.launch_update_stages(self.params, kinematics(d), draws(d), d["gravity"], self.stages, self.events)
 
     def reset_stages(self, reset: np.ndarray, d: dict[str, wp.array], start_stage=0):
         start = np.broadcast_to(np.asarray(start_stage, dtype=np.int32), (self.n,)).copy()
@@ -325,16 +326,16 @@ class Task:
         self.rewards.qd_prev.assign(d["qd_prev"])
         self.rewards.qdd_prev.assign(d["qdd_prev"])
         rewards.launch_compute_rewards(self.params, self.weights, kinematics(d), self.q_limit, self.qd_limit,
-                                       d["action"], d["prev_action"], goals(d), self.stages, self.events, self.ends,
+                                       d["action"], d["prev_action"], draws(d), self.stages, self.events, self.ends,
                                        self.rewards)  # fmt: skip
 
     def update_potentials(self, reset: np.ndarray, d: dict[str, wp.array]):
         rewards.launch_update_potentials(self.params, self.weights,
                                          wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32), kinematics(d),
-                                         goals(d), self.stages, self.rewards)  # fmt: skip
+                                         draws(d), self.stages, self.rewards)  # fmt: skip
 
     def compute_observations(self, d: dict[str, wp.array]):
         noisy = bool(np.any(self.noise_std.numpy() > 0.0))
-        observations.launch_observations(self.params, d["action"], kinematics(d), self.q_limit, goals(d),
+        observations.launch_observations(self.params, d["action"], kinematics(d), self.q_limit, draws(d),
                                          self.stages, self.obs, self.noise_std if noisy else None,
                                          self.noise_counter)  # fmt: skip

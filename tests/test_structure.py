@@ -109,6 +109,23 @@ def test_deploy_imports_nothing_that_imports_warp_or_torch_and_stands_below_eval
         assert _level(m) < min(_level("nonprehensile.evaluate"), _level("nonprehensile.train.runner"))
 
 
+def test_the_kernels_import_nothing_of_nonprehensile_but_config_and_layout():
+    kernels = [m for m in MODULES if m.startswith("nonprehensile.kernels")]
+    above = {m: {d for d in GRAPH[m] if not d.startswith(("nonprehensile.kernels", "nonprehensile.config"))}
+             - {"nonprehensile.layout"} for m in kernels}  # fmt: skip
+    assert not any(above.values()), above
+
+
+def test_every_launcher_parameter_is_typed():
+    untyped = []
+    for m in (m for m in MODULES if m.startswith("nonprehensile.kernels")):
+        for node in ast.walk(ast.parse(MODULES[m].read_text())):
+            if isinstance(node, ast.FunctionDef) and node.name.startswith("launch"):
+                args = node.args.posonlyargs + node.args.args + node.args.kwonlyargs
+                untyped += [f"{m}.{node.name}({a.arg})" for a in args if a.annotation is None]
+    assert not untyped, untyped
+
+
 def test_only_the_taped_kernels_compile_a_backward_pass():
     seen = set()
     for info in pkgutil.iter_modules(nonprehensile.kernels.__path__):
