@@ -105,7 +105,7 @@ def apply_ball_tray_impacts(
     friction: wp.array(dtype=wp.float32),
     ball_mass: wp.array(dtype=wp.float32),
     gravity: wp.array(dtype=wp.vec3),
-    # In and out:
+    # In/Out:
     joint_q: wp.array(dtype=wp.float32),
     joint_qd: wp.array(dtype=wp.float32),
     # Out:

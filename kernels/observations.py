@@ -1,9 +1,9 @@
 """The 52-value observation (paper Table I; docs/paper_map.md), in the order and scales of ``layout.OBS_PARTS``.
 
 One thread per world; ``compute_observations`` runs last in the step, after the env has reset the
-done worlds, so a reset world's observation is the first of its new episode (launch order in
-kernels/stages.py). It is differentiable (``wp.Tape``). When noise is on, ``add_observation_noise`` follows
-it, then ``advance_noise_counter`` (one thread) moves the noise stream on.
+done worlds, so a reset world's observation is the first of its new episode (launch order: ``Env._simulate``).
+It is differentiable (``wp.Tape``). When noise is on, ``add_observation_noise`` follows it, then
+``advance_noise_counter`` (one thread) moves the noise stream on.
 
 ``compute_observations`` in:
     params                     TaskParams (release_point)
@@ -146,10 +146,12 @@ def step_noise_key(seed: int, counter: int) -> int:
 
 @wp.kernel
 def add_observation_noise(
+    # In:
     params: TaskParams,
     noise_std: wp.array(dtype=wp.float32),
     stage: wp.array(dtype=wp.int32),
     noise_counter: wp.array(dtype=wp.int32),
+    # In/Out (the noise added in place):
     obs: wp.array2d(dtype=wp.float32),
 ):
     """Gaussian noise (std ``noise_std[i]`` for value i, from ``noise_std_per_value``) on every measured value of
@@ -173,7 +175,10 @@ def add_observation_noise(
 
 
 @wp.kernel(enable_backward=False)
-def advance_noise_counter(counter: wp.array(dtype=wp.int32)):
+def advance_noise_counter(
+    # In/Out:
+    counter: wp.array(dtype=wp.int32),
+):
     """One thread: move a noise stream (observations or actions) on by one step."""
     counter[0] = counter[0] + 1
 

@@ -182,7 +182,7 @@ def sample_resets(
     seed: int,
     home_q: wp.array(dtype=float),
     reset_mask: wp.array(dtype=wp.int32),
-    # In/out:
+    # In/Out:
     reset_count: wp.array(dtype=wp.int32),
     # Out:
     restitution_out: wp.array(dtype=float),

@@ -57,11 +57,11 @@ def apply_world_resets(
     ball_mass_out: wp.array(dtype=wp.float32),
     gravity_out: wp.array(dtype=wp.vec3),
     world_mask_out: wp.array(dtype=wp.bool),
-    mjw_gravity: wp.array(dtype=wp.vec3),
-    mjw_body_mass: wp.array2d(dtype=wp.float32),
-    mjw_body_subtreemass: wp.array2d(dtype=wp.float32),
-    mjw_body_inertia: wp.array2d(dtype=wp.vec3),
-    mjw_body_invweight0: wp.array2d(dtype=wp.vec2),
+    mjw_gravity_out: wp.array(dtype=wp.vec3),
+    mjw_body_mass_out: wp.array2d(dtype=wp.float32),
+    mjw_body_subtreemass_out: wp.array2d(dtype=wp.float32),
+    mjw_body_inertia_out: wp.array2d(dtype=wp.vec3),
+    mjw_body_invweight0_out: wp.array2d(dtype=wp.vec2),
 ):
     worldid = wp.tid()
     flag = reset[worldid] != 0
@@ -92,13 +92,13 @@ def apply_world_resets(
     friction_out[worldid] = mu
     ball_mass_out[worldid] = nominal_ball_mass * s
     gravity_out[worldid] = g
-    mjw_gravity[worldid] = g
+    mjw_gravity_out[worldid] = g
     # (MuJoCo's geom friction of ball and tray follows friction_out: the impact kernel writes it every step)
     # a free body: scaling its mass scales its inertia and inverse weights exactly
-    mjw_body_mass[worldid, mjc_ball_body] = nominal_ball_mass * s
-    mjw_body_subtreemass[worldid, mjc_ball_body] = nominal_ball_mass * s
-    mjw_body_inertia[worldid, mjc_ball_body] = nominal_ball_inertia * s
-    mjw_body_invweight0[worldid, mjc_ball_body] = nominal_ball_invweight / s
+    mjw_body_mass_out[worldid, mjc_ball_body] = nominal_ball_mass * s
+    mjw_body_subtreemass_out[worldid, mjc_ball_body] = nominal_ball_mass * s
+    mjw_body_inertia_out[worldid, mjc_ball_body] = nominal_ball_inertia * s
+    mjw_body_invweight0_out[worldid, mjc_ball_body] = nominal_ball_invweight / s
 
 
 @wp.kernel

@@ -2,8 +2,8 @@
 stage × term table.
 
 One thread per world. ``compute_rewards`` runs after ``evaluate_terminations``; ``update_potentials`` and
-``update_joint_history`` run at the end of the step, after the env has reset the done worlds (launch order
-in kernels/stages.py).
+``update_joint_history`` run at the end of the step, after the env has reset the done worlds (launch order:
+``Env._simulate``).
 
 Two kinds of term, both weighted by the table row of a stage:
 

@@ -1,13 +1,8 @@
 """The stage machine (paper III-A, IV-A; docs/paper_map.md): the only code that writes ``stage``.
 
-One thread per world. The env launches, in every control step after physics:
-
-    (env: episode_step += 1, tray/ball states into their buffers)
-    update_stages → evaluate_terminations → compute_rewards
-    (env: prev_action ← action; reset the done worlds: reset_stages with done_out, throw, joint state,
-     episode_step = 0, action and prev_action rows = 0)
-    update_joint_history(reset = done_out) → compute_observations(last_action = action)
-    → add_observation_noise, advance_noise_counter (when observation noise is on)
+One thread per world. Each control step, after the physics, launches ``update_stages``, then the terminations and
+rewards that read its events, and for the worlds that ended ``reset_stages`` after their new draws; the order is
+written once, in ``Env._simulate`` (nonprehensile/env.py), a list of launches.
 
 All buffers come from the caller and are written in place; nothing reads back to the host, so the
 sequence can sit inside a captured CUDA graph. One TaskParams (make_task_params) serves every kernel.

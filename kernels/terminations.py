@@ -1,7 +1,7 @@
 """Episode ends (paper IV-H; docs/paper_map.md): terminations by cause, success, time-out.
 
-One thread per world; launched after ``update_stages`` and before ``compute_rewards`` (launch order
-in kernels/stages.py). Flags are int32 0/1.
+One thread per world; launched after ``update_stages`` and before ``compute_rewards`` (launch order:
+``Env._simulate``). Flags are int32 0/1.
 
 ``evaluate_terminations`` in:
     params                       TaskParams (kernels/task_math.py)

@@ -185,6 +185,7 @@ class Env:
                                   self.obs, *noise)  # fmt: skip
 
     def _simulate(self) -> None:
+        """The one place the launch order of a control step is written (the kernels' docstrings refer here)."""
         sc, kin, c = self.scene, self.scene.kin, self.counters
         control_k.launch_prepare_actions(self.actions_in, self.cfg.action_noise_std, self.seed + 7919,
                                          self.action_noise_counter, sc.action, self.episode_step,

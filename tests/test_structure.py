@@ -126,6 +126,33 @@ def test_every_launcher_parameter_is_typed():
     assert not untyped, untyped
 
 
+def _kernels(tree: ast.Module):
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef):
+            if any(ast.unparse(d.func if isinstance(d, ast.Call) else d) == "wp.kernel" for d in node.decorator_list):
+                yield node
+
+
+def test_kernel_parameters_sit_under_in_and_out_comments_and_outputs_end_in_out():
+    """mujoco_warp's convention: ``# In:``, ``# In/Out:`` and ``# Out:`` groups, every pure output named ``*_out``."""
+    bad, count = [], 0
+    for m in (m for m in MODULES if m.startswith("nonprehensile.kernels")):
+        lines = MODULES[m].read_text().splitlines()
+        for node in _kernels(ast.parse("\n".join(lines))):
+            count += 1
+            section = None
+            for arg in node.args.args:
+                between = lines[arg.lineno - 2].strip()  # the line above the parameter
+                if between.startswith("# "):
+                    section = between.split(":")[0].split(" (")[0][2:]
+                if section not in ("In", "In/Out", "Out"):
+                    bad.append(f"{m}.{node.name}({arg.arg}): no # In / # In/Out / # Out comment above it")
+                    break
+                if section == "Out" and not arg.arg.endswith("_out"):
+                    bad.append(f"{m}.{node.name}({arg.arg}): an output not named *_out")
+    assert count >= 15 and not bad, bad
+
+
 def test_only_the_taped_kernels_compile_a_backward_pass():
     seen = set()
     for info in pkgutil.iter_modules(nonprehensile.kernels.__path__):
