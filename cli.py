@@ -136,20 +136,31 @@ def train(
     from nonprehensile import distributed
     from nonprehensile.train import launch
 
-    options = dict(envs=envs, device=device, iterations=iterations, seed=seed, run_name=run_name, resume=resume,
-                   robot=robot, log_root=log_dir, save_interval=save_interval,
-                   mid_task_share=mid_task_share, overrides=tuple(set_ or ()), teacher=teacher)  # fmt: skip
+    options = launch.TrainOptions(
+        envs=envs,
+        device=device,
+        iterations=iterations,
+        seed=seed,
+        run_name=run_name,
+        resume=resume,
+        robot=robot,
+        log_root=log_dir,
+        save_interval=save_interval,
+        mid_task_share=mid_task_share,
+        overrides=tuple(set_ or ()),
+        teacher=teacher,
+    )
     if gpus is not None:
         try:
             distributed.check_launch(gpus, device)
-            launch.check_train(**options)
+            launch.check_train(options)
         except ValueError as e:
             fail(str(e))
         raise typer.Exit(code=distributed.launch(gpus, ["train", *distributed.forwarded_options(ctx)]))
     from nonprehensile.train import signals
 
     try:
-        result = launch.train(**options)
+        result = launch.train(options)
     except distributed.QuietExit as e:  # a rank other than 0: rank 0 prints the error
         raise typer.Exit(code=e.code) from None
     except KeyboardInterrupt as e:  # before the training loop (the env was being built): no checkpoint to write
@@ -220,17 +231,17 @@ def play(
     """Run a policy (its deterministic mean action, or a scripted one) and show selected worlds: robot, tray,
     ball and its trail, launch point, target, release point, the stage and every reward term, in Rerun and/or as a
     USD stage, or as a video file rendered offscreen (the stage as a caption)."""
+    from nonprehensile import play as play_mod
     from nonprehensile import video as video_mod
-    from nonprehensile import viz
 
     try:
         indices = [int(s) for s in worlds.split(",") if s.strip()]
     except ValueError:
         fail(f"--worlds must be a comma-separated list of world indices, got {worlds!r}")
     size = video_mod.parse_size(video_size)
-    viz.play(checkpoint=checkpoint, policy=policy, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd, usd=usd,
-             video=video, fps=fps, video_size=size, episodes=episodes, device=device, seed=seed,
-             max_steps=max_steps, overrides=tuple(set_ or ()))  # fmt: skip
+    play_mod.play(checkpoint=checkpoint, policy=policy, envs=envs, worlds=indices, log_rerun=log_rerun, rrd=rrd,
+                  usd=usd, video=video, fps=fps, video_size=size, episodes=episodes, device=device, seed=seed,
+                  max_steps=max_steps, overrides=tuple(set_ or ()))  # fmt: skip
 
 
 @command(name="eval")

@@ -1,9 +1,9 @@
 """The 52-value observation (paper Table I; docs/paper_map.md), in the order and scales of ``layout.OBS_PARTS``.
 
 One thread per world; ``compute_observations`` runs last in the step, after the env has reset the
-done worlds, so a reset world's observation is the first of its new episode (launch order in
-kernels/stages.py). It is differentiable (``wp.Tape``). When noise is on, ``add_observation_noise`` follows
-it, then ``advance_noise_counter`` (one thread) moves the noise stream on.
+done worlds, so a reset world's observation is the first of its new episode (launch order: ``Env._simulate``).
+It is differentiable (``wp.Tape``). When noise is on, ``add_observation_noise`` follows it, then
+``advance_noise_counter`` (one thread) moves the noise stream on.
 
 ``compute_observations`` in:
     params                     TaskParams (release_point)
@@ -31,9 +31,10 @@ import warp as wp
 from nonprehensile.config import ObservationConfig
 from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
 
+from .randomize import ResetDraws
 from .stages import NUM_STAGES, STAGE_HOVER, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK, StageState
 from .task_math import TaskParams
-from .world import WorldKinematics
+from .world import JOINTS, WorldKinematics
 
 O_PREV_ACTION = wp.constant(OBS["prev_action"].start)
 O_JOINT_POS = wp.constant(OBS["joint_pos"].start)
@@ -63,7 +64,6 @@ S_RELEASE = wp.constant(OBS_SCALE["release_minus_ball"])
 S_VREQ = wp.constant(OBS_SCALE["vreq_minus_ball_vel"])
 S_STAGE = wp.constant(OBS_SCALE["stage_onehot"])
 
-JOINTS = wp.constant(7)
 # Parts whose layout the kernel hard-codes (sizes); a test checks them against layout.OBS_PARTS.
 assert OBS["prev_action"].stop - OBS["prev_action"].start == 7
 assert OBS["tray_quat"].stop - OBS["tray_quat"].start == 4
@@ -146,10 +146,12 @@ def step_noise_key(seed: int, counter: int) -> int:
 
 @wp.kernel
 def add_observation_noise(
+    # In:
     params: TaskParams,
     noise_std: wp.array(dtype=wp.float32),
     stage: wp.array(dtype=wp.int32),
     noise_counter: wp.array(dtype=wp.int32),
+    # In/Out (the noise added in place):
     obs: wp.array2d(dtype=wp.float32),
 ):
     """Gaussian noise (std ``noise_std[i]`` for value i, from ``noise_std_per_value``) on every measured value of
@@ -173,7 +175,10 @@ def add_observation_noise(
 
 
 @wp.kernel(enable_backward=False)
-def advance_noise_counter(counter: wp.array(dtype=wp.int32)):
+def advance_noise_counter(
+    # In/Out:
+    counter: wp.array(dtype=wp.int32),
+):
     """One thread: move a noise stream (observations or actions) on by one step."""
     counter[0] = counter[0] + 1
 
@@ -186,19 +191,19 @@ def launch_observations(
     last_action: wp.array,
     kin: WorldKinematics,
     q_limit: wp.array,
-    goals,
+    draws: ResetDraws,
     state: StageState,
     obs: wp.array,
     noise_std: wp.array | None = None,
     noise_counter: wp.array | None = None,
 ) -> None:
     """``compute_observations`` into ``obs`` (N, 52), then, where ``noise_std`` is given, the observation noise
-    and the advance of its counter. ``goals``: target and v_req per world (``throws.ResetDraws``)."""
+    and the advance of its counter. Of ``draws``: target and v_req."""
     n = obs.shape[0]
     wp.launch(
         compute_observations,
         dim=n,
-        inputs=[params, last_action, kin.arm_q, kin.arm_qd, q_limit, *kin.task_inputs(), goals.target, goals.v_req,
+        inputs=[params, last_action, kin.arm_q, kin.arm_qd, q_limit, *kin.task_inputs(), draws.target, draws.v_req,
                 state.hover_point, state.stage],
         outputs=[obs],
     )  # fmt: skip

@@ -8,9 +8,18 @@ launch can sit inside a captured graph. Host twins of the deterministic parts ar
 ``nonprehensile/throws.py``.
 """
 
+from __future__ import annotations
+
+from dataclasses import dataclass
+
 import warp as wp
 
-NUM_ARM_JOINTS = wp.constant(7)
+from .world import JOINTS, NUM_JOINTS
+
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
 TARGET_TRIES = wp.constant(16)
 """Rejection draws for a target far enough from the catch point before the farthest-corner fallback."""
 
@@ -109,6 +118,63 @@ def draw_target(params: ResetParams, rng: wp.uint32, away_from: wp.vec3) -> wp.v
     return target
 
 
+@dataclass
+class ResetDraws:
+    """Outputs of ``sample_resets``, one row per world; allocate once, the kernel writes reset worlds only."""
+
+    restitution: wp.array
+    """(N,) float32, coefficient of restitution ball–tray."""
+    friction: wp.array
+    """(N,) float32, Coulomb friction for tray and ball shapes."""
+    ball_mass_scale: wp.array
+    """(N,) float32, factor on the ball's nominal mass and inertia."""
+    gravity: wp.array
+    """(N,) vec3, m/s²."""
+    joint_q0: wp.array
+    """(N, 7) float32, initial joint positions, rad."""
+    catch_point: wp.array
+    """(N,) vec3, m: the unperturbed flight's ball centre at flight_time."""
+    flight_time: wp.array
+    """(N,) float32, s."""
+    launch_nominal: wp.array
+    """(N,) vec3, m: launch point before the perturbation."""
+    launch_point: wp.array
+    """(N,) vec3, m: where the ball is thrown from (perturbed), its first position; also the throw-back goal."""
+    ball_vel: wp.array
+    """(N,) vec3, m/s: ball launch velocity (perturbed)."""
+    target: wp.array
+    """(N,) vec3, m: move-to-target point for the ball centre."""
+    v_req: wp.array
+    """(N,) vec3, m/s: throw-back velocity the ball should leave the tray with."""
+    v_req_capped: wp.array
+    """(N,) int32: 1 where v_req's speed was cut to κ times the reference throw's (always, with this arm: the slowest
+    throw that reaches the launch point asks for 4.9–5.9 m/s)."""
+
+    @classmethod
+    def allocate(cls, num_worlds: int, device=None) -> ResetDraws:
+        def scalars(dtype=wp.float32):
+            return wp.zeros(num_worlds, dtype=dtype, device=device)
+
+        def vectors():
+            return wp.zeros(num_worlds, dtype=wp.vec3, device=device)
+
+        return cls(
+            restitution=scalars(),
+            friction=scalars(),
+            ball_mass_scale=scalars(),
+            gravity=vectors(),
+            joint_q0=wp.zeros((num_worlds, NUM_JOINTS), dtype=wp.float32, device=device),
+            catch_point=vectors(),
+            flight_time=scalars(),
+            launch_nominal=vectors(),
+            launch_point=vectors(),
+            ball_vel=vectors(),
+            target=vectors(),
+            v_req=vectors(),
+            v_req_capped=scalars(wp.int32),
+        )
+
+
 @wp.kernel
 def sample_resets(
     # In:
@@ -116,7 +182,7 @@ def sample_resets(
     seed: int,
     home_q: wp.array(dtype=float),
     reset_mask: wp.array(dtype=wp.int32),
-    # In/out:
+    # In/Out:
     reset_count: wp.array(dtype=wp.int32),
     # Out:
     restitution_out: wp.array(dtype=float),
@@ -151,7 +217,7 @@ def sample_resets(
     )
     gravity_out[worldid] = gravity
 
-    for j in range(NUM_ARM_JOINTS):
+    for j in range(JOINTS):
         joint_q0_out[worldid, j] = home_q[j] + wp.randf(rng, -params.joint_q_noise, params.joint_q_noise)
 
     # The throw: solve the ballistic equation through a catch point for this world's gravity, then perturb

@@ -2,8 +2,8 @@
 stage × term table.
 
 One thread per world. ``compute_rewards`` runs after ``evaluate_terminations``; ``update_potentials`` and
-``update_joint_history`` run at the end of the step, after the env has reset the done worlds (launch order
-in kernels/stages.py).
+``update_joint_history`` run at the end of the step, after the env has reset the done worlds (launch order:
+``Env._simulate``).
 
 Two kinds of term, both weighted by the table row of a stage:
 
@@ -72,10 +72,11 @@ import warp as wp
 from nonprehensile.config import ConfigError, RewardConfig
 from nonprehensile.layout import NUM_STAGES
 
+from .randomize import ResetDraws
 from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import TaskParams, tray_normal
 from .terminations import CAUSE_NON_FINITE, CAUSE_STAGE_TIMEOUT, EpisodeEnds
-from .world import NUM_JOINTS, WorldKinematics
+from .world import JOINTS, NUM_JOINTS, WorldKinematics
 
 # The stage × term weight table, the only place reward weights are typed (paper Table V, as amended by
 # docs/results.md, "Progress must pay"). Rows are the terms in the kernel's order (the columns of reward_terms_out); the
@@ -160,7 +161,6 @@ T_JOINT_ACC = wp.constant(TERM_NAMES.index("cost_joint_acc"))
 T_JOINT_JERK = wp.constant(TERM_NAMES.index("cost_joint_jerk"))
 assert STATE_TERM_NAMES[-len(PROGRESS_TERM_NAMES) :] == PROGRESS_TERM_NAMES  # state terms first, progress last
 
-JOINTS = wp.constant(7)
 state_terms_vec = wp.types.vector(length=len(STATE_TERM_NAMES), dtype=wp.float32)
 
 
@@ -171,22 +171,22 @@ def reward_weight_table(cfg: RewardConfig | None = None) -> np.ndarray:
     rows = dict(REWARD_TABLE)
     for name, weights in (cfg or RewardConfig()).weight_overrides:
         if name not in rows:
-            raise ConfigError(f"rewards.weight_overrides: unknown term {name!r}; known: {', '.join(TERM_NAMES)}")
+            raise ConfigError(f"env.reward.weight_overrides: unknown term {name!r}; known: {', '.join(TERM_NAMES)}")
         if len(weights) != NUM_STAGES:
-            raise ConfigError(f"rewards.weight_overrides[{name!r}]: need {NUM_STAGES} weights, got {len(weights)}")
+            raise ConfigError(f"env.reward.weight_overrides[{name!r}]: need {NUM_STAGES} weights, got {len(weights)}")
         rows[name] = tuple(weights)
     table = np.asarray([rows[name] for name in TERM_NAMES], dtype=np.float64).T
     n_quality = len(STATE_TERM_NAMES) - len(PROGRESS_TERM_NAMES)
     sums = table[:, :n_quality].sum(axis=1)
     if not np.allclose(sums, 1.0, atol=1e-6):
         raise ConfigError(
-            f"rewards.weight_overrides: the state-term weights of each stage must sum to 1, got {np.round(sums, 4)}"
+            f"env.reward.weight_overrides: the state-term weights of each stage must sum to 1, got {np.round(sums, 4)}"
         )
     for name in PROGRESS_TERM_NAMES:
         column = table[:, TERM_NAMES.index(name)]
         if not np.all(column == column[0]) or column[0] < 0.0:
             raise ConfigError(
-                f"rewards.weight_overrides[{name!r}]: a progress term needs one weight >= 0 in every "
+                f"env.reward.weight_overrides[{name!r}]: a progress term needs one weight >= 0 in every "
                 f"stage (else Φ jumps at a transition), got {column.tolist()}"
             )
     return table.astype(np.float32)
@@ -476,18 +476,18 @@ def launch_compute_rewards(
     qd_limit: wp.array,
     action: wp.array,
     prev_action: wp.array,
-    goals,
+    draws: ResetDraws,
     state: StageState,
     events: StageEvents,
     ends: EpisodeEnds,
     buf: RewardBuffers,
 ) -> None:
-    """``compute_rewards`` on every world. ``goals``: target and v_req per world (``throws.ResetDraws``)."""
+    """``compute_rewards`` on every world; of ``draws``: target and v_req."""
     wp.launch(
         compute_rewards,
         dim=buf.reward.shape[0],
         inputs=[params, weights, kin.arm_q, kin.arm_qd, buf.qd_prev, buf.qdd_prev, q_limit, qd_limit, action,
-                prev_action, *kin.task_inputs(), goals.target, goals.v_req, state.stage, state.hold_steps,
+                prev_action, *kin.task_inputs(), draws.target, draws.v_req, state.stage, state.hold_steps,
                 state.frontier, events.stage_prev, events.completed, events.first_completion, events.reverted,
                 ends.terminated, ends.success, ends.cause, buf.phi],
         outputs=[buf.reward_terms, buf.reward, buf.phi_next, buf.qdd],
@@ -495,14 +495,14 @@ def launch_compute_rewards(
 
 
 def launch_update_potentials(
-    params: TaskParams, weights: wp.array, reset: wp.array, kin: WorldKinematics, goals, state: StageState,
-    buf: RewardBuffers,
+    params: TaskParams, weights: wp.array, reset: wp.array, kin: WorldKinematics, draws: ResetDraws,
+    state: StageState, buf: RewardBuffers,
 ) -> None:  # fmt: skip
     """``update_potentials``: Φ(s) of the next step, recomputed for the worlds just reset."""
     wp.launch(
         update_potentials,
         dim=buf.phi.shape[0],
-        inputs=[params, weights, reset, buf.phi_next, *kin.task_inputs(), goals.target, goals.v_req, state.stage,
+        inputs=[params, weights, reset, buf.phi_next, *kin.task_inputs(), draws.target, draws.v_req, state.stage,
                 state.hold_steps],
         outputs=[buf.phi],
     )  # fmt: skip

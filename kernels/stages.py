@@ -1,13 +1,8 @@
 """The stage machine (paper III-A, IV-A; docs/paper_map.md): the only code that writes ``stage``.
 
-One thread per world. The env launches, in every control step after physics:
-
-    (env: episode_step += 1, tray/ball states into their buffers)
-    update_stages → evaluate_terminations → compute_rewards
-    (env: prev_action ← action; reset the done worlds: reset_stages with done_out, throw, joint state,
-     episode_step = 0, action and prev_action rows = 0)
-    update_joint_history(reset = done_out) → compute_observations(last_action = action)
-    → add_observation_noise, advance_noise_counter (when observation noise is on)
+One thread per world. Each control step, after the physics, launches ``update_stages``, then the terminations and
+rewards that read its events, and for the worlds that ended ``reset_stages`` after their new draws; the order is
+written once, in ``Env._simulate`` (nonprehensile/env.py), a list of launches.
 
 All buffers come from the caller and are written in place; nothing reads back to the host, so the
 sequence can sit inside a captured CUDA graph. One TaskParams (make_task_params) serves every kernel.
@@ -67,6 +62,7 @@ import warp as wp
 
 from nonprehensile.layout import Stage, ThrowResult
 
+from .randomize import ResetDraws
 from .task_math import (
     TaskParams,
     ball_in_contact,
@@ -78,6 +74,10 @@ from .task_math import (
     world_gravity,
 )
 from .world import WorldKinematics
+
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
 
 # the ids of layout.Stage and layout.ThrowResult, as constants a kernel can read
 STAGE_CATCH = wp.constant(int(Stage.CATCH))
@@ -94,7 +94,7 @@ THROW_SUCCESS = wp.constant(int(ThrowResult.SUCCESS))
 THROW_FAILED = wp.constant(int(ThrowResult.FAILED))
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def update_stages(
     # In:
     params: TaskParams,
@@ -231,7 +231,7 @@ def update_stages(
     throw_result_out[worldid] = throw_result
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def reset_stages(
     # In:
     reset: wp.array(dtype=wp.int32),
@@ -322,14 +322,18 @@ class StageEvents:
 
 
 def launch_update_stages(
-    params: TaskParams, kin: WorldKinematics, goals, gravity: wp.array, state: StageState, events: StageEvents
+    params: TaskParams,
+    kin: WorldKinematics,
+    draws: ResetDraws,
+    gravity: wp.array,
+    state: StageState,
+    events: StageEvents,
 ) -> None:
-    """``update_stages`` on every world. ``goals``: the per-world task (``throws.ResetDraws``: target,
-    launch_point, v_req)."""
+    """``update_stages`` on every world; of ``draws`` the per-world task (target, launch_point, v_req)."""
     wp.launch(
         update_stages,
         dim=state.stage.shape[0],
-        inputs=[params, *kin.task_inputs(), goals.target, goals.launch_point, goals.v_req, gravity, state.stage,
+        inputs=[params, *kin.task_inputs(), draws.target, draws.launch_point, draws.v_req, gravity, state.stage,
                 state.hold_steps, state.hover_point, state.completed_mask, state.frontier, state.frontier_steps],
         outputs=[events.stage_prev, events.completed, events.first_completion, events.reverted,
                  events.throw_result, events.throw_landing, events.throw_distance, events.throw_short],

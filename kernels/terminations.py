@@ -1,7 +1,7 @@
 """Episode ends (paper IV-H; docs/paper_map.md): terminations by cause, success, time-out.
 
-One thread per world; launched after ``update_stages`` and before ``compute_rewards`` (launch order
-in kernels/stages.py). Flags are int32 0/1.
+One thread per world; launched after ``update_stages`` and before ``compute_rewards`` (launch order:
+``Env._simulate``). Flags are int32 0/1.
 
 ``evaluate_terminations`` in:
     params                       TaskParams (kernels/task_math.py)
@@ -52,7 +52,11 @@ import warp as wp
 
 from .stages import STAGE_CATCH, STAGE_STABILIZE, THROW_FAILED, THROW_SUCCESS, StageEvents, StageState
 from .task_math import TaskParams, ball_height, ball_radial, tray_normal
-from .world import WorldKinematics
+from .world import JOINTS, WorldKinematics
+
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
 
 
 class Termination(IntEnum):
@@ -96,10 +100,8 @@ END_COUNT_LABELS: tuple[str, ...] = (
 )
 """Label of each slot of ``end_count_out``."""
 
-JOINTS = wp.constant(7)
 
-
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def evaluate_terminations(
     # In:
     params: TaskParams,

@@ -4,10 +4,21 @@ per-world read-out of that state (``WorldKinematics``) that the task kernels tak
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import warp as wp
 
-from nonprehensile.robots import NUM_JOINTS
+from nonprehensile.layout import NUM_JOINTS
+
+if TYPE_CHECKING:
+    import mujoco_warp
+
+# No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
+# so their adjoints are not compiled.
+wp.set_module_options({"enable_backward": False})
+
+JOINTS = wp.constant(NUM_JOINTS)
+"""The arm's joint count as a constant the kernels can loop over."""
 
 
 @dataclass
@@ -113,7 +124,7 @@ def set_ball_state(
         joint_qd[do + 3 + i] = 0.0
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def track_solver_pools(
     # In:
     nacon: wp.array(dtype=wp.int32),
@@ -129,7 +140,7 @@ def track_solver_pools(
     wp.atomic_max(peak, 1, nefc[worldid])
 
 
-def launch_track_solver_pools(mjw_data, peak: wp.array) -> None:
+def launch_track_solver_pools(mjw_data: mujoco_warp.Data, peak: wp.array) -> None:
     """``track_solver_pools`` after the solver's step (``mjw_data``: MuJoCo Warp's Data, its nacon and nefc)."""
     wp.launch(track_solver_pools, dim=mjw_data.nefc.shape[0], inputs=[mjw_data.nacon, mjw_data.nefc],
               outputs=[peak])  # fmt: skip

@@ -24,13 +24,12 @@ from rich.console import Console
 from rich.table import Table
 
 from nonprehensile.config import NonprehensileError, PPOConfig, SimConfig
-from nonprehensile.evaluate import check_writable
-from nonprehensile.layout import Stage
+from nonprehensile.inputs import check_writable, resolve_device
+from nonprehensile.layout import ACTION_DIM, Stage
 from nonprehensile.memory import check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.robots import get_robot
-from nonprehensile.scene import Scene, resolve_device
+from nonprehensile.scene import Scene, warp_device
 from nonprehensile.train.launch import create_env
-from nonprehensile.train.launch import resolve_device as resolve_cli_device
 
 
 def rest_state(scene: Scene) -> None:
@@ -89,7 +88,7 @@ def _time_env(n: int, dev, robot: str, steps: int) -> float:
     cfg = dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE),))
     env = make_env(n, str(dev), 0, cfg)
     env.reset()
-    actions = torch.zeros((n, 7), device=env.device)
+    actions = torch.zeros((n, ACTION_DIM), device=env.device)
     for _ in range(10):
         env.step(actions)
     _sync(env.device)
@@ -159,10 +158,10 @@ def time_deploy_cycle(cycles: int = 5000) -> dict:
     import tempfile
     from pathlib import Path
 
-    from nonprehensile import deploy
+    from nonprehensile import deploy, export
 
     with tempfile.TemporaryDirectory() as tmp:
-        onnx_path = deploy.export_untrained_policy(Path(tmp) / "policy.onnx")
+        onnx_path = export.export_untrained_policy(Path(tmp) / "policy.onnx")
         return deploy.time_runner_cycle(onnx_path, cycles=cycles)
 
 
@@ -181,7 +180,7 @@ def run(
     get_robot(robot)  # an unknown name fails here, before anything is printed
     if json_out:
         check_writable(json_out, "--json")
-    dev = resolve_device(resolve_cli_device(device))  # the same device rules and messages as train/eval
+    dev = warp_device(resolve_device(device))  # the same device rules and messages as train/eval
     check_worlds_fit(max(counts), str(dev))
     if train_worlds:
         rollout = rollout_bytes_per_world(PPOConfig().steps_per_env)

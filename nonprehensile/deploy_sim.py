@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from nonprehensile.config import SensingConfig
-from nonprehensile.deploy import ArmModel, DeployError, OnnxPolicy, PolicyRunner, load_policy_file
+from nonprehensile.config import DEFAULT_GRAVITY, SensingConfig
+from nonprehensile.deploy import ArmModel, DeployError, OnnxPolicy, PolicyRunner
 from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
-from nonprehensile.task_np import DEFAULT_GRAVITY
 
 
 class TrackerSim:
@@ -209,10 +208,17 @@ def evaluate_deploy_sim(
 
     from nonprehensile import evaluate
     from nonprehensile.config import training_config
-    from nonprehensile.env import make_env
+    from nonprehensile.export import load_policy_file
+    from nonprehensile.inputs import (
+        EVAL_GPU_ENVS,
+        check_writable,
+        default_envs,
+        resolve_checkpoint,
+        resolve_device,
+        write_results,
+    )
     from nonprehensile.memory import check_worlds_fit
     from nonprehensile.startup import announce_compile
-    from nonprehensile.train.launch import resolve_device
 
     console = console or Console()
     sensing = sensing or SensingConfig()
@@ -221,37 +227,23 @@ def evaluate_deploy_sim(
     if num_envs is not None and num_envs < 1:
         raise DeployError(f"--envs must be at least 1, got {num_envs}")
     if json_out is not None:
-        evaluate.check_writable(json_out, "--json")
-    path = evaluate.resolve_checkpoint(policy)
+        check_writable(json_out, "--json")
+    path = resolve_checkpoint(policy)
     onnx_policy, tmp = load_policy_file(path)
     robot = onnx_policy.robot.name
     trained = onnx_policy.env_config or training_config(robot)  # a file exported before it held its env config
     cfg = config if config is not None else evaluate.env_config(trained)
     device = resolve_device(device)
-    n = min(num_envs or evaluate.default_envs(device), episodes)
+    n = min(num_envs or default_envs(device, EVAL_GPU_ENVS), episodes)
     check_worlds_fit(n, device)
     env_seed = seed + evaluate.EVAL_SEED_OFFSET
     announce_compile(device)
     try:
-        runs, deploy_actor = {}, None
-        for name in ("ideal", "deploy"):
-            env = make_env(n, device, env_seed, cfg)
-            if name == "ideal":
-                actor = OnnxActor(onnx_policy, env.device)
-            else:
-                actor = deploy_actor = DeploySimActor(env, onnx_policy, sensing, seed, cfg.randomization.gravity)
-            t0 = time.perf_counter()
-            records, steps, *_ = evaluate.run_episodes(env, actor, episodes)
-            runs[name] = {
-                "control_steps": steps,
-                "wall_time_s": time.perf_counter() - t0,
-                **evaluate.summarize(records, env.control_dt),
-            }
-            del env
+        ideal, deploy, deploy_actor = _run_ideal_and_deploy(onnx_policy, cfg, sensing, n, device, env_seed, seed,
+                                                            episodes)  # fmt: skip
     finally:
         if tmp is not None:
             tmp.cleanup()
-    deploy, ideal = runs["deploy"], runs["ideal"]
     result = {
         "checkpoint": str(path),
         "robot": robot,
@@ -272,8 +264,33 @@ def evaluate_deploy_sim(
     evaluate.print_report(result, console)
     print_comparison(result, console)
     if json_out is not None:
-        evaluate.write_results(result, json_out)
+        write_results(result, json_out)
     return result
+
+
+def _run_ideal_and_deploy(onnx_policy: OnnxPolicy, cfg, sensing: SensingConfig, n: int, device: str, env_seed: int,
+                          seed: int, episodes: int):  # fmt: skip
+    """The same episodes twice, each in a fresh env of the same seed: with the simulator's observations, then with
+    one ``PolicyRunner`` per world on simulated sensors; (ideal summary, deploy summary, the deploy actor)."""
+    from nonprehensile import evaluate
+    from nonprehensile.env import make_env
+
+    runs, deploy_actor = {}, None
+    for name in ("ideal", "deploy"):
+        env = make_env(n, device, env_seed, cfg)
+        if name == "ideal":
+            actor = OnnxActor(onnx_policy, env.device)
+        else:
+            actor = deploy_actor = DeploySimActor(env, onnx_policy, sensing, seed, cfg.randomization.gravity)
+        t0 = time.perf_counter()
+        records, steps, *_ = evaluate.run_episodes(env, actor, episodes)
+        runs[name] = {
+            "control_steps": steps,
+            "wall_time_s": time.perf_counter() - t0,
+            **evaluate.summarize(records, env.control_dt),
+        }
+        del env
+    return runs["ideal"], runs["deploy"], deploy_actor
 
 
 def print_comparison(r: dict, console) -> None:

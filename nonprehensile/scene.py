@@ -21,13 +21,14 @@ from nonprehensile.config import ContactConfig, ControlConfig, SimConfig
 from nonprehensile.kernels import contact as contact_k
 from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import world as world_k
-from nonprehensile.robots import NUM_JOINTS, RobotSpec, get_robot
+from nonprehensile.layout import NUM_JOINTS
+from nonprehensile.robots import RobotSpec, get_robot
 
 MIN_IMPACT_SPEED = 0.15
 """Closing speeds (m/s) below which the ball–tray contact is left to MuJoCo (inelastic)."""
 
 
-def resolve_device(device: str | None) -> wp.context.Device:
+def warp_device(device: str | None) -> wp.context.Device:
     """The Warp device called ``device`` (default: Warp's default device, cuda:0 where present, else cpu);
     ValueError if unknown."""
     if device is None or device == "auto":
@@ -74,7 +75,7 @@ class Scene:
             raise ValueError(f"the number of worlds must be at least 1, got {num_worlds}")
         self.num_worlds = n = int(num_worlds)
         self.robot: RobotSpec = get_robot(self.sim_cfg.robot)
-        self.device = resolve_device(device)
+        self.device = warp_device(device)
 
         with wp.ScopedDevice(self.device):
             self._build_model(requires_grad)
@@ -285,7 +286,7 @@ def _chain_from_builder(robot: newton.ModelBuilder, labels: list[str], tray_body
     """The 7-joint chain of the robot builder as arrays for ``ArmParams``; the tray folded into link 7."""
     jt = list(robot.joint_type)
     revolute = [j for j, t in enumerate(jt) if t == newton.JointType.REVOLUTE]
-    assert len(revolute) == 7, f"expected 7 revolute joints, found {len(revolute)}"
+    assert len(revolute) == NUM_JOINTS, f"expected {NUM_JOINTS} revolute joints, found {len(revolute)}"
 
     def tf(x) -> np.ndarray:
         return np.asarray(x, dtype=np.float64).reshape(7)

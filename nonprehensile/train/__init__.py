@@ -3,18 +3,10 @@ progress view; ``train`` is what ``nonprehensile train`` calls, ``load_policy`` 
 
 Modules: ``runner`` (the loop), ``checkpoint`` (format, atomic writes, compatibility, the trained env config, RNG
 state), ``logger`` (episode statistics, counters, the live view), ``signals`` (Ctrl-C and SIGTERM save; exit codes
-130 and 143), ``lock`` (one writer per run folder), ``launch`` (flags, device, run folder, ranks: ``train``).
+130 and 143), ``lock`` (one writer per run folder), ``launch`` (flags, run folder, ranks: ``train``).
 
-The env contract (``nonprehensile.env.make_env(num_envs, device, seed, config)``; the tests' ``ToyReachEnv``)::
-
-    env.num_envs, env.device                   int, torch.device
-    env.reset() -> obs                         (N, 52) float32
-    env.step(actions (N, 7)) -> obs, reward (N,), done (N,) bool, time_out (N,) bool, info
-        done = terminated | time_out | success; done worlds are already reset and obs is their new first
-        observation; the tensors are views overwritten by the next step. info: 0-dim tensors or numbers
-        ("reward/<term>", "stage_reached/<stage>", "success", "termination/<cause>"), all optional; an
-        optional info["final_obs"] (N, 52) bootstraps the time-outs from where they were cut off.
-    env.close()                                optional
+The env a run trains on keeps the contract of ``nonprehensile.vec_env.VecEnv`` (``nonprehensile.env.make_env(num_envs,
+device, seed, config)``; the tests' ``ToyReachEnv``).
 
 A run lives in ``<log_root>/<run-name>/``: ``config.json`` (everything the run was started with, and each resume's
 changes), ``train.lock`` while a ``train`` writes there, the
@@ -50,12 +42,10 @@ from nonprehensile.train.checkpoint import (
     trained_env_config,
 )
 from nonprehensile.train.launch import (
-    CPU_DEFAULT_ENVS,
-    GPU_DEFAULT_ENVS,
+    TrainOptions,
     TrainSetupError,
     check_train,
     create_env,
-    resolve_device,
     resolve_resume,
     train,
 )
@@ -65,14 +55,13 @@ from nonprehensile.train.runner import Runner, TrainResult
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
-    "CPU_DEFAULT_ENVS",
-    "GPU_DEFAULT_ENVS",
     "CheckpointError",
     "EnvCounters",
     "EpisodeStats",
     "IncompatibleCheckpointError",
     "Runner",
     "TrainResult",
+    "TrainOptions",
     "TrainSetupError",
     "check_compatible",
     "check_train",
@@ -81,7 +70,6 @@ __all__ = [
     "latest_checkpoint",
     "load_policy",
     "read_checkpoint",
-    "resolve_device",
     "resolve_resume",
     "save_atomic",
     "train",

@@ -15,8 +15,9 @@ from rich.console import Console
 
 from nonprehensile import __version__
 from nonprehensile.config import DistillConfig, PPOConfig, RunnerConfig
-from nonprehensile.distributed import Distributed, merge_rank_stats
+from nonprehensile.distributed import Distributed
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
+from nonprehensile.metrics import merge_rank_stats
 from nonprehensile.ppo import PPO
 from nonprehensile.train.checkpoint import (
     CHECKPOINT_FORMAT,
@@ -32,6 +33,7 @@ from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient, make_
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
+from nonprehensile.vec_env import VecEnv
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -55,7 +57,7 @@ class Runner:
 
     def __init__(
         self,
-        env,
+        env: VecEnv,
         ppo_cfg: PPOConfig,
         runner_cfg: RunnerConfig,
         run_dir: str | Path,
@@ -176,6 +178,28 @@ class Runner:
         if restore_rng:
             set_rng_state(ckpt["rng"])
 
+    def _rollout(self, obs: torch.Tensor, it: int, phase: str, bc: float, episode: EpisodeStats) -> torch.Tensor:
+        """One rollout of ``steps_per_env`` steps from ``obs``: the student (and the teacher's share) acting while
+        distilling, else the policy, recorded with its returns and, while ``bc`` > 0, the teacher's labels; the
+        observation it ends on."""
+        env, algo = self.env, self.algo
+        algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
+        with torch.inference_mode():
+            for step in range(self.ppo_cfg.steps_per_env):
+                if phase == "distill":
+                    obs, reward, done, time_out, info = env.step(self.distiller.act(obs, it))
+                    episode.step(reward, done, info)
+                    continue
+                if bc > 0.0:  # the teacher's label of the observation the policy acts on
+                    algo.storage.teacher_actions[step].copy_(self.distiller.label(obs))
+                actions = algo.act(obs)
+                obs, reward, done, time_out, info = env.step(actions)
+                algo.record(reward, done, time_out, info.get("final_obs"))
+                episode.step(algo.storage.rewards[step], done, info)
+            if phase != "distill":
+                algo.compute_returns(obs)
+        return obs
+
     def learn(self, num_iterations: int | None = None) -> TrainResult:
         """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
         resumed checkpoint's target). Ctrl-C or SIGTERM writes a checkpoint and returns with
@@ -209,21 +233,7 @@ class Runner:
                     phase, bc = self.phase(it), self.bc_coef(it)
                     if phase != "distill" and self.phase(it - 1) == "distill":
                         algo.policy.start_std_(self.distill_cfg.ppo_init_std)  # PPO from the student, narrow
-                    algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
-                    with torch.inference_mode():
-                        for step in range(steps):
-                            if phase == "distill":
-                                obs, reward, done, time_out, info = env.step(self.distiller.act(obs, it))
-                                episode.step(reward, done, info)
-                                continue
-                            if bc > 0.0:  # the teacher's label of the observation the policy acts on
-                                algo.storage.teacher_actions[step].copy_(self.distiller.label(obs))
-                            actions = algo.act(obs)
-                            obs, reward, done, time_out, info = env.step(actions)
-                            algo.record(reward, done, time_out, info.get("final_obs"))
-                            episode.step(algo.storage.rewards[step], done, info)
-                        if phase != "distill":
-                            algo.compute_returns(obs)
+                    obs = self._rollout(obs, it, phase, bc, episode)
                     if self.device.type == "cuda":
                         torch.cuda.synchronize(self.device)  # once per iteration, for honest timings
                     t1 = time.perf_counter()

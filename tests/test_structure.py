@@ -1,0 +1,167 @@
+"""The code's shape: module and function sizes, the import graph (every import, those inside functions too), and
+which kernels compile a backward pass."""
+
+import ast
+import functools
+import importlib
+import pkgutil
+from pathlib import Path
+
+import warp as wp
+
+import nonprehensile.kernels
+
+REPO = Path(__file__).resolve().parents[1]
+TAPED_KERNELS = {
+    "nonprehensile.kernels.control": {"compute_joint_torques"},
+    "nonprehensile.kernels.observations": {"compute_observations", "add_observation_noise"},
+    "nonprehensile.kernels.rewards": {"compute_rewards"},
+}
+"""The kernels a ``wp.Tape`` runs through (tests/test_differentiable.py, test_observations.py, test_rewards.py)."""
+
+
+def _modules() -> dict[str, Path]:
+    found = {"nonprehensile.cli": REPO / "cli.py"}
+    for folder, package in ((REPO / "nonprehensile", "nonprehensile"), (REPO / "kernels", "nonprehensile.kernels")):
+        for path in folder.rglob("*.py"):
+            parts = [package, *path.relative_to(folder).with_suffix("").parts]
+            found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+MODULES = _modules()
+
+
+def _imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names |= {node.module, *(f"{node.module}.{a.name}" for a in node.names)}
+        elif isinstance(node, ast.ImportFrom):  # relative: kernels/ import each other as .world etc.
+            names.add(f"nonprehensile.kernels.{node.module}")
+    return names
+
+
+def _own(name: str) -> str | None:
+    while name and name not in MODULES:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+GRAPH = {
+    m: {o for n in _imports(p) if n.startswith("nonprehensile") and (o := _own(n)) not in (None, m)}
+    for m, p in MODULES.items()
+}
+THIRD_PARTY = {
+    m: {n.split(".")[0] for n in _imports(p) if not n.startswith("nonprehensile")} for m, p in MODULES.items()
+}
+
+
+@functools.cache
+def _level(module: str, path: tuple[str, ...] = ()) -> int:
+    assert module not in path, "import cycle: " + " -> ".join((*path[path.index(module) :], module))
+    return 1 + max((_level(d, (*path, module)) for d in GRAPH[module]), default=0)
+
+
+def _reaches(module: str) -> set[str]:
+    seen, todo = set(), [module]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo += GRAPH[m]
+    return seen
+
+
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 100
+"""Outside kernels/: a kernel is one thread's whole work, read top to bottom."""
+
+
+def test_no_module_is_too_long_and_no_function_outside_the_kernels():
+    long_modules, long_functions = [], []
+    for name, path in MODULES.items():
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            long_modules.append(f"{name}: {len(text.splitlines())} lines")
+        if name.startswith("nonprehensile.kernels"):
+            continue
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long_functions.append(f"{name}.{node.name}: {lines} lines")
+    assert not long_modules and not long_functions, long_modules + long_functions
+
+
+def test_the_import_graph_has_no_cycle():
+    assert max(_level(m) for m in MODULES) >= 5  # the graph was read at all
+
+
+def test_deploy_imports_nothing_that_imports_warp_or_torch_and_stands_below_evaluate_and_train():
+    deploy = [m for m in MODULES if m.split(".")[:2] == ["nonprehensile", "deploy"]]
+    assert len(deploy) >= 4
+    for m in deploy:
+        heavy = {r: THIRD_PARTY[r] & {"warp", "torch", "newton"} for r in _reaches(m)}
+        assert not any(heavy.values()), {r: h for r, h in heavy.items() if h}
+        assert _level(m) < min(_level("nonprehensile.evaluate"), _level("nonprehensile.train.runner"))
+
+
+def test_the_kernels_import_nothing_of_nonprehensile_but_config_and_layout():
+    kernels = [m for m in MODULES if m.startswith("nonprehensile.kernels")]
+    above = {m: {d for d in GRAPH[m] if not d.startswith(("nonprehensile.kernels", "nonprehensile.config"))}
+             - {"nonprehensile.layout"} for m in kernels}  # fmt: skip
+    assert not any(above.values()), above
+
+
+def test_every_launcher_parameter_is_typed():
+    untyped = []
+    for m in (m for m in MODULES if m.startswith("nonprehensile.kernels")):
+        for node in ast.walk(ast.parse(MODULES[m].read_text())):
+            if isinstance(node, ast.FunctionDef) and node.name.startswith("launch"):
+                args = node.args.posonlyargs + node.args.args + node.args.kwonlyargs
+                untyped += [f"{m}.{node.name}({a.arg})" for a in args if a.annotation is None]
+    assert not untyped, untyped
+
+
+def _kernels(tree: ast.Module):
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef):
+            if any(ast.unparse(d.func if isinstance(d, ast.Call) else d) == "wp.kernel" for d in node.decorator_list):
+                yield node
+
+
+def test_kernel_parameters_sit_under_in_and_out_comments_and_outputs_end_in_out():
+    """mujoco_warp's convention: ``# In:``, ``# In/Out:`` and ``# Out:`` groups, every pure output named ``*_out``."""
+    bad, count = [], 0
+    for m in (m for m in MODULES if m.startswith("nonprehensile.kernels")):
+        lines = MODULES[m].read_text().splitlines()
+        for node in _kernels(ast.parse("\n".join(lines))):
+            count += 1
+            section = None
+            for arg in node.args.args:
+                between = lines[arg.lineno - 2].strip()  # the line above the parameter
+                if between.startswith("# "):
+                    section = between.split(":")[0].split(" (")[0][2:]
+                if section not in ("In", "In/Out", "Out"):
+                    bad.append(f"{m}.{node.name}({arg.arg}): no # In / # In/Out / # Out comment above it")
+                    break
+                if section == "Out" and not arg.arg.endswith("_out"):
+                    bad.append(f"{m}.{node.name}({arg.arg}): an output not named *_out")
+    assert count >= 15 and not bad, bad
+
+
+def test_only_the_taped_kernels_compile_a_backward_pass():
+    seen = set()
+    for info in pkgutil.iter_modules(nonprehensile.kernels.__path__):
+        module = importlib.import_module(f"nonprehensile.kernels.{info.name}")
+        for name, kernel in vars(module).items():
+            if not isinstance(kernel, wp.Kernel) or kernel.module.name != module.__name__:
+                continue
+            backward = kernel.options.get("enable_backward", kernel.module.options.get("enable_backward", True))
+            taped = name in TAPED_KERNELS.get(module.__name__, ())
+            assert backward == taped, f"{module.__name__}.{name}: enable_backward is {backward}"
+            seen.add((module.__name__, name))
+    assert {(m, k) for m, ks in TAPED_KERNELS.items() for k in ks} <= seen
