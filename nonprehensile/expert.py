@@ -22,8 +22,9 @@ What it does, stage by stage (the method and numbers of ``docs/results.md``, "Th
 
 From H to HT the servo is a function of what the observation holds (hover point, target, ball, tray and joint
 states, the stage), so a student network can clone it; TB's carry pursues a path planned from the pose TB began in
-(close to a function of the state), its push is open loop from rest; C and S depend on the throw's plan and the
-first touch.
+(close to a function of the state), and the push's share of the label is one too (a readiness that ramps in at the
+settle's thresholds, plus the last action's share of the way from the hold to the push, amplified; no timer decides
+it); C and S depend on the throw's plan and the first touch.
 """
 
 from __future__ import annotations
@@ -56,12 +57,16 @@ CARRY_SETTLE_TIME = 0.15
 CARRY_LOOKAHEAD = 2
 """The TB carry pursues the path's waypoint this many beyond the nearest."""
 PUSH_CHECK_STEPS = 15
-"""After this many steps of the push the arm must be following it (else the push is given up)."""
-PUSH_FOLLOW_SHARE = 0.5
-"""… at least this share of the push's joint speeds."""
-PUSH_BEGUN_TOLERANCE = 0.15
-"""A push begun (the last action at least ``PUSH_FOLLOW_SHARE`` along the push) this close to the wind-up pose (rad,
-every joint) is pushed on."""
+"""A throw whose ball is still on the tray this many steps after the push is planned again."""
+PUSH_GAIN = 2.5
+"""The push's share of the label grows by this per unit of the last action's share along the push, …"""
+PUSH_DEADBAND = 0.15
+"""… above this share (a student's small error about the hold is not a push)."""
+READY_RAMP = 1.25
+"""TB's readiness to push falls from 1 at each settle threshold to 0 at this many times it."""
+PUSH_PATH_TOLERANCE = 0.15
+"""The push's path: joint positions this close (rad, every joint) to the straight joint-space line the push runs
+along from the wind-up pose."""
 CARRY_ARRIVED = 0.02
 """The TB carry ends this close to the wind-up pose, in seconds of the slowest joint at top speed."""
 
@@ -97,9 +102,12 @@ class ExpertConfig:
     carry_posture_gain: float = 6.0
     """TB carry: pull of the redundant joints (elbow swivel, tray yaw) towards the carry path's, 1/s."""
     settle_tolerance: float = 0.05
-    """TB: the push starts once every joint is this close to the wind-up pose, rad, …"""
-    settle_joint_speed: float = 0.1
-    """… every joint this slow, rad/s (the reference throw starts from rest), …"""
+    """TB: the push is fully ready (``READY_RAMP`` above each threshold, not at all) once every joint is this close to
+    the wind-up pose, rad, …"""
+    settle_joint_speed: float = 0.2
+    """… every joint this slow, rad/s (the reference throw is found from rest; from TB starts the expert throws 95 of
+    96 balls pushing from 0.2 rad/s, 78 of 96 from 0.25: the faster, the flatter; a student holds the wind-up less
+    still than the expert: 0.18 rad/s median), …"""
     settle_ball_speed: float = 0.1
     """… and the ball this slow relative to the tray, m/s, …"""
     settle_ball_offset: float = 0.03
@@ -127,6 +135,11 @@ class ExpertConfig:
                 raise ConfigError(f"expert.{name}: must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.face <= 1.0:
             raise ConfigError(f"expert.face: must lie in [0, 1], got {self.face}")
+
+
+def _ramp(x: torch.Tensor, at: float) -> torch.Tensor:
+    """1 up to ``at``, falling linearly to 0 at ``READY_RAMP`` × ``at``."""
+    return ((READY_RAMP * at - x) / ((READY_RAMP - 1.0) * at)).clamp(0.0, 1.0)
 
 
 class Expert:
@@ -293,37 +306,51 @@ class Expert:
         hold_normal = self._tilt(ball_ref, torch.zeros_like(tray), v.ball_pos, v.ball_vel)
         hold = self._track(q, windup_tray, hold_normal, torch.zeros_like(tray), posture_to=self.windup,
                            posture_gain=cfg.carry_posture_gain)  # fmt: skip
-        carry = torch.where((self.phase == SETTLE)[:, None], hold, carry)
+        carry = torch.where(((self.phase == SETTLE) | (self.phase == PUSH))[:, None], hold, carry)
 
-        settled = (
-            ((q - self.windup).abs().amax(dim=1) < cfg.settle_tolerance)
-            & (v.arm_qd.abs().amax(dim=1) < cfg.settle_joint_speed)
-            & ((v.ball_vel - v.tray_vel).norm(dim=1) < cfg.settle_ball_speed)
-            & ((v.ball_pos - ball_ref)[:, :2].norm(dim=1) < cfg.settle_ball_offset)
+        # readiness: 1 where the reference throw succeeds from (arm and ball settled at the wind-up pose), falling
+        # to 0 at READY_RAMP times each threshold, so that a student meets it gradually, not at a step
+        ready = (
+            _ramp((q - self.windup).abs().amax(dim=1), cfg.settle_tolerance)
+            * _ramp(v.arm_qd.abs().amax(dim=1), cfg.settle_joint_speed)
+            * _ramp((v.ball_vel - v.tray_vel).norm(dim=1), cfg.settle_ball_speed)
+            * _ramp((v.ball_pos - ball_ref)[:, :2].norm(dim=1), cfg.settle_ball_offset)
         )
-        # a push already begun (the last action, which the observation holds, along the push) near the wind-up is
-        # pushed on: so the push's start is a function of what a student sees, not only of the settle's thresholds,
-        # which a student meets only roughly (a student that starts a push and is told to hold stops halfway)
-        pushed = (v.action * self.push_action).sum(dim=1) / self.push_action.square().sum()
-        begun = (pushed > PUSH_FOLLOW_SHARE) & ((q - self.windup).abs().amax(dim=1) < PUSH_BEGUN_TOLERANCE)
+        # the push's share of the label is a function of what a student sees, with no timer: the readiness, plus the
+        # last action's share of the way from the hold to the push, amplified (a student's hesitant start is told
+        # to push harder, not to stop), on the push's path only (the wind-up pose and the straight joint-space line
+        # the saturated push runs along)
+        towards = self.push_action - hold
+        pushed = ((v.action - hold) * towards).sum(dim=1) / towards.square().sum(dim=1).clamp(min=1e-9)
+        share = ready + PUSH_GAIN * (pushed - PUSH_DEADBAND).clamp(min=0.0)
+        on_path, along = self._on_push_path(q)
+        share = torch.where(on_path, share.clamp(0.0, 1.0), 0.0)
         to_settle = (self.phase == CARRY) & arrived
-        to_push = (self.phase == SETTLE) & (settled | begun)
-        to_done = (self.phase == PUSH) & (self.phase_step >= self.push_steps)
-        # a push the arm does not follow (a student acting: the labels stay a function of the state) is given up,
-        # the ball settled again and the throw retried; so is a throw whose ball is still on the tray after it
-        along = ((v.arm_qd / top) * self.push_action).sum(dim=1) / self.push_action.square().sum()
-        aborted = (self.phase == PUSH) & (self.phase_step >= PUSH_CHECK_STEPS) & (along < PUSH_FOLLOW_SHARE)
-        aborted &= pushed < PUSH_FOLLOW_SHARE
+        to_push = (self.phase == SETTLE) & (share >= 0.5)
+        # done by the push's steps and by the arm having gone half its path (a student that holds still under the
+        # push's label is told to push, not that the throw is over)
+        to_done = (self.phase == PUSH) & (self.phase_step >= self.push_steps) & (along >= 0.5)
+        back = (self.phase == PUSH) & (share < 0.5)  # a push the student gave up: the labels hold again
         new = torch.where(to_settle, SETTLE, torch.where(to_push, PUSH, torch.where(to_done, DONE, self.phase)))
-        new = torch.where(aborted, SETTLE, new)
+        new = torch.where(back, SETTLE, new)
         self.phase_step = torch.where(new != self.phase, 0, self.phase_step + 1)
         self.phase = torch.where(stage == Stage.THROW_BACK, new, self.phase)
+        # a throw whose ball is still on the tray after the push: planned again from here at the next call
         retry = (self.phase == DONE) & (self.phase_step >= PUSH_CHECK_STEPS)
-        self.phase = torch.where(retry, -1, self.phase)  # planned again from here at the next call
+        self.phase = torch.where(retry, -1, self.phase)
 
         push = self.push_action.expand_as(carry)
-        out = torch.where((self.phase == PUSH)[:, None], push, carry)
+        pushing = (self.phase == SETTLE) | (self.phase == PUSH)
+        out = torch.where(pushing[:, None], carry + share[:, None] * (push - carry), carry)
         return torch.where((self.phase == DONE)[:, None], 0.0, out)
+
+    def _on_push_path(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(whether joint positions q (N, 7) lie on the push's path, how far along it they are in [0, 1]): within
+        ``PUSH_PATH_TOLERANCE`` (rad, every joint) of the segment from the wind-up pose along the push's joint speeds
+        for its steps (the saturated push runs close to that straight line)."""
+        span = self.push_action * self.top * (self.push_steps * self.env.control_dt)
+        along = (((q - self.windup) * span).sum(dim=1) / span.square().sum()).clamp(0.0, 1.0)
+        return ((q - self.windup - along[:, None] * span).abs().amax(dim=1)) < PUSH_PATH_TOLERANCE, along
 
     def _tilt(self, ref: torch.Tensor, v_ref: torch.Tensor, pb: torch.Tensor, vb: torch.Tensor) -> torch.Tensor:
         """The tray normal that makes the ball's wanted horizontal acceleration a* = kp (ref − p) + kd (v_ref − v) by

@@ -59,3 +59,25 @@ def test_the_expert_catches_and_holds():
     s = _episodes(Stage.CATCH, 32, 32)
     assert s["stages"]["S"]["reached"] == 32  # every throw caught
     assert s["stages"]["H"]["reached"] >= 20, s["ends"]  # and most stabilized (83% of 128 in docs/results.md)
+
+
+def test_the_push_label_is_a_function_of_the_state():
+    """At the settled wind-up the label is the push for as long as the arm stays there (a student that holds still is
+    told to push, never told by a timer that the throw is over), and a student's half push is told to push fully."""
+    env = make_env(4, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), Stage.THROW_BACK))
+    expert = Expert(env)
+    obs = env.reset()
+    push = expert.push_action.expand(4, -1)
+    for _ in range(2000):
+        action = expert(obs)
+        if bool(torch.allclose(action[0], push[0])):
+            break
+        obs = env.step(action)[0]
+    else:
+        pytest.fail("the expert never began its push")
+    still = torch.zeros_like(action)
+    for _ in range(expert.push_steps + 30):  # longer than the push and its retry
+        obs = env.step(still)[0]
+        assert torch.allclose(expert(obs)[0], push[0])
+    obs = env.step(0.5 * push)[0]  # a hesitant start: half the push
+    assert torch.allclose(expert(obs)[0], push[0])
