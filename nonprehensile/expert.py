@@ -37,8 +37,7 @@ import warp as wp
 
 from nonprehensile.config import ConfigError
 from nonprehensile.kinematics import ArmKinematics
-from nonprehensile.layout import Stage
-from nonprehensile.robots import NUM_JOINTS
+from nonprehensile.layout import NUM_JOINTS, Stage
 
 FLIGHT_STEPS = 400
 """Control steps of the known flight searched for the intercept (1.6 s)."""

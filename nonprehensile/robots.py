@@ -14,7 +14,6 @@ from importlib import resources
 import numpy as np
 
 from nonprehensile.config import ConfigError
-from nonprehensile.layout import NUM_JOINTS  # noqa: F401 (named here too: expert.py imports it from robots)
 
 
 @dataclass(frozen=True, kw_only=True)
