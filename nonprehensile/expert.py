@@ -173,6 +173,9 @@ class Expert:
         self.windup = torch.tensor(ref.windup_q, device=dev, dtype=torch.float32)
         self.push_action = torch.tensor(ref.push_action, device=dev, dtype=torch.float32)
         self.push_steps = int(ref.push_steps)
+        self.push_span = self.push_action * self.top * (self.push_steps * env.control_dt)
+        """The push's path in joint space: where its joint speeds carry the arm from the wind-up pose in its steps (rad,
+        7)."""
         self.phase = torch.full((n,), -1, dtype=torch.int64, device=dev)
         """TB: -1 before TB, then CARRY, SETTLE, PUSH, DONE."""
         self.phase_step = torch.zeros(n, dtype=torch.int64, device=dev)
@@ -347,7 +350,7 @@ class Expert:
         """(whether joint positions q (N, 7) lie on the push's path, how far along it they are in [0, 1]): within
         ``PUSH_PATH_TOLERANCE`` (rad, every joint) of the segment from the wind-up pose along the push's joint speeds
         for its steps (the saturated push runs close to that straight line)."""
-        span = self.push_action * self.top * (self.push_steps * self.env.control_dt)
+        span = self.push_span
         along = (((q - self.windup) * span).sum(dim=1) / span.square().sum()).clamp(0.0, 1.0)
         return ((q - self.windup - along[:, None] * span).abs().amax(dim=1)) < PUSH_PATH_TOLERANCE, along
 
