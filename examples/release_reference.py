@@ -131,16 +131,16 @@ class Thrower:
         return {"distance": float((land[:2] - p[:2]) @ ahead), "angle": angle, "speed": speed, "landing": land}
 
 
-def search(thrower: Thrower, generations: int, elite: int = 8, start: dict | None = None):
+def search(thrower: Thrower, generations: int, elite: int = 8, start: dict | None = None, max_action: float = 1.0):
     """The cross-entropy method over (wind-up pose, action, push steps): (wind-up, action, steps, score) of the best
-    candidate seen. From the home pose and no action, or from ``start`` (a release reference's throw) with half the
-    spread."""
+    candidate seen, every action component within ±``max_action``. From the home pose and no action, or from ``start``
+    (a release reference's throw, its action clipped to the bound) with half the spread."""
     n, rng, robot = thrower.n, thrower.rng, thrower.robot
     mu = np.concatenate([np.asarray(robot.home) / thrower.q_limit, np.zeros(7), [60.0]])
     sigma = np.concatenate([np.full(7, 0.4), np.full(7, 0.7), [30.0]])
     if start is not None:
-        mu = np.concatenate([np.asarray(start["windup_q"]) / thrower.q_limit, start["push_action"],
-                             [start["push_steps"]]])  # fmt: skip
+        action = np.clip(start["push_action"], -max_action, max_action)
+        mu = np.concatenate([np.asarray(start["windup_q"]) / thrower.q_limit, action, [start["push_steps"]]])
         sigma = 0.5 * sigma
     best = (-np.inf, None)
     t0 = time.time()
@@ -153,7 +153,7 @@ def search(thrower: Thrower, generations: int, elite: int = 8, start: dict | Non
             valid.append(ok)
             outside.append(np.maximum(thrower.lo - q, 0.0).sum() + np.maximum(q - thrower.hi, 0.0).sum())
         windup = np.array(windup)
-        action = np.clip(x[:, 7:14], -1.0, 1.0)
+        action = np.clip(x[:, 7:14], -max_action, max_action)
         steps = np.clip(np.round(x[:, 14]), 3, MAX_PUSH).astype(np.int64)
         releases = thrower.run(windup, action, steps)
         scores = -1.0 - np.asarray(outside)  # an invalid candidate ranks by how far the levelled pose left the bounds
@@ -187,13 +187,19 @@ def main() -> None:
     )
     parser.add_argument("--out", default=None, help="default: nonprehensile/assets/<robot>_release.json")
     parser.add_argument("--start", default=None, help="a release reference JSON whose throw the search starts from")
+    parser.add_argument(
+        "--max-action",
+        type=float,
+        default=1.0,
+        help="bound on every component of the push's action: a policy's Softsign head reaches ±1 only in the limit",
+    )
     args = parser.parse_args()
     wp.config.quiet = True
     torch.set_num_threads(1)
     reach = np.broadcast_to(np.array([float(r) for r in args.reach.split(",")]), (7,))
     thrower = Thrower(args.robot, args.worlds, args.seed, reach)
     start = json.loads(Path(args.start).read_text()) if args.start else None
-    windup, action, steps, score = search(thrower, args.generations, start=start)
+    windup, action, steps, score = search(thrower, args.generations, start=start, max_action=args.max_action)
     n = thrower.n
     # the release of the unperturbed throw: the reference
     rel = thrower.run(np.tile(windup, (n, 1)), np.tile(action, (n, 1)), np.full(n, steps))[0]
@@ -219,7 +225,7 @@ def main() -> None:
         "push_steps": int(steps),
         "measured": {
             "made_by": f"examples/release_reference.py --robot {args.robot} --generations {args.generations} "
-            f"--worlds {args.worlds} --seed {args.seed} --reach {args.reach}"
+            f"--worlds {args.worlds} --seed {args.seed} --reach {args.reach} --max-action {args.max_action}"
             + (f" --start {Path(args.start).name}" if args.start else ""),
             "search_score": round(score, 4),
             "distance_m": round(plain["distance"], 4),

@@ -48,9 +48,10 @@ Transitions, at most one per world and step (on = ball_on_tray, stable = ball_st
     HT: like H, around the target, falling back to MT; hold ≥ target_hover_steps → TB (completes HT).
     TB: the release (the ball no longer in contact, task_math.ball_in_contact: a gap of release_gap, not
         catch_gap) is the throw. Success (completes TB) when the ball is released within release_radius of the
-        release point, its velocity within throw_angle_tolerance of v_req's direction and at least
-        throw_speed_fraction·|v_req|, and its free flight lands at least throw_min_distance from the release point
-        horizontally towards the thrower; otherwise THROW_FAILED (a termination). There is no reversion from TB.
+        release point, its horizontal velocity within throw_angle_tolerance of the direction towards the thrower,
+        its speed at least throw_speed_fraction·|v_req|, and its free flight lands at least throw_min_distance
+        from the release point horizontally towards the thrower; otherwise THROW_FAILED (a termination). There is
+        no reversion from TB.
 A ball that leaves the tray in MT drops one stage per step (MT → H → S → C) unless it lands back.
 """
 
@@ -200,7 +201,9 @@ def update_stages(
             throw_short_out[worldid] = wp.dot(lp - land, ahead)
             speed = wp.length(vb)
             at_release = wp.length(pb - rel) <= params.release_radius
-            aimed = wp.dot(vb, vr) >= params.throw_cos_tolerance * speed * wp.length(vr)
+            # aimed in the horizontal plane: the elevation is judged by the landing (TaskConfig.throw_angle_tolerance)
+            vh = wp.vec3(vb[0], vb[1], 0.0)
+            aimed = wp.dot(vh, ahead) >= params.throw_cos_tolerance * wp.length(vh)
             fast_enough = speed >= params.throw_speed_fraction * wp.length(vr)
             far_enough = distance >= params.throw_min_distance
             if at_release and aimed and fast_enough and far_enough:

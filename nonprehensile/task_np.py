@@ -45,14 +45,16 @@ def ball_in_contact(task: TaskConfig, ball_pos, tray_pos, normal) -> bool:
 def judge_throw(task: TaskConfig, release_point, ball_pos, ball_vel, v_req, launch_point, gravity):
     """The throw-back test of kernels/stages.py at the release: (success, landing (3,), distance towards the
     thrower, distance short of the thrower)."""
-    from nonprehensile.throwback import floor_landing, thrown_distance
+    from nonprehensile.throwback import floor_landing, thrown_distance, toward_thrower
 
     pb, vb, vr = (np.asarray(a, dtype=np.float64) for a in (ball_pos, ball_vel, v_req))
     land = floor_landing(pb, vb, gravity)
     distance, short = thrown_distance(land, release_point, launch_point)
     speed = float(np.linalg.norm(vb))
     at_release = float(np.linalg.norm(pb - np.asarray(release_point))) <= task.release_radius
-    aimed = float(vb @ vr) >= np.cos(np.radians(task.throw_angle_tolerance)) * speed * float(np.linalg.norm(vr))
+    vh = np.array([vb[0], vb[1], 0.0])
+    ahead = toward_thrower(release_point, launch_point)
+    aimed = float(vh @ ahead) >= np.cos(np.radians(task.throw_angle_tolerance)) * float(np.linalg.norm(vh))
     fast_enough = speed >= task.throw_speed_fraction * float(np.linalg.norm(vr))
     success = at_release and aimed and fast_enough and distance >= task.throw_min_distance
     return success, land, distance, short

@@ -14,10 +14,11 @@ this arm can". NumPy only: the simulator's reset kernel (``kernels/randomize.py`
   does not stop it from flying towards the thrower), so a v_req from it would ask for a fifth of what the arm throws
   (docs/paper_map.md, IV-C). The programme is kept for that record: the script stores its value beside the throw.
 - **Release**: the ball leaves contact with the tray (kernels/task_math.py ``ball_in_contact``).
-- **Success**: released within ``release_radius`` of the release point, its velocity within
-  ``throw_angle_tolerance`` of v_req's direction and at least ``throw_speed_fraction`` · |v_req| fast, and its free
-  flight lands on the floor (z = 0) at least ``throw_min_distance`` horizontally from the release point towards the
-  thrower (``landing``, ``thrown_distance``).
+- **Success**: released within ``release_radius`` of the release point, its horizontal velocity within
+  ``throw_angle_tolerance`` of the direction towards the thrower (v_req's horizontal one), at least
+  ``throw_speed_fraction`` · |v_req| fast, and its free flight lands on the floor (z = 0) at least
+  ``throw_min_distance`` horizontally from the release point towards the thrower (``landing``, ``thrown_distance``).
+  The elevation is judged by the landing, not by v_req's direction (``TaskConfig.throw_angle_tolerance``).
 """
 
 from __future__ import annotations

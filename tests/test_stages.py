@@ -275,9 +275,28 @@ def test_throw_failed_too_slow():
     assert _throw(RELEASE, 0.85 * V_REQ)["throw"] == ThrowResult.SUCCESS
 
 
+def _swung(v, degrees):
+    """v turned by ``degrees`` about the vertical (its azimuth changed, its elevation kept)."""
+    a = np.radians(degrees)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
 def test_throw_failed_off_direction():
-    assert _throw(RELEASE, _turned(V_REQ, -25.0))["throw"] == ThrowResult.FAILED  # beyond 20° (and it lands farther)
-    assert _throw(RELEASE, _turned(V_REQ, -15.0))["throw"] == ThrowResult.SUCCESS
+    """The aim is judged in the horizontal plane, towards the thrower: 25° to the side fails, 15° passes."""
+    assert _throw(RELEASE, _swung(V_REQ, 25.0))["throw"] == ThrowResult.FAILED
+    assert _throw(RELEASE, _swung(V_REQ, -25.0))["throw"] == ThrowResult.FAILED
+    assert _throw(RELEASE, _swung(V_REQ, 15.0))["throw"] == ThrowResult.SUCCESS
+
+
+def test_a_flatter_throw_towards_the_thrower_succeeds_and_a_steep_one_falls_short():
+    """v_req's elevation (the slowest throw that would reach the thrower) is not asked for: a throw 40° flatter
+    lands farther towards the thrower and succeeds; one 35° steeper does not carry the 0.3 m."""
+    flat = _throw(RELEASE, _turned(V_REQ, -40.0))
+    assert flat["throw"] == ThrowResult.SUCCESS
+    assert flat["distance"] > _throw(RELEASE, V_REQ)["distance"]
+    steep = _throw(RELEASE, _turned(V_REQ, 35.0))
+    assert steep["distance"] < TASK.throw_min_distance and steep["throw"] == ThrowResult.FAILED
 
 
 def test_throw_failed_wrong_place():

@@ -45,7 +45,11 @@ class TaskConfig(Checked):
     outside the disc, m: contact lost, not the 2 cm of ``catch_gap`` (a ball thrown at 0.6 m/s along the normal does
     not rise 2 cm above a tray that stops: 0.63 m/s would be needed)."""
     throw_angle_tolerance: float = 20.0
-    """TB success: the released ball's velocity lies within this angle of v_req's direction, degrees."""
+    """TB success: the released ball's horizontal velocity lies within this angle of the horizontal direction from
+    the release point towards the thrower (v_req's), degrees. The elevation is judged by the landing
+    (``throw_min_distance``), not by v_req's: v_req points along the slowest throw that reaches the thrower (45–52°
+    up), which no throw of this arm can make, and at the speed the arm makes the throws that land farthest leave
+    15–40° flatter than that (docs/results.md, "The aim judged where the ball goes")."""
     throw_speed_fraction: float = 0.8
     """TB success: the released ball is at least this fraction of |v_req| fast."""
     throw_min_distance: float = 0.3
