@@ -398,8 +398,10 @@ class Expert:
         ref = torch.where((stage == Stage.HOVER)[:, None], self._hover, ref)
         ref = torch.where((stage == Stage.MOVE_TO_TARGET)[:, None], carrot, ref)
         ref = torch.where((stage >= Stage.HOVER_AT_TARGET)[:, None], target, ref)
-        # tray height: where it touched in S and H, under the reference from MT on
-        tray_z = torch.where(stage >= Stage.MOVE_TO_TARGET, ref[:, 2] - self.radius, self.hold_z)
+        # tray height: where it touched in S, under the reference from H on (in H the hover point: a tray pulled back
+        # to the touch height moved the ball away from it, and that height is not observed; 202 of 210 H done from
+        # 256 throws, 210 of 210 under the hover point)
+        tray_z = torch.where(stage >= Stage.HOVER, ref[:, 2] - self.radius, self.hold_z)
 
         normal = self._tilt(ref, v_ref, pb, vb)
         tray_ref = torch.cat((ref[:, :2], tray_z[:, None]), dim=1)

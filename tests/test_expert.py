@@ -81,3 +81,20 @@ def test_the_push_label_is_a_function_of_the_state():
         assert torch.allclose(expert(obs)[0], push[0])
     obs = env.step(0.5 * push)[0]  # a hesitant start: half the push
     assert torch.allclose(expert(obs)[0], push[0])
+
+
+def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
+    """In H the tray is held under the hover point (observed), not at the height where the ball first touched it
+    (not observed): the label does not change with that height."""
+    env = make_env(4, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), Stage.STABILIZE))
+    expert = Expert(env)
+    obs = env.reset()
+    for _ in range(100):
+        if bool((env.stage_t == Stage.HOVER).all()):
+            break
+        obs = env.step(expert(obs))[0]
+    else:
+        pytest.fail("the expert's worlds did not all reach H")
+    label = expert(obs)
+    expert.hold_z += 0.03
+    assert torch.allclose(expert(obs), label)
