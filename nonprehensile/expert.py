@@ -167,6 +167,8 @@ class Expert:
         self.q_goal = self.home.repeat(n, 1)
         self.touched = torch.zeros(n, dtype=torch.bool, device=dev)
         """The ball has touched the tray in this episode (the servo holds it from then on)."""
+        self.hold_z = torch.zeros(n, device=dev)
+        """Tray height at the first touch, m: S and H keep the tray there."""
         ref = env.release
         self.windup = torch.tensor(ref.windup_q, device=dev, dtype=torch.float32)
         self.push_action = torch.tensor(ref.push_action, device=dev, dtype=torch.float32)
@@ -220,6 +222,7 @@ class Expert:
         catch = ((self.q_goal - q) / self.step_rad).clamp(-1.0, 1.0)
 
         first = (stage >= Stage.STABILIZE) & ~self.touched
+        self.hold_z = torch.where(first, v.tray_pos[:, 2], self.hold_z)
         self.touched |= first
 
         servo = torch.where((stage == Stage.CATCH)[:, None], self._follow(q), self._servo(stage, q))
@@ -376,7 +379,7 @@ class Expert:
         speed = rel.norm(dim=1, keepdim=True)
         tilt = (cfg.follow_tilt_gain * speed).clamp(max=cfg.follow_max_tilt)
         normal = torch.cat((-torch.sin(tilt) * rel / speed.clamp(min=1e-6), torch.cos(tilt)), dim=1)
-        tray_ref = torch.cat((land, pt[:, 2:]), dim=1)  # at its height: the touch's is not observed
+        tray_ref = torch.cat((land, self.hold_z[:, None]), dim=1)
         v_ref = torch.cat((vb[:, :2], torch.zeros_like(g)[:, None]), dim=1)
         return self._track(q, tray_ref, normal, v_ref, gain=cfg.follow_gain, posture=False)
 
@@ -395,10 +398,10 @@ class Expert:
         ref = torch.where((stage == Stage.HOVER)[:, None], self._hover, ref)
         ref = torch.where((stage == Stage.MOVE_TO_TARGET)[:, None], carrot, ref)
         ref = torch.where((stage >= Stage.HOVER_AT_TARGET)[:, None], target, ref)
-        # tray height: where it is in S, under the reference from H on (in H the hover point). Session 8's expert held
-        # it at the height of the first touch, which is not observed, and a tray pulled back there moved the ball away
-        # from the hover point: from 256 throws TB was reached in 202, with these heights in 218 (docs/results.md)
-        tray_z = torch.where(stage >= Stage.HOVER, ref[:, 2] - self.radius, v.tray_pos[:, 2])
+        # tray height: where it touched in S, under the reference from H on (in H the hover point: a tray pulled back
+        # to the touch height moved the ball away from it, and that height is not observed; 202 of 210 H done from
+        # 256 throws, 210 of 210 under the hover point)
+        tray_z = torch.where(stage >= Stage.HOVER, ref[:, 2] - self.radius, self.hold_z)
 
         normal = self._tilt(ref, v_ref, pb, vb)
         tray_ref = torch.cat((ref[:, :2], tray_z[:, None]), dim=1)

@@ -83,22 +83,18 @@ def test_the_push_label_is_a_function_of_the_state():
     assert torch.allclose(expert(obs)[0], push[0])
 
 
-def test_the_labels_after_the_catch_do_not_depend_on_the_episode_so_far():
-    """In S and H the label is a function of the current state (what the student observes, and the task's draws): an
-    expert made fresh at that state labels it as the one that has run the whole episode does (session 8's held the
-    tray at the height where the ball first touched it, which the student cannot observe)."""
-    env = make_env(16, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), Stage.CATCH))
+def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
+    """In H the tray is held under the hover point (observed), not at the height where the ball first touched it
+    (not observed): the label does not change with that height."""
+    env = make_env(4, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), Stage.STABILIZE))
     expert = Expert(env)
     obs = env.reset()
-    seen = set()
-    for _ in range(600):
-        stage = env.stage_t.long()
-        after = (stage == Stage.STABILIZE) | (stage == Stage.HOVER)
-        if bool(after.any()):
-            label = expert(obs)
-            torch.testing.assert_close(Expert(env)(obs)[after], label[after])
-            seen |= set(stage[after].tolist())
-        else:
-            label = expert(obs)
-        obs = env.step(label)[0]
-    assert seen == {int(Stage.STABILIZE), int(Stage.HOVER)}
+    for _ in range(100):
+        if bool((env.stage_t == Stage.HOVER).all()):
+            break
+        obs = env.step(expert(obs))[0]
+    else:
+        pytest.fail("the expert's worlds did not all reach H")
+    label = expert(obs)
+    expert.hold_z += 0.03
+    assert torch.allclose(expert(obs), label)
