@@ -269,8 +269,8 @@ class Expert:
     def _throw(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """TB: carry the ball to the release reference's wind-up pose along a levelled joint-space path (pursued from
         where the arm is, the wrist turned towards the ball servo's tilt), let arm and ball settle there under the
-        hover servo, then the reference throw: its action held for its push steps, then zero (the law brakes; the
-        ball is gone)."""
+        hover servo, then the reference throw: its action, blended in by the push's share of the label (readiness and
+        the student's own start), for its push steps, then zero (the law brakes; the ball is gone)."""
         env, v, cfg = self.env, self.env.scene.views, self.cfg
         dt = env.control_dt
         entering = (stage == Stage.THROW_BACK) & (self.phase < 0)
@@ -324,15 +324,15 @@ class Expert:
         # the saturated push runs along)
         towards = self.push_action - hold
         pushed = ((v.action - hold) * towards).sum(dim=1) / towards.square().sum(dim=1).clamp(min=1e-9)
-        share = ready + PUSH_GAIN * (pushed - PUSH_DEADBAND).clamp(min=0.0)
+        push_share = ready + PUSH_GAIN * (pushed - PUSH_DEADBAND).clamp(min=0.0)
         on_path, along = self._on_push_path(q)
-        share = torch.where(on_path, share.clamp(0.0, 1.0), 0.0)
+        push_share = torch.where(on_path, push_share.clamp(0.0, 1.0), 0.0)
         to_settle = (self.phase == CARRY) & arrived
-        to_push = (self.phase == SETTLE) & (share >= 0.5)
+        to_push = (self.phase == SETTLE) & (push_share >= 0.5)
         # done by the push's steps and by the arm having gone half its path (a student that holds still under the
         # push's label is told to push, not that the throw is over)
         to_done = (self.phase == PUSH) & (self.phase_step >= self.push_steps) & (along >= 0.5)
-        back = (self.phase == PUSH) & (share < 0.5)  # a push the student gave up: the labels hold again
+        back = (self.phase == PUSH) & (push_share < 0.5)  # a push the student gave up: the labels hold again
         new = torch.where(to_settle, SETTLE, torch.where(to_push, PUSH, torch.where(to_done, DONE, self.phase)))
         new = torch.where(back, SETTLE, new)
         self.phase_step = torch.where(new != self.phase, 0, self.phase_step + 1)
@@ -343,7 +343,7 @@ class Expert:
 
         push = self.push_action.expand_as(carry)
         pushing = (self.phase == SETTLE) | (self.phase == PUSH)
-        out = torch.where(pushing[:, None], carry + share[:, None] * (push - carry), carry)
+        out = torch.where(pushing[:, None], carry + push_share[:, None] * (push - carry), carry)
         return torch.where((self.phase == DONE)[:, None], 0.0, out)
 
     def _on_push_path(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
