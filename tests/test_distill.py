@@ -85,6 +85,10 @@ def test_the_phases_and_the_switch_to_ppo(tmp_path, monkeypatch):
     runner.learn(CFG.iterations + 2)
     for p, q in zip(runner.algo.policy.actor.parameters(), held, strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
+    assert runner.algo.learning_rate == SMALL.learning_rate  # the critic warms up at PPO's own rate
+    result = runner.learn(CFG.iterations + 3)  # the actor's first update starts from the distillation's PPO rate
+    most = CFG.ppo_learning_rate * 1.5 ** (SMALL.num_epochs * SMALL.num_minibatches) * (1 + 1e-6)  # 1.5 x per step
+    assert CFG.ppo_learning_rate <= result.stats["policy/learning_rate"] <= most
     result = runner.learn(CFG.iterations + 4)  # PPO with the behaviour-cloning term
     assert result.stats["policy/bc_coef"] > 0.0 and math.isfinite(result.stats["loss/behaviour_cloning"])
     ckpt = read_checkpoint(result.checkpoint)
@@ -112,3 +116,35 @@ def test_distill_config_checks_itself():
         DistillConfig(batch_size=0)
     with pytest.raises(ConfigError, match="distill.ppo_init_std"):
         DistillConfig(ppo_init_std=0.0)
+    with pytest.raises(ConfigError, match="distill.stage_weights"):
+        DistillConfig(stage_weights=(1.0, 1.0))
+    with pytest.raises(ConfigError, match="distill.stage_weights"):
+        DistillConfig(stage_weights=(0.0,) * 6)
+
+
+class _Constant(torch.nn.Module):
+    """An actor that ignores the observation: its fit is the loss's weighted mean of the labels."""
+
+    def __init__(self):
+        super().__init__()
+        self.value = torch.nn.Parameter(torch.zeros(7))
+
+    def forward(self, obs):
+        return self.value.expand(obs.shape[0], 7)
+
+
+@pytest.mark.parametrize(("weights", "mean"), [((1.0,) * 6, 0.5), ((3.0, 1.0, 1.0, 1.0, 1.0, 1.0), 0.75)])
+def test_the_stage_weights_weigh_each_stages_samples(weights, mean):
+    from nonprehensile.layout import OBS, Stage
+
+    cfg = DistillConfig(iterations=1, buffer_size=400, batch_size=400, updates_per_round=600, learning_rate=0.05,
+                        learning_rate_final=1e-3, stage_weights=weights)  # fmt: skip
+    d = runner_module.Distiller(cfg, None, _Constant(), 400, torch.device("cpu"))
+    obs = torch.zeros(400, 52)
+    obs[:200, OBS["stage_onehot"].start + Stage.CATCH] = 1.0  # the catch's samples are labelled 1, the hover's 0
+    obs[200:, OBS["stage_onehot"].start + Stage.HOVER] = 1.0
+    labels = torch.zeros(400, 7)
+    labels[:200] = 1.0
+    d._store(obs, labels)
+    d.update(0)
+    assert d.actor.value.detach() == pytest.approx(torch.full((7,), mean), abs=0.02)

@@ -125,12 +125,21 @@ class DistillConfig(Checked):
     """… falling to this one by a cosine over the fit (at a constant 1e-3 the student stayed too imprecise to hold the
     ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation: the shipped
     policy")."""
+    stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    """Weight of each stage's samples (C, S, H, MT, HT, TB: the stage the observation shows) in the imitation loss,
+    normalized over the minibatch. The catch pose is what the student clones worst (docs/results.md, "Where the
+    student drops the ball")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
     gradients come from a value function fitted to the student's own returns."""
     ppo_init_std: float = 0.1
     """The action std PPO starts from after distillation (the student's mean is already good; a wide std would
     undo it)."""
+    ppo_learning_rate: float = 1e-5
+    """PPO's learning rate at its first actor update (its adaptive schedule goes on from there; the critic's warm-up
+    runs at ``ppo.learning_rate``). Adam's first steps move every weight by about the rate whatever the gradient: at
+    PPO's own 1e-3 the first update moved the student's mean by a KL of 23 against the target of 0.01, and the student
+    lost the hold (docs/results.md, "PPO from the student")."""
     bc_coef: float = 1.0
     """Weight of the behaviour-cloning term (mean squared error of the actor's mean to the teacher's label) in the
     PPO loss when PPO starts; annealed linearly to 0 over ``bc_anneal_iterations``."""
@@ -147,7 +156,12 @@ class DistillConfig(Checked):
         check_positive("distill.learning_rate", self.learning_rate)
         check_positive("distill.learning_rate_final", self.learning_rate_final)
         check_positive("distill.ppo_init_std", self.ppo_init_std)
+        check_positive("distill.ppo_learning_rate", self.ppo_learning_rate)
         check_nonnegative("distill.bc_coef", self.bc_coef)
+        if len(self.stage_weights) != NUM_STAGES or min(self.stage_weights) < 0.0 or max(self.stage_weights) <= 0.0:
+            raise ConfigError(
+                f"distill.stage_weights: need {NUM_STAGES} weights >= 0, not all 0, got {self.stage_weights}"
+            )
 
 
 TEACHERS = ("expert",)

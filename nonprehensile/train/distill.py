@@ -7,10 +7,10 @@ probability β and the student's mean otherwise (β halves each round and is 0 f
 labels every observation the student sees; the labelled observations are aggregated in a buffer (the most recent
 ``buffer_size``, on the env's device), and at the round's end the actor's mean (the Softsign head of Table II)
 regresses on all of it by mean squared error, ``updates_per_round`` Adam steps with the learning rate falling by a
-cosine. The student sees only the 52 observations; the teacher reads the true state. Plain cloning (β = 1
-throughout) fails: the student's errors compound where the teacher never went. rsl_rl's ``Distillation`` instead
-takes a few gradient steps after every rollout at a constant rate; here that left the student too imprecise to hold
-the ball (docs/results.md, "Distillation: the shipped policy").
+cosine, each sample weighted by its stage's ``stage_weights``. The student sees only the 52 observations; the teacher
+reads the true state. Plain cloning (β = 1 throughout) fails: the student's errors compound where the teacher never
+went. rsl_rl's ``Distillation`` instead takes a few gradient steps after every rollout at a constant rate; here that
+left the student too imprecise to hold the ball (docs/results.md, "Distillation: the shipped policy").
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import math
 import torch
 
 from nonprehensile.config import DistillConfig
-from nonprehensile.layout import ACTION_DIM, OBS_DIM
+from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM
 
 PHASES = ("distill", "critic", "ppo")
 """What an iteration of ``train --teacher`` does, in order (``Runner.phase``); logged as ``train/phase``, the index."""
@@ -51,6 +51,10 @@ class Distiller:
         self._acted = 0
         self.loss = float("nan")
         """The imitation loss of the last fit (NaN before the first round ends)."""
+        equal = len(set(cfg.stage_weights)) == 1
+        self.stage_weights = None if equal else torch.tensor(cfg.stage_weights, device=self.device)
+        """Per-stage sample weights of the imitation loss; None: equal (the plain mean, as runs before them computed
+        it to the last bit)."""
 
     def round(self, iteration: int) -> int:
         """The DAgger round of ``iteration``."""
@@ -108,7 +112,13 @@ class Distiller:
                 for group in self.optimizer.param_groups:
                     group["lr"] = lr
                 idx = torch.randint(0, self.filled, (min(cfg.batch_size, self.filled),), device=self.device)
-                loss = (self.actor(self.obs[idx]) - self.labels[idx]).square().mean()
+                obs = self.obs[idx]
+                err = (self.actor(obs) - self.labels[idx]).square()
+                if self.stage_weights is None:
+                    loss = err.mean()
+                else:
+                    weight = obs[:, OBS["stage_onehot"]] @ self.stage_weights
+                    loss = (weight * err.mean(dim=1)).sum() / weight.sum().clamp(min=1e-9)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if dist is not None and dist.enabled:
