@@ -1,5 +1,5 @@
 """DAgger in rounds from one curriculum start, outside the trainer: the experiment behind the round schedule of
-``train --teacher expert`` (docs/results.md, "Distillation: the shipped policy").
+``train --teacher expert`` (docs/results.md, "Distillation: session 7's policy").
 
 The project's env, expert and actor (the paper's network), a plain loop: each round the worlds run ``--steps`` steps
 with the round's β (per world and step the expert's action with probability β, else the student's mean), every step

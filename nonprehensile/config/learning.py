@@ -123,12 +123,13 @@ class DistillConfig(Checked):
     """Adam's learning rate at the start of each round's fit."""
     learning_rate_final: float = 1e-4
     """… falling to this one by a cosine over the fit (at a constant 1e-3 the student stayed too imprecise to hold the
-    ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation: the shipped
+    ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation: session 7's
     policy")."""
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     """Weight of each stage's samples (C, S, H, MT, HT, TB: the stage the observation shows) in the imitation loss,
-    normalized over the minibatch. The catch pose is what the student clones worst (docs/results.md, "Where the
-    student drops the ball")."""
+    normalized over the minibatch. The catch pose is what the student clones worst; the shipped policy was distilled
+    with (8, 1, 1, 1, 1, 3), which kept more balls to H but threw less precisely (docs/results.md, "Where the student
+    drops the ball")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
     gradients come from a value function fitted to the student's own returns."""
@@ -139,7 +140,8 @@ class DistillConfig(Checked):
     """PPO's learning rate at its first actor update (its adaptive schedule goes on from there; the critic's warm-up
     runs at ``ppo.learning_rate``). Adam's first steps move every weight by about the rate whatever the gradient: at
     PPO's own 1e-3 the first update moved the student's mean by a KL of 23 against the target of 0.01, and the student
-    lost the hold (docs/results.md, "PPO from the student")."""
+    lost the hold (docs/results.md, session 9; at 1e-5 it still unlearns the throw: "Where the student drops the
+    ball")."""
     bc_coef: float = 1.0
     """Weight of the behaviour-cloning term (mean squared error of the actor's mean to the teacher's label) in the
     PPO loss when PPO starts; annealed linearly to 0 over ``bc_anneal_iterations``."""

@@ -10,7 +10,7 @@ regresses on all of it by mean squared error, ``updates_per_round`` Adam steps w
 cosine, each sample weighted by its stage's ``stage_weights``. The student sees only the 52 observations; the teacher
 reads the true state. Plain cloning (β = 1 throughout) fails: the student's errors compound where the teacher never
 went. rsl_rl's ``Distillation`` instead takes a few gradient steps after every rollout at a constant rate; here that
-left the student too imprecise to hold the ball (docs/results.md, "Distillation: the shipped policy").
+left the student too imprecise to hold the ball (docs/results.md, "Distillation: session 7's policy").
 """
 
 from __future__ import annotations
