@@ -398,3 +398,18 @@ def test_sigterm_exits_143_inside_the_loop_and_before_it(tmp_path, monkeypatch):
     assert "SIGTERM before training started" in result.stderr and "Traceback" not in result.output
     assert not (tmp_path / "b").exists()  # the lock released, the empty folder gone
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_a_resumed_teacher_run_prints_and_records_its_distillation_changes(tmp_path, toy_env, monkeypatch):
+    from nonprehensile.train import runner as runner_module
+
+    monkeypatch.setattr(runner_module, "make_teacher", lambda name, env: lambda obs: env.desired().clamp(-1, 1))
+    common = ("--device", "cpu", "--log-dir", str(tmp_path), "--envs", "8")
+    small = ("--set", "distill.iterations=1", "--set", "distill.updates_per_round=2")
+    first = invoke(*common, "--run-name", "t", "--teacher", "expert", "--iterations", "1", *small)
+    assert first.exit_code == 0, first.output
+    result = invoke(*common, "--resume", "t", "--iterations", "2", "--set", "distill.bc_coef=5")
+    assert result.exit_code == 0, result.output
+    assert "distill.bc_coef 1.0 → 5.0" in result.output, result.output
+    changes = json.loads((tmp_path / "t" / "config.json").read_text())["resumed"][0]["changes"]
+    assert changes["distill.bc_coef"] == {"from": 1.0, "to": 5.0}

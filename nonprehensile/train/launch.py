@@ -395,8 +395,9 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 def _resume_changes(plan: _RunPlan, run_info: dict) -> dict[str, dict]:
     """What this launch changes in the resumed run: ``{name: {"from": value, "to": value}}`` over the worlds, the
-    device, the ranks, the target and every field of the env, PPO and runner configs (``env.reward.gamma``,
-    ``runner.save_interval``, …); fields the checkpoint does not record are left out."""
+    device, the ranks, the target and every field of the env, PPO, runner and distillation configs
+    (``env.reward.gamma``, ``runner.save_interval``, ``distill.bc_coef``, …); fields the checkpoint does not record are
+    left out."""
     ckpt = plan.ckpt
     run = ckpt.get("run") or {}
     before = _flat({
@@ -404,11 +405,13 @@ def _resume_changes(plan: _RunPlan, run_info: dict) -> dict[str, dict]:
         "target_iterations": ckpt.get("target_iterations"),
         "env": asdict(trained_env_config(ckpt)), "ppo": ckpt.get("ppo_config") or {},
         "runner": {k: v for k, v in (ckpt.get("runner_config") or {}).items() if k != "num_iterations"},
+        "distill": (ckpt.get("distill") or {}).get("config") or {},
     })  # fmt: skip
     after = _flat({
         "num_envs": run_info["num_envs"], "device": run_info["device"], "ranks": run_info["ranks"],
         "target_iterations": plan.target, "env": asdict(plan.env_cfg), "ppo": asdict(plan.ppo_cfg),
         "runner": {k: v for k, v in asdict(plan.runner_cfg).items() if k != "num_iterations"},
+        "distill": asdict(plan.distill_cfg) if plan.distill_cfg is not None else {},
     })  # fmt: skip
     return {
         k: {"from": before[k], "to": v}
