@@ -128,8 +128,8 @@ class DistillConfig(Checked):
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     """Weight of each stage's samples (C, S, H, MT, HT, TB: the stage the observation shows) in the imitation loss,
     normalized over the minibatch. The catch pose is what the student clones worst; the shipped policy was distilled
-    with (8, 1, 1, 1, 1, 3), which kept more balls to H but threw less precisely (docs/results.md, "Where the student
-    drops the ball")."""
+    with (8, 1, 1, 1, 1, 6): more balls kept to H, the throw as precise (with 3 on TB it threw less precisely;
+    docs/results.md, "Where the student drops the ball")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
     gradients come from a value function fitted to the student's own returns."""
