@@ -168,7 +168,8 @@ class Expert:
         self.touched = torch.zeros(n, dtype=torch.bool, device=dev)
         """The ball has touched the tray in this episode (the servo holds it from then on)."""
         self.hold_z = torch.zeros(n, device=dev)
-        """Tray height at the first touch, m: S and H keep the tray there."""
+        """Tray height at the first touch, m: C's tracker after a bounce and S keep the tray there (H holds it under the
+        hover point)."""
         ref = env.release
         self.windup = torch.tensor(ref.windup_q, device=dev, dtype=torch.float32)
         self.push_action = torch.tensor(ref.push_action, device=dev, dtype=torch.float32)

@@ -10,6 +10,7 @@ import torch
 from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (a fixture)
 
 from nonprehensile.config import ConfigError, DistillConfig, RunnerConfig
+from nonprehensile.layout import OBS, Stage
 from nonprehensile.train import Runner, read_checkpoint
 from nonprehensile.train import runner as runner_module
 from nonprehensile.train.distill import bc_coefficient
@@ -135,8 +136,6 @@ class _Constant(torch.nn.Module):
 
 @pytest.mark.parametrize(("weights", "mean"), [((1.0,) * 6, 0.5), ((3.0, 1.0, 1.0, 1.0, 1.0, 1.0), 0.75)])
 def test_the_stage_weights_weigh_each_stages_samples(weights, mean):
-    from nonprehensile.layout import OBS, Stage
-
     cfg = DistillConfig(iterations=1, buffer_size=400, batch_size=400, updates_per_round=600, learning_rate=0.05,
                         learning_rate_final=1e-3, stage_weights=weights)  # fmt: skip
     d = runner_module.Distiller(cfg, None, _Constant(), 400, torch.device("cpu"))

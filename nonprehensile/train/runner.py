@@ -233,7 +233,7 @@ class Runner:
                     phase, bc = self.phase(it), self.bc_coef(it)
                     if phase != "distill" and self.phase(it - 1) == "distill":
                         algo.policy.start_std_(self.distill_cfg.ppo_init_std)  # PPO from the student, narrow
-                    if phase == "ppo" and self.phase(it - 1) != "ppo" and self.distiller is not None:
+                    if phase == "ppo" and self.phase(it - 1) != "ppo":  # only a teacher run has phases before PPO
                         algo.set_learning_rate(self.distill_cfg.ppo_learning_rate)  # the actor's first steps, small
                     obs = self._rollout(obs, it, phase, bc, episode)
                     if self.device.type == "cuda":
