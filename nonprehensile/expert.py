@@ -63,9 +63,11 @@ PUSH_DEADBAND = 0.15
 """… above this share (a student's small error about the hold is not a push)."""
 READY_RAMP = 1.25
 """TB's readiness to push falls from 1 at each settle threshold to 0 at this many times it."""
-PUSH_PATH_TOLERANCE = 0.15
+PUSH_PATH_TOLERANCE = 0.06
 """The push's path: joint positions this close (rad, every joint) to the straight joint-space line the push runs
-along from the wind-up pose."""
+along from the wind-up pose. The expert's own pushes stay within 0.044 rad of it; at 0.15 rad a student that
+overshot the wind-up or stopped 0.1 rad short of it, leaning towards the push, was told to push from there, and threw
+from 0.25–0.3 m before the release point (half the throws of one seed's student failed so)."""
 CARRY_ARRIVED = 0.02
 """The TB carry ends this close to the wind-up pose, in seconds of the slowest joint at top speed."""
 

@@ -12,7 +12,7 @@ from nonprehensile import throws
 from nonprehensile.config import training_config
 from nonprehensile.env import make_env
 from nonprehensile.evaluate import EVAL_SEED_OFFSET, env_config, run_episodes, summarize
-from nonprehensile.expert import Expert
+from nonprehensile.expert import SETTLE, Expert
 from nonprehensile.kinematics import ArmKinematics
 from nonprehensile.layout import Stage
 from nonprehensile.robots import IIWA7, IIWA14
@@ -81,6 +81,35 @@ def test_the_push_label_is_a_function_of_the_state():
         assert torch.allclose(expert(obs)[0], push[0])
     obs = env.step(0.5 * push)[0]  # a hesitant start: half the push
     assert torch.allclose(expert(obs)[0], push[0])
+
+
+def test_a_student_that_leans_into_the_push_off_its_path_is_told_to_hold():
+    """The push's label is given on its path only: a student that stopped 0.1 rad short of the wind-up and leans
+    towards the push (half of it) is told to hold there, not to push from there (at a 0.15 rad path tolerance it was
+    told to push, and one seed's student threw half its balls from 0.25-0.3 m before the release point)."""
+    env = make_env(4, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), Stage.THROW_BACK))
+    expert = Expert(env)
+    obs = env.reset()
+    for _ in range(2000):
+        action = expert(obs)
+        if int(expert.phase[0]) == SETTLE:
+            break
+        obs = env.step(action)[0]
+    else:
+        pytest.fail("the expert never reached its wind-up")
+    push = expert.push_action.expand(4, -1)
+    env.step(action + 0.5 * (push - action))  # the last action (observed) leans half-way into the push
+    short = expert.windup - 0.1 * expert.push_span / expert.push_span.abs().max()
+    q = short.expand(4, -1).clone()
+    stage = env.stage_t.long()
+    label = expert._throw(stage, q)
+    assert int(expert.phase[0]) == SETTLE
+    along_push = ((label[0] - action[0]) * (push[0] - action[0])).sum() / (push[0] - action[0]).square().sum()
+    assert along_push < 0.25, along_push
+    # the same lean at the wind-up itself is told to push (the path's start)
+    label = expert._throw(stage, expert.windup.expand(4, -1).clone())
+    along_push = ((label[0] - action[0]) * (push[0] - action[0])).sum() / (push[0] - action[0]).square().sum()
+    assert along_push > 0.5, along_push
 
 
 def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
