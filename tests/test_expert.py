@@ -100,16 +100,17 @@ def test_a_student_that_leans_into_the_push_off_its_path_is_told_to_hold():
     push = expert.push_action.expand(4, -1)
     env.step(action + 0.5 * (push - action))  # the last action (observed) leans half-way into the push
     short = expert.windup - 0.1 * expert.push_span / expert.push_span.abs().max()
-    q = short.expand(4, -1).clone()
     stage = env.stage_t.long()
-    label = expert._throw(stage, q)
+
+    def push_share(q: torch.Tensor) -> float:
+        """World 0's label at joint positions q: its share of the way from the hold to the push."""
+        label = expert._throw(stage, q.expand(4, -1).clone())
+        towards = push[0] - action[0]
+        return float(((label[0] - action[0]) * towards).sum() / towards.square().sum())
+
+    assert push_share(short) < 0.25
     assert int(expert.phase[0]) == SETTLE
-    along_push = ((label[0] - action[0]) * (push[0] - action[0])).sum() / (push[0] - action[0]).square().sum()
-    assert along_push < 0.25, along_push
-    # the same lean at the wind-up itself is told to push (the path's start)
-    label = expert._throw(stage, expert.windup.expand(4, -1).clone())
-    along_push = ((label[0] - action[0]) * (push[0] - action[0])).sum() / (push[0] - action[0]).square().sum()
-    assert along_push > 0.5, along_push
+    assert push_share(expert.windup) > 0.5  # the same lean at the wind-up itself, the path's start, is told to push
 
 
 def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
