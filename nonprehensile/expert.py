@@ -23,8 +23,9 @@ What it does, stage by stage (the method and numbers of ``docs/results.md``, "Th
 From H to HT the servo is a function of what the observation holds (hover point, target, ball, tray and joint
 states, the stage), so a student network can clone it; TB's carry pursues a path planned from the pose TB began in
 (close to a function of the state), and the push's share of the label is one too (a readiness that ramps in at the
-settle's thresholds, plus the last action's share of the way from the hold to the push, amplified; no timer decides
-it); C and S depend on the throw's plan and the first touch.
+settle's thresholds, plus the last action's share of the way from the hold to the push, amplified, within
+``PUSH_PATH_TOLERANCE`` of the push's path; no timer decides it); C and S depend on the throw's plan and the first
+touch.
 """
 
 from __future__ import annotations
