@@ -1,9 +1,9 @@
 """Make a checkpoint the shipped policy: ``assets/policy.pt`` (what play, eval and export load when ``--checkpoint``
 is left out) and ``assets/policy.json`` (how it was trained and what it achieves).
 
-The checkpoint is copied whole (resume works from it) with a ``record``: the run's command, teacher, iterations,
-env steps, wall time and machine; the JSON holds that record, the env config it was trained with and the eval JSONs
-given (``nonprehensile eval --json``), by name.
+The checkpoint is copied whole (resume works from it) with a ``record``: the run's command and commit, teacher,
+iterations, env steps, wall time and machine; the JSON holds that record, the env config it was trained with and the
+eval JSONs given (``nonprehensile eval --json``), by name.
 
     python examples/ship_policy.py runs/distill4/checkpoints/model_000256.pt --wall-time 1234 \\
         --machine "2-core CPU" --eval throws=docs/evals/policy_C.json --eval S=docs/evals/policy_S.json
@@ -32,10 +32,12 @@ def main() -> None:
     distill = ckpt.get("distill") or {}
     # the command the run started with, from its run folder (the checkpoint keeps the configs, not the argv)
     config_json = Path(args.checkpoint).resolve().parent.parent / "config.json"
-    argv = json.loads(config_json.read_text())["run"].get("command") if config_json.is_file() else None
+    started = json.loads(config_json.read_text())["run"] if config_json.is_file() else {}
+    argv = started.get("command")
     record = {
         "source": f"{run.get('name')}/checkpoints/{Path(args.checkpoint).name}",
         "command": " ".join(["nonprehensile", *argv[1:]]) if argv else None,
+        "commit": started.get("commit"),  # the code the run started with (runs before session 11 did not record it)
         "teacher": distill.get("teacher"),
         "distill_iterations": (distill.get("config") or {}).get("iterations"),
         "iterations": ckpt["iteration"],

@@ -62,9 +62,30 @@ def test_train_smoke_writes_checkpoints_config_and_events(tmp_path, toy_env):
     assert list(run_dir.glob("events.out.tfevents.*"))
     config = json.loads((run_dir / "config.json").read_text())
     assert config["run"]["num_envs"] == 8 and config["ppo"]["gamma"] == 0.999
+    assert config["run"]["commit"] == launch.source_commit()  # the code it ran (None from an installed wheel)
     assert made[0].num_envs == 8 and made[0].robot == "iiwa7" and made[0].closed
     ckpt = train.read_checkpoint(run_dir / "checkpoints" / "model_000002.pt")
     assert ckpt["iteration"] == 2 and ckpt["layout_version"] == LAYOUT_VERSION
+
+
+@pytest.mark.skipif(subprocess.run(["git", "--version"], capture_output=True).returncode != 0, reason="no git")
+def test_the_source_commit_is_the_checkouts_and_says_when_it_differs(tmp_path):
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), *args], capture_output=True, text=True, check=True).stdout
+
+    assert launch.source_commit(tmp_path) is None  # not a checkout
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "one")
+    head = git("rev-parse", "HEAD").strip()
+    assert launch.source_commit(tmp_path) == head
+    (tmp_path / "b.py").write_text("untracked\n")
+    assert launch.source_commit(tmp_path) == head  # an untracked file is not the code
+    (tmp_path / "a.py").write_text("x = 2\n")
+    assert launch.source_commit(tmp_path) == head + "+dirty"
+    (tmp_path / "sub").mkdir()
+    assert launch.source_commit(tmp_path / "sub") is None  # inside a checkout, but not its top
 
 
 def test_train_defaults_to_few_worlds_on_the_cpu_with_a_warning(tmp_path, toy_env):

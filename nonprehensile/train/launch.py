@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import subprocess
 import sys
 from dataclasses import asdict, dataclass
 from datetime import datetime
@@ -429,6 +430,31 @@ def _print_resume(console: Console, plan: _RunPlan, changes: dict) -> None:
         console.print(f"{head}, configured as it was", highlight=False, soft_wrap=True)
 
 
+SOURCE_ROOT = Path(__file__).resolve().parents[2]
+"""Where the package's source tree would be checked out (the folder above ``nonprehensile/``)."""
+
+
+def source_commit(root: Path = SOURCE_ROOT) -> str | None:
+    """The git commit the source tree at ``root`` is checked out at, with ``+dirty`` where its tracked files differ
+    from it; None where ``root`` is not the top of a git checkout (an installed wheel) or git is missing. Recorded with
+    every start of a run: the same command and seed make a different policy at another commit."""
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    top = git("rev-parse", "--show-toplevel")
+    if top is None or Path(top).resolve() != Path(root).resolve():
+        return None
+    head, changed = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
+    if head is None or changed is None:
+        return None
+    return head + ("+dirty" if changed else "")
+
+
 def _write_run_config(runner: Runner, resumed_from: Path | None, changes: dict, new_overrides) -> None:
     runner.run_dir.mkdir(parents=True, exist_ok=True)
     path = runner.run_dir / "config.json"
@@ -436,6 +462,7 @@ def _write_run_config(runner: Runner, resumed_from: Path | None, changes: dict, 
         **runner.run_info,
         "started": datetime.now().isoformat(timespec="seconds"),
         "command": sys.argv,
+        "commit": source_commit(),
         "from_iteration": runner.iteration,
         "target_iterations": runner.target_iterations,
     }
