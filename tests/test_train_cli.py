@@ -21,6 +21,7 @@ from nonprehensile import inputs, train
 from nonprehensile.cli import app
 from nonprehensile.layout import LAYOUT_VERSION
 from nonprehensile.train import launch, lock
+from nonprehensile.train import runner as runner_module
 
 made: list[ToyReachEnv] = []
 
@@ -422,8 +423,6 @@ def test_sigterm_exits_143_inside_the_loop_and_before_it(tmp_path, monkeypatch):
 
 
 def test_a_resumed_teacher_run_prints_and_records_its_distillation_changes(tmp_path, toy_env, monkeypatch):
-    from nonprehensile.train import runner as runner_module
-
     monkeypatch.setattr(runner_module, "make_teacher", lambda name, env: lambda obs: env.desired().clamp(-1, 1))
     common = ("--device", "cpu", "--log-dir", str(tmp_path), "--envs", "8")
     small = ("--set", "distill.iterations=1", "--set", "distill.updates_per_round=2")
