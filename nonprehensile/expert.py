@@ -54,6 +54,11 @@ CARRY_RAMP = 0.5
 """The TB carry speeds up from rest to its speed in this time at the least, s."""
 CARRY_SETTLE_TIME = 0.15
 """The TB carry's last approach to the wind-up pose converges with this time constant, s."""
+CARRY_FLOOR_WAYPOINTS = 8
+"""The TB carry's speed share never falls below CARRY_SPEED_SHARE × (nearest waypoint / this), so that a student that
+stalls on the path is told to go on at the carry's speed. Ramped from the last action alone, the label of an arm that
+had stopped 0.4 s short of the wind-up said to creep on at 5 % of the top speed, and a PPO fine-tune stalled there
+(docs/results.md, "PPO from the student, measured once more")."""
 CARRY_LOOKAHEAD = 2
 """The TB carry pursues the path's waypoint this many beyond the nearest."""
 PUSH_CHECK_STEPS = 15
@@ -296,7 +301,9 @@ class Expert:
         needs = (step / top).abs().amax(dim=1, keepdim=True).clamp(min=1e-9)  # s at top speed
         remaining = ((self.windup - q) / top).abs().amax(dim=1, keepdim=True)
         moving = v.action.abs().amax(dim=1, keepdim=True)  # the last action (the observation has it)
-        share = torch.minimum(torch.full_like(moving, CARRY_SPEED_SHARE), moving + CARRY_SPEED_SHARE * dt / CARRY_RAMP)
+        ramped = moving + CARRY_SPEED_SHARE * dt / CARRY_RAMP
+        floor = CARRY_SPEED_SHARE * (nearest[:, None].float() / CARRY_FLOOR_WAYPOINTS).clamp(max=1.0)
+        share = torch.minimum(torch.full_like(moving, CARRY_SPEED_SHARE), torch.maximum(ramped, floor))
         share = torch.minimum(share, remaining / CARRY_SETTLE_TIME)  # near the end: converge with that time constant
         qd = step / needs * share  # rad/s: the slowest joint at share x its top speed
         _, _, tray, rot = self.arm.forward(q)

@@ -12,7 +12,7 @@ from nonprehensile import throws
 from nonprehensile.config import training_config
 from nonprehensile.env import make_env
 from nonprehensile.evaluate import EVAL_SEED_OFFSET, env_config, run_episodes, summarize
-from nonprehensile.expert import SETTLE, Expert
+from nonprehensile.expert import CARRY, CARRY_WAYPOINTS, SETTLE, Expert
 from nonprehensile.kinematics import ArmKinematics
 from nonprehensile.layout import Stage
 from nonprehensile.robots import IIWA7, IIWA14
@@ -111,6 +111,30 @@ def test_a_student_that_leans_into_the_push_off_its_path_is_told_to_hold():
     assert push_share(short) < 0.25
     assert int(expert.phase[0]) == SETTLE
     assert push_share(expert.windup) > 0.5  # the same lean at the wind-up itself, the path's start, is told to push
+
+
+def test_a_student_that_stalls_on_the_carry_is_told_to_go_on():
+    """The carry's label does not ramp from the last action alone: an arm stopped late on the carry's path (the
+    last action 0) is told to go on towards the wind-up at a good share of the top speed, not to creep on at the
+    ramp's 0.7 % per step (a PPO fine-tune stalled 0.4 s short of the wind-up so)."""
+    env = make_env(4, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), Stage.THROW_BACK))
+    expert = Expert(env)
+    obs = env.reset()
+    q = env.scene.views.arm_q
+    for _ in range(2000):
+        action = expert(obs)
+        away = ((expert.carry_path[0] - q[0]) / expert.top).abs().amax(dim=1)
+        if int(expert.phase[0]) == CARRY and int(away.argmin()) >= CARRY_WAYPOINTS - 6:
+            break
+        obs = env.step(action)[0]
+    else:
+        pytest.fail("the expert's carry never came near the wind-up")
+    for _ in range(100):  # the student stops: the law brakes the arm to rest
+        obs = env.step(torch.zeros_like(action))[0]
+    assert float(env.scene.views.arm_qd[0].abs().max()) < 0.05
+    label = expert(obs)
+    assert int(expert.phase[0]) == CARRY
+    assert float(label[0, :4].abs().max()) > 0.3  # the carry's joints (the wrist's label has the tilt's part too)
 
 
 def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
