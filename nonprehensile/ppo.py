@@ -117,6 +117,19 @@ def gaussian_kl(old_mean: torch.Tensor, old_std: torch.Tensor, mean: torch.Tenso
     )
 
 
+def imitation_loss(
+    mean: torch.Tensor, label: torch.Tensor, obs: torch.Tensor, stage_weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The mean squared error of the actor's mean to a teacher's labels (the distillation's loss and PPO's
+    behaviour-cloning term). With ``stage_weights`` (NUM_STAGES,) each sample weighs its stage's (the stage its
+    observation shows), normalized over the batch; None: the plain mean."""
+    err = (mean - label).square()
+    if stage_weights is None:
+        return err.mean()
+    weight = obs[:, OBS["stage_onehot"]] @ stage_weights
+    return (weight * err.mean(dim=1)).sum() / weight.sum().clamp(min=1e-9)
+
+
 def entropy_coefficient(mean_std: float, iteration: int, cfg: PPOConfig) -> float:
     """c = c_min + (c_max - c_min) / (1 + exp(k (mean_std - center))) for iteration <= cut-off, else 0 (paper
     IV-G): the bonus grows as the policy's std shrinks, then stops so the policy can settle."""
@@ -270,11 +283,19 @@ class PPO:
 
     # --- learning --------------------------------------------------------------------------------------------
 
-    def update(self, iteration: int, *, value_only: bool = False, bc_coef: float = 0.0) -> dict[str, float]:
+    def update(
+        self,
+        iteration: int,
+        *,
+        value_only: bool = False,
+        bc_coef: float = 0.0,
+        bc_stage_weights: torch.Tensor | None = None,
+    ) -> dict[str, float]:
         """Epochs × minibatches of PPO on the stored rollout; ``iteration`` (from 0) sets the entropy bonus.
         ``value_only``: the critic's loss alone (the actor and its std held, the learning rate not adapted: a critic's
-        warm-up). ``bc_coef``: weight of a behaviour-cloning term, the mean squared error of the actor's mean to
-        ``storage.teacher_actions`` (kickstarting). Returns the mean losses and the state of the schedules."""
+        warm-up). ``bc_coef``: weight of a behaviour-cloning term, the ``imitation_loss`` of the actor's mean to
+        ``storage.teacher_actions`` (kickstarting), its samples weighted by stage with ``bc_stage_weights`` (the
+        distillation's). Returns the mean losses and the state of the schedules."""
         cfg, s, policy = self.cfg, self.storage, self.policy
         mean_std = float(policy.std.detach().mean())
         self.entropy_coef = entropy_coefficient(mean_std, iteration, cfg)
@@ -319,7 +340,7 @@ class PPO:
                     value_loss = torch.max(value_loss, (clipped - returns[idx]).square())
                 value_loss = value_loss.mean()
                 entropy_mean = entropy.mean()
-                bc_loss = (mean - teacher[idx]).square().mean()
+                bc_loss = imitation_loss(mean, teacher[idx], obs[idx], bc_stage_weights)
                 if value_only:
                     loss = cfg.value_coef * value_loss
                 else:

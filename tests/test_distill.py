@@ -7,10 +7,12 @@ import math
 
 import pytest
 import torch
+from test_ppo import collect
 from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (a fixture)
 
-from nonprehensile.config import ConfigError, DistillConfig, RunnerConfig
+from nonprehensile.config import ConfigError, DistillConfig, PPOConfig, RunnerConfig
 from nonprehensile.layout import OBS, Stage
+from nonprehensile.ppo import PPO
 from nonprehensile.train import Runner, read_checkpoint
 from nonprehensile.train import runner as runner_module
 from nonprehensile.train.distill import bc_coefficient
@@ -147,3 +149,22 @@ def test_the_stage_weights_weigh_each_stages_samples(weights, mean):
     d._store(obs, labels)
     d.update(0)
     assert d.actor.value.detach() == pytest.approx(torch.full((7,), mean), abs=0.02)
+
+
+@pytest.mark.parametrize(("weights", "loss"), [(None, 0.5), ((3.0, 1.0, 1.0, 1.0, 1.0, 1.0), 0.75)])
+def test_ppos_behaviour_cloning_weighs_each_stages_samples_as_the_distillation_does(weights, loss):
+    """The catch's samples are few in PPO's rollouts: its behaviour-cloning term weighs them by the distillation's
+    stage weights (the actor held in a critic's update, so the term is that of the student's own mean)."""
+    env = ToyReachEnv(16, seed=0)
+    algo = PPO(PPOConfig(steps_per_env=4, num_minibatches=1), env.num_envs, "cpu")  # the whole batch at once
+    collect(algo, env, env.reset())
+    s = algo.storage
+    s.obs[..., OBS["stage_onehot"]] = 0.0
+    s.obs[:, :8, OBS["stage_onehot"].start + Stage.CATCH] = 1.0  # half the worlds in C, half in H
+    s.obs[:, 8:, OBS["stage_onehot"].start + Stage.HOVER] = 1.0
+    with torch.no_grad():
+        s.teacher_actions.copy_(algo.policy.actor(s.obs.flatten(0, 1)).view_as(s.teacher_actions))
+    s.teacher_actions[:, :8] += 1.0  # the teacher disagrees by 1 in every joint in C, not at all in H
+    stage_weights = None if weights is None else torch.tensor(weights)
+    stats = algo.update(0, value_only=True, bc_stage_weights=stage_weights)
+    assert stats["loss/behaviour_cloning"] == pytest.approx(loss, abs=1e-4)

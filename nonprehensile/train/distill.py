@@ -20,7 +20,8 @@ import math
 import torch
 
 from nonprehensile.config import DistillConfig
-from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM
+from nonprehensile.layout import ACTION_DIM, OBS_DIM
+from nonprehensile.ppo import imitation_loss
 
 PHASES = ("distill", "critic", "ppo")
 """What an iteration of ``train --teacher`` does, in order (``Runner.phase``); logged as ``train/phase``, the index."""
@@ -53,8 +54,8 @@ class Distiller:
         """The imitation loss of the last fit (NaN before the first round ends)."""
         equal = len(set(cfg.stage_weights)) == 1
         self.stage_weights = None if equal else torch.tensor(cfg.stage_weights, device=self.device)
-        """Per-stage sample weights of the imitation loss; None: equal (the plain mean, as runs before them computed
-        it to the last bit)."""
+        """Per-stage sample weights of the imitation loss, in the distillation and in PPO's behaviour-cloning term;
+        None: equal (the plain mean, as runs before them computed it to the last bit)."""
 
     def round(self, iteration: int) -> int:
         """The DAgger round of ``iteration``."""
@@ -113,12 +114,7 @@ class Distiller:
                     group["lr"] = lr
                 idx = torch.randint(0, self.filled, (min(cfg.batch_size, self.filled),), device=self.device)
                 obs = self.obs[idx]
-                err = (self.actor(obs) - self.labels[idx]).square()
-                if self.stage_weights is None:
-                    loss = err.mean()
-                else:
-                    weight = obs[:, OBS["stage_onehot"]] @ self.stage_weights
-                    loss = (weight * err.mean(dim=1)).sum() / weight.sum().clamp(min=1e-9)
+                loss = imitation_loss(self.actor(obs), self.labels[idx], obs, self.stage_weights)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if dist is not None and dist.enabled:

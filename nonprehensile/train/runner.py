@@ -243,7 +243,8 @@ class Runner:
                         if phase == "distill":
                             losses = self.distiller.update(it, dist)
                         else:
-                            losses = algo.update(it, value_only=phase == "critic", bc_coef=bc)
+                            weights = self.distiller.stage_weights if self.distiller is not None else None
+                            losses = algo.update(it, value_only=phase == "critic", bc_coef=bc, bc_stage_weights=weights)
                         losses["train/phase"] = float(PHASES.index(phase))
                         self.iteration = it + 1
                         self.env_steps += steps * total_envs
