@@ -126,10 +126,10 @@ class DistillConfig(Checked):
     ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation: session 7's
     policy")."""
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
-    """Weight of each stage's samples (C, S, H, MT, HT, TB: the stage the observation shows) in the imitation loss,
-    normalized over the minibatch. The catch pose is what the student clones worst; the shipped policy was distilled
-    with (8, 1, 1, 1, 1, 6): more balls kept to H, the throw as precise (with 3 on TB it threw less precisely;
-    docs/results.md, "Where the student drops the ball")."""
+    """Weight of each stage's samples (C, S, H, MT, HT, TB: the stage the observation shows) in the imitation loss
+    and in PPO's behaviour-cloning term after it, normalized over the minibatch. The catch pose is what the student
+    clones worst; the shipped policy was distilled with (8, 1, 1, 1, 1, 6): more balls kept to H, the throw as precise
+    (with 3 on TB it threw less precisely; docs/results.md, "Where the student drops the ball")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
     gradients come from a value function fitted to the student's own returns."""
