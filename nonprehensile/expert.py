@@ -58,7 +58,7 @@ CARRY_FLOOR_WAYPOINTS = 8
 """The TB carry's speed share never falls below CARRY_SPEED_SHARE × (nearest waypoint / this), so that a student that
 stalls on the path is told to go on at the carry's speed. Ramped from the last action alone, the label of an arm that
 had stopped 0.4 s short of the wind-up said to creep on at 5 % of the top speed, and a PPO fine-tune stalled there
-(docs/results.md, "PPO from the student, measured once more")."""
+(docs/results.md, "PPO from the student measured once more")."""
 CARRY_LOOKAHEAD = 2
 """The TB carry pursues the path's waypoint this many beyond the nearest."""
 PUSH_CHECK_STEPS = 15
