@@ -300,22 +300,8 @@ class PPO:
         mean_std = float(policy.std.detach().mean())
         self.entropy_coef = entropy_coefficient(mean_std, iteration, cfg)
 
-        obs = s.obs.flatten(0, 1)
-        actions = s.actions.flatten(0, 1)
-        old_log_probs = s.log_probs.flatten(0, 1)
-        old_values = s.values.flatten(0, 1)
-        old_means = s.means.flatten(0, 1)
-        returns = s.returns.flatten(0, 1)
-        advantages = s.advantages.flatten(0, 1)
-        if cfg.normalize_advantages:
-            if self.dist.enabled:
-                adv_mean, adv_std = self.dist.mean_std(advantages)
-            else:
-                adv_mean, adv_std = advantages.mean(), advantages.std()
-            advantages = (advantages - adv_mean) / (adv_std + 1e-8)
+        obs, actions, old_log_probs, old_values, old_means, returns, advantages, teacher = self._flat_rollout()
         old_std = s.std
-
-        teacher = s.teacher_actions.flatten(0, 1)
         batch = obs.shape[0]
         mb_size = max(1, batch // cfg.num_minibatches)
         sums = torch.zeros(6, device=self.device)  # surrogate, value, entropy, kl, clip fraction, behaviour cloning
@@ -391,6 +377,21 @@ class PPO:
             "robustness/nonfinite_obs": nonfinite_obs,
             "robustness/nonfinite_reward": nonfinite_reward,
         }
+
+    def _flat_rollout(self) -> tuple[torch.Tensor, ...]:
+        """The stored rollout with steps and worlds in one batch dimension: observations, actions, log-probabilities,
+        values, means, returns, advantages (normalized over every rank's worlds when configured) and the teacher's
+        actions."""
+        s = self.storage
+        advantages = s.advantages.flatten(0, 1)
+        if self.cfg.normalize_advantages:
+            if self.dist.enabled:
+                adv_mean, adv_std = self.dist.mean_std(advantages)
+            else:
+                adv_mean, adv_std = advantages.mean(), advantages.std()
+            advantages = (advantages - adv_mean) / (adv_std + 1e-8)
+        flat = (s.obs, s.actions, s.log_probs, s.values, s.means, s.returns)
+        return (*(t.flatten(0, 1) for t in flat), advantages, s.teacher_actions.flatten(0, 1))
 
     def _adapt_learning_rate(self, kl: float) -> None:
         """rsl_rl's rule: KL above twice the target → lr / 1.5, below half of it → lr × 1.5, within bounds."""
