@@ -17,7 +17,7 @@ from task_twin import Task, World, quat_from_axis_angle, quat_rotate
 
 from nonprehensile import deploy, deploy_sim
 from nonprehensile.config import ConfigError, TaskConfig, TerminationConfig
-from nonprehensile.export import export_untrained_policy
+from nonprehensile.export import ONNX_OPSET, export_untrained_policy
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, STAGE_LABELS, Stage, ThrowResult
 from nonprehensile.robots import IIWA7
 
@@ -344,7 +344,8 @@ def test_policy_files_are_checked(tmp_path, policy):
         [helper.make_tensor_value_info("action", TensorProto.FLOAT, [None, OBS_DIM])],
     )
     bare = tmp_path / "bare.onnx"
-    onnx.save(helper.make_model(graph), str(bare))
+    # the export's opset: onnx stamps its newest by default, which onnxruntime may not load yet (onnx 1.24: 29)
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", ONNX_OPSET)]), str(bare))
     with pytest.raises(deploy.DeployError, match="metadata"):
         deploy.OnnxPolicy(bare)
     with pytest.raises(deploy.DeployError, match="no policy file"):
