@@ -39,8 +39,12 @@ class SensingConfig(Checked):
     (what the ballistic model misses: drag, spin, gravity error). Air drag on the 0.1 kg, 8 cm ball is about
     0.35 m/s² at 5 m/s; the simulator has none, and 0.1 would filter its flights better (1.9 vs 2.6 mm rms per
     axis in the tests), but a real ball needs the room."""
-    contact_accel_noise: float = 0.5
-    """Process noise while the ball is on the tray, m/s^1.5 (rolling relative to the tray)."""
+    contact_accel_noise: float = 0.2
+    """Process noise while the ball is on the tray, m/s^1.5 (rolling relative to the tray). 0.2 rather than the 0.5
+    of earlier sessions: the policies hold the ball still on the tray, and at 5 mm tracker noise the looser filter's
+    velocity noise (median 0.067 m/s against 0.039) cost deploy-sim 3.5 points of success (distill29) and 5.8
+    (ft12) on the validation throws; 0.1 cost more again (docs/results.md, "What the deployment's drop is made
+    of")."""
     contact_height_std: float = 0.002
     """On the tray, "height of the ball centre above the top face = ball radius" is fused with this std, m."""
     contact_normal_velocity_std: float = 0.05
