@@ -4,6 +4,7 @@ on the toy env of test_runner, whose best action is known (``ToyReachEnv.desired
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -105,8 +106,33 @@ def test_resume_goes_on_across_the_switch(tmp_path, monkeypatch):
     again.load(result.checkpoint)
     assert again.iteration == CFG.iterations - 1
     assert again.distiller.optimizer.state_dict()["state"]  # the student's optimizer came back
+    # and the labelled buffer, in its order: the last fit of a resumed run regresses on what the run had gathered
+    saved, loaded = first.distiller.buffer_state(), again.distiller.buffer_state()
+    assert first.distiller.filled == again.distiller.filled == CFG.buffer_size  # the ring has wrapped
+    assert torch.equal(saved["obs"], loaded["obs"]) and torch.equal(saved["labels"], loaded["labels"])
     out = again.learn(CFG.iterations + 1)
     assert out.iteration == CFG.iterations + 1 and out.stats["train/phase"] == 1.0  # now warming the critic
+
+
+def test_a_resume_without_the_buffer_says_so(tmp_path, monkeypatch, capsys):
+    first = make(tmp_path, monkeypatch)
+    result = first.learn(4)
+    first.buffer_path(result.checkpoint.parent).unlink()
+    again = make(tmp_path / "again", monkeypatch)
+    again.console = runner_module.Console(file=None, width=400)
+    again.load(result.checkpoint)
+    assert again.distiller.filled == 0
+    assert "no distillation buffer of iteration 4" in capsys.readouterr().out
+
+
+def test_the_buffer_keeps_its_most_recent_samples_in_a_smaller_ring(tmp_path, monkeypatch):
+    first = make(tmp_path, monkeypatch)
+    first.learn(2)
+    state = first.distiller.buffer_state()
+    small = make(tmp_path / "small", monkeypatch, replace(CFG, buffer_size=100))
+    small.distiller.load_buffer(state)
+    assert small.distiller.filled == 100 and small.distiller.head == 0
+    assert torch.equal(small.distiller.buffer_state()["obs"], state["obs"][-100:])
 
 
 def test_bc_coefficient_anneals_to_zero():

@@ -135,11 +135,27 @@ class Distiller:
         }
 
     def state_dict(self) -> dict:
-        """What a checkpoint keeps: the optimizer (the buffer is refilled after a resume)."""
+        """What a checkpoint keeps: the optimizer (the buffer goes to a file of its own: ``buffer_state``)."""
         return {"optimizer": self.optimizer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
+
+    def buffer_state(self) -> dict:
+        """The labelled buffer, oldest sample first: {obs (n, 52), labels (n, 7)} on the host. A resumed distillation
+        needs it: refilled from the student's own rollouts alone, one round's fit lost the student's throw
+        (docs/results.md, "Distillation does not resume")."""
+        n, size = self.filled, self.cfg.buffer_size
+        order = (torch.arange(n, device=self.device) + self.head - n) % size
+        return {"obs": self.obs[order].cpu(), "labels": self.labels[order].cpu()}
+
+    def load_buffer(self, state: dict) -> None:
+        """Refill the buffer from ``buffer_state``'s output (its most recent ``buffer_size`` samples)."""
+        obs, labels = state["obs"][-self.cfg.buffer_size :], state["labels"][-self.cfg.buffer_size :]
+        n = obs.shape[0]
+        self.obs[:n] = obs.to(self.device)
+        self.labels[:n] = labels.to(self.device)
+        self.filled, self.head = n, n % self.cfg.buffer_size
 
 
 def bc_coefficient(cfg: DistillConfig, ppo_iteration: int) -> float:

@@ -147,16 +147,43 @@ class Runner:
         }
 
     def save(self, path: str | Path | None = None) -> Path:
-        """Write a checkpoint (rank 0 only; every rank holds the same state) and return its path."""
+        """Write a checkpoint (rank 0 only; every rank holds the same state) and return its path. While distilling
+        (and at its last iteration) every rank also writes its labelled buffer next to it, one file per rank that
+        the next save replaces (``buffer_path``; up to 236 MB at the default million samples)."""
         path = Path(path) if path is not None else self.checkpoint_dir / f"model_{self.iteration:06d}.pt"
         if self.dist.is_main:
             save_atomic(self.checkpoint(), path)
+        if self.distiller is not None and self.distiller.filled > 0 and self.iteration <= self.distill_cfg.iterations:
+            save_atomic({"iteration": self.iteration, **self.distiller.buffer_state()}, self.buffer_path(path.parent))
         return path
+
+    def buffer_path(self, folder: Path) -> Path:
+        """The distillation buffer's file of this rank in the checkpoint folder ``folder``."""
+        suffix = f"_rank{self.dist.rank}" if self.dist.enabled else ""
+        return Path(folder) / f"distill_buffer{suffix}.pt"
+
+    def _load_buffer(self, folder: Path | None) -> None:
+        """A resume's buffer: the file saved with the checkpoint, else (still distilling) a warning that it is refilled
+        from the student's rollouts alone."""
+        path = self.buffer_path(folder) if folder is not None else None
+        if path is not None and path.is_file():
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            if int(state["iteration"]) == self.iteration:
+                self.distiller.load_buffer(state)
+                return
+        if self.phase(self.iteration) == "distill":
+            self.console.print(
+                f"warning: no distillation buffer of iteration {self.iteration} beside the checkpoint; it is refilled "
+                "from the student's own rollouts, and the run is not the one it continues (docs/results.md, "
+                '"Distillation does not resume")',
+                highlight=False, soft_wrap=True,
+            )  # fmt: skip
 
     def load(self, ckpt: dict | str | Path, *, restore_rng: bool = True) -> None:
         """Restore model, optimizer, schedules, counters and (by default) the RNG states from a checkpoint;
         IncompatibleCheckpointError if it was made for another layout or network."""
         source = str(ckpt) if not isinstance(ckpt, dict) else "checkpoint"
+        folder = Path(ckpt).parent if not isinstance(ckpt, dict) else self.checkpoint_dir
         if not isinstance(ckpt, dict):
             ckpt = read_checkpoint(ckpt)
         check_compatible(ckpt, self.algo.spec, source=source)
@@ -175,6 +202,7 @@ class Runner:
         self.resumed = True
         if self.distiller is not None and "distill" in ckpt:
             self.distiller.load_state_dict(ckpt["distill"])
+            self._load_buffer(folder)
         if restore_rng:
             set_rng_state(ckpt["rng"])
 
