@@ -144,7 +144,7 @@ class Distiller:
     def buffer_state(self) -> dict:
         """The labelled buffer, oldest sample first: {obs (n, 52), labels (n, 7)} on the host. A resumed distillation
         needs it: refilled from the student's own rollouts alone, one round's fit lost the student's throw
-        (docs/results.md, "Distillation does not resume")."""
+        (docs/results.md, "Distillation does not resume without its buffer")."""
         n, size = self.filled, self.cfg.buffer_size
         order = (torch.arange(n, device=self.device) + self.head - n) % size
         return {"obs": self.obs[order].cpu(), "labels": self.labels[order].cpu()}

@@ -175,7 +175,7 @@ class Runner:
             self.console.print(
                 f"warning: no distillation buffer of iteration {self.iteration} beside the checkpoint; it is refilled "
                 "from the student's own rollouts, and the run is not the one it continues (docs/results.md, "
-                '"Distillation does not resume")',
+                '"Distillation does not resume without its buffer")',
                 highlight=False, soft_wrap=True,
             )  # fmt: skip
 
