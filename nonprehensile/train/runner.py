@@ -162,11 +162,11 @@ class Runner:
         suffix = f"_rank{self.dist.rank}" if self.dist.enabled else ""
         return Path(folder) / f"distill_buffer{suffix}.pt"
 
-    def _load_buffer(self, folder: Path | None) -> None:
+    def _load_buffer(self, folder: Path) -> None:
         """A resume's buffer: the file saved with the checkpoint, else (still distilling) a warning that it is refilled
         from the student's rollouts alone."""
-        path = self.buffer_path(folder) if folder is not None else None
-        if path is not None and path.is_file():
+        path = self.buffer_path(folder)
+        if path.is_file():
             state = torch.load(path, map_location="cpu", weights_only=True)
             if int(state["iteration"]) == self.iteration:
                 self.distiller.load_buffer(state)
