@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import warp as wp
 
@@ -179,7 +180,8 @@ class Expert:
         """Tray height at the first touch, m: C's tracker after a bounce and S keep the tray there (H holds it under the
         hover point)."""
         ref = env.release
-        self.windup = torch.tensor(ref.windup_q, device=dev, dtype=torch.float32)
+        self.windup_q = np.asarray(ref.windup_q, dtype=np.float32)
+        self.windup = torch.tensor(self.windup_q, device=dev)
         self.push_action = torch.tensor(ref.push_action, device=dev, dtype=torch.float32)
         self.push_steps = int(ref.push_steps)
         self.push_span = self.push_action * self.top * (self.push_steps * env.control_dt)
@@ -259,21 +261,7 @@ class Expert:
         path that keeps the tray level (the straight joint interpolation, each waypoint levelled by inverse kinematics
         where it puts the tray, from the waypoint before, its redundancy pulled to the straight path's joints). The
         carry pursues it from wherever the arm is (``_throw``); the elbow's swing of about 2.4 rad makes it 4–5 s."""
-        k = CARRY_WAYPOINTS
-        q0 = q[worlds]
-        span = self.windup - q0
-        up = torch.zeros_like(q0[:, :3])
-        up[:, 2] = 1.0
-        path = [q0]
-        for j in range(1, k + 1):
-            # levelled where the straight path puts the tray, from the waypoint before (no jumps), the redundancy
-            # pulled to the straight path's joints
-            straight = q0 + (j / k) * span
-            pos = self.arm.forward(straight)[2]
-            path.append(self.arm.solve_tray_pose(pos, up, path[-1], iterations=30, q_rest=straight))
-        path = torch.stack(path, dim=1)
-        path[:, 0], path[:, -1] = q0, self.windup  # both ends are level already
-        self.carry_path[worlds] = path
+        self.carry_path[worlds] = self.arm.level_path(q[worlds], self.windup_q, CARRY_WAYPOINTS)
 
     def _throw(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """TB: carry the ball to the release reference's wind-up pose along a levelled joint-space path (pursued from

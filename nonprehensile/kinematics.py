@@ -1,5 +1,6 @@
-"""The arm's kinematics in PyTorch, batched over worlds, on any device: forward kinematics of the tray frame, its
-Jacobian, and damped-least-squares inverse kinematics for a tray pose.
+"""The arm's kinematics, batched over worlds, on any device: forward kinematics of the tray frame and its Jacobian
+in PyTorch; damped-least-squares inverse kinematics for a tray pose, and a levelled joint-space path, in Warp
+kernels (``kernels/kinematics.py``: one launch per plan, where PyTorch took 150 operations per iteration).
 
 Read from the robot's MJCF (every joint turns about its local +z at its body's origin; ``assets/``), so it is the
 simulator's own chain; ``tests/test_expert.py`` compares it with MuJoCo's ``mj_jacBody``. The scripted expert
@@ -11,7 +12,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import torch
+import warp as wp
 
+from nonprehensile.kernels import kinematics as kinematics_k
 from nonprehensile.layout import NUM_JOINTS
 from nonprehensile.robots import RobotSpec
 
@@ -45,6 +48,7 @@ class ArmKinematics:
                                      dtype=dtype)  # fmt: skip
         """(8, 3, 3) each body's frame in its parent's frame (before its joint turns)."""
         self.q_limit = torch.tensor(robot.q_limit, device=self.device, dtype=dtype)
+        self._chain = None
 
     def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(joint origins (N, 7, 3), joint axes (N, 7, 3), tray position (N, 3), tray rotation (N, 3, 3)) at joint
@@ -92,21 +96,55 @@ class ArmKinematics:
         tray's own x and y: its yaw is free), the null space pulled towards the start, joints kept inside
         ``limit_fraction`` of their limits; ``q_rest``: where the null space pulls (default the start). The batched
         twin of ``throws.solve_tray_ik`` (no self-contact check)."""
-        q = q_start.to(self.dtype).clone()
-        q_rest = q.clone() if q_rest is None else q_rest.to(self.dtype)
-        q_max = limit_fraction * self.q_limit
-        eye5 = torch.eye(5, device=self.device, dtype=self.dtype)
-        eye7 = torch.eye(NUM_JOINTS, device=self.device, dtype=self.dtype)
-        for _ in range(iterations):
-            jp, jr, pos, rot = self.jacobian(q)
-            err_rot = torch.cross(rot[:, :, 2], normal, dim=-1)
-            frame = rot[:, :, :2].transpose(1, 2)  # (N, 2, 3): the tray's own x and y axes
-            jac = torch.cat((jp, frame @ jr), dim=1)
-            err = torch.cat((point - pos, (frame @ err_rot[:, :, None])[:, :, 0]), dim=1)
-            pinv = jac.transpose(1, 2) @ torch.linalg.inv(jac @ jac.transpose(1, 2) + damping * eye5)
-            dq = (pinv @ err[:, :, None])[:, :, 0]
-            dq = dq + ((eye7 - pinv @ jac) @ (0.1 * (q_rest - q))[:, :, None])[:, :, 0]
-            norm = dq.norm(dim=1, keepdim=True)
-            dq = dq * torch.clamp(max_step / norm.clamp(min=1e-9), max=1.0)
-            q = torch.maximum(torch.minimum(q + dq, q_max), -q_max)
-        return q
+        n = point.shape[0]
+        q_out = torch.empty(n, NUM_JOINTS, device=self.device, dtype=torch.float32)
+        if n:
+            start = self._f32(q_start)
+            rest = start if q_rest is None else self._f32(q_rest)
+            wp.launch(kinematics_k.solve_tray_poses, dim=n, inputs=[
+                self.chain, self._wp(point, wp.vec3), self._wp(normal, wp.vec3), self._wp(start, kinematics_k.vec7),
+                self._wp(rest, kinematics_k.vec7), iterations, limit_fraction, damping, max_step,
+                self._wp(q_out, kinematics_k.vec7)], **self._launch_args())  # fmt: skip
+        return q_out.to(self.dtype)
+
+    def level_path(
+        self, q_from: torch.Tensor, q_to: np.ndarray, waypoints: int, *, iterations: int = 30,
+        limit_fraction: float = 0.95, damping: float = 1e-3, max_step: float = 0.3,
+    ) -> torch.Tensor:  # fmt: skip
+        """(N, waypoints + 1, 7): the straight joint-space path from each row of ``q_from`` (N, 7) to ``q_to`` (7,
+        on the host: a kernel argument), each inner waypoint levelled as ``solve_tray_pose`` does it (tray normal
+        +z) where the straight path puts the tray, from the waypoint before (no jumps), its null space pulled to the
+        straight path's joints; both ends as given (level already where they are the expert's poses)."""
+        n = q_from.shape[0]
+        path = torch.empty(n, waypoints + 1, NUM_JOINTS, device=self.device, dtype=torch.float32)
+        if n:
+            to = np.asarray(q_to, dtype=np.float32)
+            wp.launch(kinematics_k.plan_level_paths, dim=n, inputs=[
+                self.chain, self._wp(q_from, kinematics_k.vec7), kinematics_k.vec7(*to), iterations, limit_fraction,
+                damping, max_step, self._wp(path, kinematics_k.vec7)], **self._launch_args())  # fmt: skip
+        return path.to(self.dtype)
+
+    # --- the Warp side: one launch per plan, iterating in registers (kernels/kinematics.py says why) -----------
+
+    @property
+    def chain(self) -> kinematics_k.Chain:
+        if self._chain is None:
+            wp.init()  # a no-op once the env has started Warp; ArmKinematics also runs alone (tests, scripts)
+            dev = wp.device_from_torch(self.device)
+            c = kinematics_k.Chain()
+            c.offset = wp.array(self.offset.to("cpu", torch.float32).numpy(), dtype=wp.vec3, device=dev)
+            c.rotation = wp.array(self.rotation.to("cpu", torch.float32).numpy(), dtype=wp.mat33, device=dev)
+            c.q_limit = wp.array(self.q_limit.to("cpu", torch.float32).numpy(), dtype=wp.float32, device=dev)
+            self._chain = c
+        return self._chain
+
+    def _f32(self, x: torch.Tensor) -> torch.Tensor:
+        return x.detach().to(self.device, torch.float32).contiguous()
+
+    def _wp(self, x: torch.Tensor, dtype) -> wp.array:
+        return wp.from_torch(self._f32(x), dtype=dtype)
+
+    def _launch_args(self) -> dict:
+        dev = wp.device_from_torch(self.device)
+        # on the stream PyTorch is ordering its work on (the env puts PyTorch on Warp's)
+        return {"device": dev, "stream": wp.stream_from_torch(self.device)} if dev.is_cuda else {"device": dev}

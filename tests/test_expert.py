@@ -41,6 +41,33 @@ def test_batched_ik_reaches_tray_poses():
     assert ((rot[:, :, 2] * normals).sum(1) > np.cos(np.radians(0.5))).all()
 
 
+def test_level_path_keeps_the_tray_level_without_jumps(device):
+    """The carry's plan (one Warp launch per plan): every inner waypoint puts the tray level where the straight
+    joint path puts it, each is the waypoint before's solve (the kernel chains them as ``solve_tray_pose`` would),
+    and the levelled waypoints follow each other in small steps."""
+    arm = ArmKinematics(IIWA7, device)
+    rng = np.random.default_rng(1)
+    q_to = np.asarray(IIWA7.home, dtype=np.float32) + np.float32(0.4)
+    q_from = torch.tensor(np.asarray(IIWA7.home) + rng.uniform(-0.3, 0.3, (5, 7)), dtype=torch.float32, device=device)
+    k = 8
+    path = arm.level_path(q_from, q_to, k)
+    assert path.shape == (5, k + 1, 7)
+    torch.testing.assert_close(path[:, 0], q_from)
+    torch.testing.assert_close(path[:, k], torch.tensor(q_to, device=device).expand(5, 7))
+    up = torch.tensor([0.0, 0.0, 1.0], device=device).expand(5, 3)
+    prev = q_from
+    for j in range(1, k):
+        straight = q_from + (j / k) * (torch.tensor(q_to, device=device) - q_from)
+        _, _, pos, rot = arm.forward(path[:, j])
+        assert float((pos - arm.forward(straight)[2]).norm(dim=1).max()) < 5e-3  # 30 damped iterations: mm
+        assert float(rot[:, 2, 2].min()) > np.cos(np.radians(0.5))
+        chained = arm.solve_tray_pose(arm.forward(straight)[2], up, prev, iterations=30, q_rest=straight)
+        torch.testing.assert_close(path[:, j], chained, atol=1e-5, rtol=0.0)
+        prev = path[:, j]
+    inner = path[:, 1:k]  # the ends here are not level, so the first and last steps turn the wrist as well
+    assert float((inner[:, 1:] - inner[:, :-1]).abs().max()) < 0.2  # no jumps: the straight path's steps are 0.1 rad
+
+
 def _episodes(start: Stage, worlds: int, episodes: int, noise: bool = False) -> dict:
     env = make_env(worlds, "cpu", EVAL_SEED_OFFSET, env_config(training_config("iiwa7"), start, noise))
     records, _ = run_episodes(env, Expert(env), episodes)

@@ -1,0 +1,182 @@
+"""Inverse kinematics of the tray frame, one thread per row: the scripted expert's plans.
+
+The expert (``nonprehensile.expert``) plans a catch pose when an episode begins and a levelled carry path when TB
+begins: damped least squares iterated 60 times, and 32 waypoints × 30 iterations. In PyTorch each iteration is
+about 150 small tensor operations, so a carry plan was 142,000 of them: on an H100 a distillation of 4096 worlds
+stepped 190 × slower than PPO, launch-bound (docs/performance.md). Here each plan is one launch that iterates in
+registers. The chain is ``nonprehensile.kinematics.ArmKinematics``'s (read from the MJCF; every joint turns about
+its local +z), whose torch ``forward``/``jacobian`` the tests compare with MuJoCo's and these kernels with.
+"""
+
+import warp as wp
+
+from .control import mat73, vec7
+
+mat57 = wp.types.matrix(shape=(5, 7), dtype=wp.float32)
+mat55 = wp.types.matrix(shape=(5, 5), dtype=wp.float32)
+vec5 = wp.types.vector(length=5, dtype=wp.float32)
+
+
+@wp.struct
+class Chain:
+    """The serial chain link1 … link7 → tray."""
+
+    offset: wp.array(dtype=wp.vec3)
+    """(8,) each body's origin in its parent's frame, m."""
+    rotation: wp.array(dtype=wp.mat33)
+    """(8,) each body's frame in its parent's frame, before its joint turns."""
+    q_limit: wp.array(dtype=wp.float32)
+    """(7,) symmetric position limit, rad."""
+
+
+@wp.func
+def _rot_z(c: float, s: float):
+    return wp.mat33(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+
+
+@wp.func
+def tray_jacobian(chain: Chain, q: vec7, normal: wp.vec3, point: wp.vec3):
+    """The 5 rows of the tray task at q: (Jacobian (5, 7), error (5,)). Rows 0–2: the tray frame's origin towards
+    ``point``; rows 3–4: its tilt about its own x and y axes towards ``normal`` (its yaw is free)."""
+    rot = wp.identity(n=3, dtype=wp.float32)
+    pos = wp.vec3(0.0)
+    origin = mat73()
+    axis = mat73()
+    for i in range(7):
+        pos = pos + rot * chain.offset[i]
+        rot = rot * chain.rotation[i]
+        origin[i] = pos
+        axis[i] = wp.vec3(rot[0, 2], rot[1, 2], rot[2, 2])
+        rot = rot * _rot_z(wp.cos(q[i]), wp.sin(q[i]))
+    pos = pos + rot * chain.offset[7]
+    rot = rot * chain.rotation[7]
+    fx = wp.vec3(rot[0, 0], rot[1, 0], rot[2, 0])
+    fy = wp.vec3(rot[0, 1], rot[1, 1], rot[2, 1])
+    fz = wp.vec3(rot[0, 2], rot[1, 2], rot[2, 2])
+    jac = mat57()
+    for i in range(7):
+        lin = wp.cross(axis[i], pos - origin[i])
+        jac[0, i] = lin[0]
+        jac[1, i] = lin[1]
+        jac[2, i] = lin[2]
+        jac[3, i] = wp.dot(fx, axis[i])
+        jac[4, i] = wp.dot(fy, axis[i])
+    tilt = wp.cross(fz, normal)
+    d = point - pos
+    err = vec5(d[0], d[1], d[2], wp.dot(fx, tilt), wp.dot(fy, tilt))
+    return jac, err
+
+
+@wp.func
+def _solve_spd5(a: mat55, b: vec5):
+    """x with a·x = b, a symmetric positive definite (Cholesky)."""
+    lo = mat55()
+    for i in range(5):
+        for j in range(i + 1):
+            acc = a[i, j]
+            for k in range(j):
+                acc -= lo[i, k] * lo[j, k]
+            if i == j:
+                lo[i, i] = wp.sqrt(wp.max(acc, 1.0e-20))
+            else:
+                lo[i, j] = acc / lo[j, j]
+    y = vec5()
+    for i in range(5):
+        acc = b[i]
+        for k in range(i):
+            acc -= lo[i, k] * y[k]
+        y[i] = acc / lo[i, i]
+    x = vec5()
+    for ii in range(5):
+        i = 4 - ii
+        acc = y[i]
+        for k in range(i + 1, 5):
+            acc -= lo[k, i] * x[k]
+        x[i] = acc / lo[i, i]
+    return x
+
+
+@wp.func
+def solve_pose(
+    chain: Chain, point: wp.vec3, normal: wp.vec3, q_start: vec7, q_rest: vec7, iterations: int,
+    limit_fraction: float, damping: float, max_step: float,
+):  # fmt: skip
+    """Damped least squares from ``q_start`` on the tray task's 5 rows, the null space pulled towards ``q_rest``:
+    dq = r + Jᵀ(JJᵀ + λI)⁻¹(e − J r) with r = 0.1 (q_rest − q), the same step as Jᵀ(JJᵀ + λI)⁻¹e + (I − J⁺J) r;
+    the step's norm at most ``max_step``; joints inside ``limit_fraction`` of their limits."""
+    q = q_start
+    for _ in range(iterations):
+        jac, err = tray_jacobian(chain, q, normal, point)
+        r = 0.1 * (q_rest - q)
+        a = jac * wp.transpose(jac)
+        for i in range(5):
+            a[i, i] = a[i, i] + damping
+        dq = r + wp.transpose(jac) * _solve_spd5(a, err - jac * r)
+        scale = wp.min(max_step / wp.max(wp.length(dq), 1.0e-9), 1.0)
+        q = q + scale * dq
+        for i in range(7):
+            lim = limit_fraction * chain.q_limit[i]
+            q[i] = wp.clamp(q[i], -lim, lim)
+    return q
+
+
+@wp.func
+def tray_position(chain: Chain, q: vec7):
+    """The tray frame's origin at q, m."""
+    rot = wp.identity(n=3, dtype=wp.float32)
+    pos = wp.vec3(0.0)
+    for i in range(7):
+        pos = pos + rot * chain.offset[i]
+        rot = rot * chain.rotation[i] * _rot_z(wp.cos(q[i]), wp.sin(q[i]))
+    return pos + rot * chain.offset[7]
+
+
+@wp.kernel(enable_backward=False)
+def solve_tray_poses(
+    # In:
+    chain: Chain,
+    point: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    q_start: wp.array(dtype=vec7),
+    q_rest: wp.array(dtype=vec7),
+    iterations: int,
+    limit_fraction: float,
+    damping: float,
+    max_step: float,
+    # Out:
+    q_out: wp.array(dtype=vec7),
+):
+    """Row i: the joint positions that put the tray at ``point[i]`` with its normal along ``normal[i]``."""
+    i = wp.tid()
+    q_out[i] = solve_pose(chain, point[i], normal[i], q_start[i], q_rest[i], iterations, limit_fraction, damping,
+                          max_step)  # fmt: skip
+
+
+@wp.kernel(enable_backward=False)
+def plan_level_paths(
+    # In:
+    chain: Chain,
+    q_from: wp.array(dtype=vec7),
+    q_to: vec7,
+    iterations: int,
+    limit_fraction: float,
+    damping: float,
+    max_step: float,
+    # Out:
+    path_out: wp.array2d(dtype=vec7),
+):
+    """Row i: the straight joint-space path from ``q_from[i]`` to ``q_to`` in ``path_out.shape[1] − 1`` steps, each
+    waypoint levelled (tray normal +z) where the straight path puts the tray, solved from the waypoint before (no
+    jumps) with the null space pulled to the straight path's joints; both ends as given."""
+    i = wp.tid()
+    k = path_out.shape[1] - 1
+    q0 = q_from[i]
+    path_out[i, 0] = q0
+    prev = q0
+    up = wp.vec3(0.0, 0.0, 1.0)
+    for j in range(1, k):
+        straight = q0 + (float(j) / float(k)) * (q_to - q0)
+        prev = solve_pose(chain, tray_position(chain, straight), up, prev, straight, iterations, limit_fraction,
+                          damping, max_step)  # fmt: skip
+        path_out[i, j] = prev
+    path_out[i, k] = q_to
