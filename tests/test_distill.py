@@ -14,7 +14,7 @@ from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (a fi
 from nonprehensile.config import ConfigError, DistillConfig, PPOConfig, RunnerConfig
 from nonprehensile.layout import OBS, Stage
 from nonprehensile.ppo import PPO
-from nonprehensile.train import Runner, read_checkpoint
+from nonprehensile.train import CheckpointError, Runner, read_checkpoint
 from nonprehensile.train import runner as runner_module
 from nonprehensile.train.distill import bc_coefficient
 
@@ -123,6 +123,17 @@ def test_a_resume_without_the_buffer_says_so(tmp_path, monkeypatch, capsys):
     again.load(result.checkpoint)
     assert again.distiller.filled == 0
     assert "no distillation buffer of iteration 4" in capsys.readouterr().out
+
+
+def test_a_damaged_buffer_is_refused_in_one_line(tmp_path, monkeypatch):
+    first = make(tmp_path, monkeypatch)
+    result = first.learn(4)
+    path = first.buffer_path(result.checkpoint.parent)
+    path.write_bytes(path.read_bytes()[:1000])  # cut short, as a full disk or a killed copy leaves it
+    again = make(tmp_path / "again", monkeypatch)
+    with pytest.raises(CheckpointError, match=r"not a readable distillation buffer .*remove it") as err:
+        again.load(result.checkpoint)
+    assert "\n" not in str(err.value)
 
 
 def test_the_buffer_keeps_its_most_recent_samples_in_a_smaller_ring(tmp_path, monkeypatch):

@@ -22,6 +22,7 @@ from nonprehensile.ppo import PPO
 from nonprehensile.train.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
+    CheckpointError,
     IncompatibleCheckpointError,
     check_compatible,
     read_checkpoint,
@@ -167,8 +168,15 @@ class Runner:
         from the student's rollouts alone."""
         path = self.buffer_path(folder)
         if path.is_file():
-            state = torch.load(path, map_location="cpu", weights_only=True)
-            if int(state["iteration"]) == self.iteration:
+            try:
+                state = torch.load(path, map_location="cpu", weights_only=True)
+                iteration = int(state["iteration"])
+            except Exception as e:  # torch.load raises many kinds for a damaged file (read_checkpoint says the same)
+                raise CheckpointError(
+                    f"{path} is not a readable distillation buffer (damaged: {type(e).__name__}); remove it to resume "
+                    "without it (the resumed distillation then refills its buffer from the student alone)"
+                ) from None
+            if iteration == self.iteration:
                 self.distiller.load_buffer(state)
                 return
         if self.phase(self.iteration) == "distill":
