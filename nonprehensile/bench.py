@@ -9,7 +9,10 @@ Every physics and env row starts from the same state (``rest_state``: arm at hom
   reset of finished worlds, observations), one graph, driven from PyTorch with zero actions;
 - ``train``: one PPO iteration as ``train`` runs it (24 steps of policy + env + episode statistics per world,
   then the update) at the given world count, from throws and curriculum starts; reported as env steps per
-  second end to end and the share of the iteration spent in the update.
+  second end to end and the share of the iteration spent in the update;
+- ``teacher``: the rollout of ``train --teacher expert`` (the scripted expert labelling and acting, then the env
+  step) at the given world count, in the training env after a warm-up: env steps per second and the expert's
+  share (its plans run once a world begins an episode or TB, so the first steps after a reset are not typical).
 Each row is a graph (CUDA, or Warp's CPU graph on the CPU) replayed ``steps`` times after a warm-up.
 """
 
@@ -152,6 +155,32 @@ def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dic
     }
 
 
+def time_teacher_steps(n: int, dev, robot: str, steps: int, warmup: int = 100) -> dict:
+    """Env steps per second of the scripted expert acting in the training env (its labels are what the
+    distillation's rollout computes each step) and the expert's share of the time, after ``warmup`` steps."""
+    import torch
+
+    from nonprehensile.config import TRAINING_MID_TASK_SHARE, training_config
+    from nonprehensile.expert import Expert
+
+    env = create_env(n, str(dev), 0, training_config(robot, mid_task_share=TRAINING_MID_TASK_SHARE))
+    expert = Expert(env)
+    obs = env.reset()
+    expert_s = total_s = 0.0
+    with torch.inference_mode():
+        for step in range(warmup + steps):
+            t0 = time.perf_counter()
+            actions = expert(obs)
+            _sync(env.device)
+            t1 = time.perf_counter()
+            obs = env.step(actions)[0]
+            _sync(env.device)
+            if step >= warmup:
+                expert_s += t1 - t0
+                total_s += time.perf_counter() - t0
+    return {"worlds": n, "steps_per_s": steps * n / total_s, "expert_share": expert_s / total_s}
+
+
 def time_deploy_cycle(cycles: int = 5000) -> dict:
     """One deployment-runner cycle (state estimation + ONNX inference) on one CPU core, of an untrained
     policy of the shipped shape (the weights do not change the time)."""
@@ -172,6 +201,7 @@ def run(
     steps: int,
     json_out: str | None,
     train_worlds: int | None = 4096,
+    teacher_worlds: int | None = 0,
 ) -> list[dict]:
     if not counts or any(n < 1 for n in counts):
         raise NonprehensileError(f"--envs needs world counts of at least 1, got {counts}")
@@ -185,16 +215,19 @@ def run(
     if train_worlds:
         rollout = rollout_bytes_per_world(PPOConfig().steps_per_env)
         check_worlds_fit(train_worlds, str(dev), extra_bytes_per_world=rollout, flag="--train-envs")
+    if teacher_worlds:
+        check_worlds_fit(teacher_worlds, str(dev), flag="--teacher-envs")
     console = Console()
     name = wp.get_device(dev).name if dev.is_cuda else "CPU"
     console.print(f"[bold]nonprehensile bench[/] on {dev} ({name}), robot {robot}, {steps} timed control steps each")
     rows = []
-    train = None
+    train = teacher = None
 
     def write_json() -> None:
         # after every row, so a run cut off by a time limit keeps what it measured
         if json_out:
-            out = {"device": str(dev), "card": name, "robot": robot, "steps": steps, "rows": rows, "train": train}
+            out = {"device": str(dev), "card": name, "robot": robot, "steps": steps, "rows": rows, "train": train,
+                   "teacher": teacher}  # fmt: skip
             with open(json_out, "w") as f:
                 json.dump(out, f, indent=2)
 
@@ -223,6 +256,13 @@ def run(
             f"training iteration at {train_worlds} worlds: {train['steps_per_s']:,.0f} env steps/s end to end, "
             f"update {100 * train['update_share']:.1f}% of the iteration "
             f"(rollout {train['rollout_s_per_iteration']:.3f} s, update {train['update_s_per_iteration']:.3f} s)"
+        )
+        write_json()
+    if teacher_worlds:
+        teacher = time_teacher_steps(teacher_worlds, dev, robot, steps)
+        console.print(
+            f"the expert acting (train --teacher expert's rollout) at {teacher_worlds} worlds: "
+            f"{teacher['steps_per_s']:,.0f} env steps/s, the expert {100 * teacher['expert_share']:.1f}% of the time"
         )
         write_json()
     return rows

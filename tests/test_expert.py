@@ -179,3 +179,13 @@ def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
     label = expert(obs)
     expert.hold_z += 0.03
     assert torch.allclose(expert(obs), label)
+
+
+def test_bench_times_the_teacher_rollout(device):
+    """``bench --teacher-envs``: the expert's rollout is timed apart from the env step (its share, not 0 or 1)."""
+    from nonprehensile.bench import time_teacher_steps
+    from nonprehensile.scene import warp_device
+
+    row = time_teacher_steps(8, warp_device(device), "iiwa7", steps=5, warmup=2)
+    assert row["worlds"] == 8 and row["steps_per_s"] > 0.0
+    assert 0.0 < row["expert_share"] < 1.0
