@@ -58,12 +58,16 @@ def bench(
     steps: int = typer.Option(200, help="Timed control steps per configuration."),
     json_out: str = typer.Option(None, "--json", help="Also write the results to this JSON file."),
     train_envs: int = typer.Option(4096, help="Worlds for the training-iteration row (0 skips it)."),
+    teacher_envs: int = typer.Option(
+        0, help="Worlds for a row of the scripted expert acting, the rollout of train --teacher expert (0 skips it)."
+    ),
     deploy: bool = typer.Option(
         False, "--deploy", help="Only time one deployment-runner cycle (estimation + ONNX) on one CPU core."
     ),
 ) -> None:
     """Steps per second on one device, as ratios inside one run: the bare physics step, + impact and
-    impedance laws, the full env step, and one PPO iteration (rollout + update); --deploy times the
+    impedance laws, the full env step, one PPO iteration (rollout + update), with --teacher-envs the scripted
+    expert's rollout of a distillation; --deploy times the
     deployment runner's cycle on one CPU core instead."""
     from nonprehensile import bench as bench_mod
 
@@ -76,7 +80,8 @@ def bench(
         counts = [int(s) for s in envs.split(",") if s.strip()]
     except ValueError:
         fail(f"--envs must be a comma-separated list of integers, got {envs!r}")
-    bench_mod.run(counts, device=device, robot=robot, steps=steps, json_out=json_out, train_worlds=train_envs)
+    bench_mod.run(counts, device=device, robot=robot, steps=steps, json_out=json_out, train_worlds=train_envs,
+                  teacher_worlds=teacher_envs)  # fmt: skip
 
 
 @command()
