@@ -128,6 +128,7 @@ class ArmKinematics:
 
     @property
     def chain(self) -> kinematics_k.Chain:
+        """The chain as the kernels take it, on this device's Warp twin (made at first use)."""
         if self._chain is None:
             wp.init()  # a no-op once the env has started Warp; ArmKinematics also runs alone (tests, scripts)
             dev = wp.device_from_torch(self.device)
