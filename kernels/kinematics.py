@@ -35,9 +35,8 @@ def _rot_z(c: float, s: float):
 
 
 @wp.func
-def tray_jacobian(chain: Chain, q: vec7, normal: wp.vec3, point: wp.vec3):
-    """The 5 rows of the tray task at q: (Jacobian (5, 7), error (5,)). Rows 0–2: the tray frame's origin towards
-    ``point``; rows 3–4: its tilt about its own x and y axes towards ``normal`` (its yaw is free)."""
+def forward(chain: Chain, q: vec7):
+    """(joint origins (7, 3), joint axes (7, 3), tray position, tray rotation) at q, base frame."""
     rot = wp.identity(n=3, dtype=wp.float32)
     pos = wp.vec3(0.0)
     origin = mat73()
@@ -48,8 +47,14 @@ def tray_jacobian(chain: Chain, q: vec7, normal: wp.vec3, point: wp.vec3):
         origin[i] = pos
         axis[i] = wp.vec3(rot[0, 2], rot[1, 2], rot[2, 2])
         rot = rot * _rot_z(wp.cos(q[i]), wp.sin(q[i]))
-    pos = pos + rot * chain.offset[7]
-    rot = rot * chain.rotation[7]
+    return origin, axis, pos + rot * chain.offset[7], rot * chain.rotation[7]
+
+
+@wp.func
+def tray_jacobian(chain: Chain, q: vec7, normal: wp.vec3, point: wp.vec3):
+    """The 5 rows of the tray task at q: (Jacobian (5, 7), error (5,)). Rows 0–2: the tray frame's origin towards
+    ``point``; rows 3–4: its tilt about its own x and y axes towards ``normal`` (its yaw is free)."""
+    origin, axis, pos, rot = forward(chain, q)
     fx = wp.vec3(rot[0, 0], rot[1, 0], rot[2, 0])
     fy = wp.vec3(rot[0, 1], rot[1, 1], rot[2, 1])
     fz = wp.vec3(rot[0, 2], rot[1, 2], rot[2, 2])
@@ -120,17 +125,6 @@ def solve_pose(
     return q
 
 
-@wp.func
-def tray_position(chain: Chain, q: vec7):
-    """The tray frame's origin at q, m."""
-    rot = wp.identity(n=3, dtype=wp.float32)
-    pos = wp.vec3(0.0)
-    for i in range(7):
-        pos = pos + rot * chain.offset[i]
-        rot = rot * chain.rotation[i] * _rot_z(wp.cos(q[i]), wp.sin(q[i]))
-    return pos + rot * chain.offset[7]
-
-
 @wp.kernel(enable_backward=False)
 def solve_tray_poses(
     # In:
@@ -176,7 +170,7 @@ def plan_level_paths(
     up = wp.vec3(0.0, 0.0, 1.0)
     for j in range(1, k):
         straight = q0 + (float(j) / float(k)) * (q_to - q0)
-        prev = solve_pose(chain, tray_position(chain, straight), up, prev, straight, iterations, limit_fraction,
-                          damping, max_step)  # fmt: skip
+        origin, axis, pos, rot = forward(chain, straight)  # where the straight path puts the tray
+        prev = solve_pose(chain, pos, up, prev, straight, iterations, limit_fraction, damping, max_step)
         path_out[i, j] = prev
     path_out[i, k] = q_to

@@ -104,7 +104,7 @@ class ArmKinematics:
             wp.launch(kinematics_k.solve_tray_poses, dim=n, inputs=[
                 self.chain, self._wp(point, wp.vec3), self._wp(normal, wp.vec3), self._wp(start, kinematics_k.vec7),
                 self._wp(rest, kinematics_k.vec7), iterations, limit_fraction, damping, max_step,
-                self._wp(q_out, kinematics_k.vec7)], **self._launch_args())  # fmt: skip
+                wp.from_torch(q_out, dtype=kinematics_k.vec7)], **self._launch_args())  # fmt: skip
         return q_out.to(self.dtype)
 
     def level_path(
@@ -121,7 +121,7 @@ class ArmKinematics:
             to = np.asarray(q_to, dtype=np.float32)
             wp.launch(kinematics_k.plan_level_paths, dim=n, inputs=[
                 self.chain, self._wp(q_from, kinematics_k.vec7), kinematics_k.vec7(*to), iterations, limit_fraction,
-                damping, max_step, self._wp(path, kinematics_k.vec7)], **self._launch_args())  # fmt: skip
+                damping, max_step, wp.from_torch(path, dtype=kinematics_k.vec7)], **self._launch_args())  # fmt: skip
         return path.to(self.dtype)
 
     # --- the Warp side: one launch per plan, iterating in registers (kernels/kinematics.py says why) -----------
