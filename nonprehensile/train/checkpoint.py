@@ -100,15 +100,20 @@ def read_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch.load raises many kinds (pickle, zip, EOF, runtime) for a damaged file
-        # the kind of failure only: PyTorch's messages run to paragraphs (weights-only unpickling advice)
-        raise CheckpointError(
-            f"{path} is not a readable checkpoint (damaged or not ours: {type(e).__name__})"
-        ) from None
+    ckpt = load_file(path, "checkpoint")
     check_compatible(ckpt, source=str(path))
     return ckpt
+
+
+def load_file(path: str | Path, what: str, hint: str = ""):
+    """What ``torch.save`` wrote to ``path``, on the CPU; for a file torch cannot read, CheckpointError in one line:
+    ``what`` the file should have been, and ``hint`` after it."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch.load raises many kinds (pickle, zip, EOF, runtime) for a damaged file
+        # the kind of failure only: PyTorch's messages run to paragraphs (weights-only unpickling advice)
+        kind = type(e).__name__
+        raise CheckpointError(f"{path} is not a readable {what} (damaged or not ours: {kind}){hint}") from None
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> StageMLP:

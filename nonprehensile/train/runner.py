@@ -25,6 +25,7 @@ from nonprehensile.train.checkpoint import (
     CheckpointError,
     IncompatibleCheckpointError,
     check_compatible,
+    load_file,
     read_checkpoint,
     rng_state,
     save_atomic,
@@ -168,15 +169,11 @@ class Runner:
         from the student's rollouts alone."""
         path = self.buffer_path(folder)
         if path.is_file():
-            try:
-                state = torch.load(path, map_location="cpu", weights_only=True)
-                iteration = int(state["iteration"])
-            except Exception as e:  # torch.load raises many kinds for a damaged file (read_checkpoint says the same)
-                raise CheckpointError(
-                    f"{path} is not a readable distillation buffer (damaged: {type(e).__name__}); remove it to resume "
-                    "without it (the resumed distillation then refills its buffer from the student alone)"
-                ) from None
-            if iteration == self.iteration:
+            hint = "; remove it to resume without it (the distillation then refills its buffer from the student alone)"
+            state = load_file(path, "distillation buffer", hint)
+            if not isinstance(state, dict) or "iteration" not in state:
+                raise CheckpointError(f"{path} is not a readable distillation buffer (no iteration in it){hint}")
+            if int(state["iteration"]) == self.iteration:
                 self.distiller.load_buffer(state)
                 return
         if self.phase(self.iteration) == "distill":
