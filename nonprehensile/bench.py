@@ -109,17 +109,23 @@ def _sync(device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _training_env(n: int, dev, robot: str):
+    """The env ``train`` steps: the training config, with its share of curriculum starts."""
+    from nonprehensile.config import TRAINING_MID_TASK_SHARE, training_config
+
+    return create_env(n, str(dev), 0, training_config(robot, mid_task_share=TRAINING_MID_TASK_SHARE))
+
+
 def time_training_iteration(n: int, dev, robot: str, iterations: int = 3) -> dict:
     """Env steps per second of whole PPO iterations as ``train`` runs them (training env with its curriculum;
     rollout with the runner's per-step episode statistics, then the update and the per-iteration read-out) and the
     update's share of the time."""
     import torch
 
-    from nonprehensile.config import TRAINING_MID_TASK_SHARE, PPOConfig, training_config
     from nonprehensile.ppo import PPO
     from nonprehensile.train.logger import EnvCounters, EpisodeStats
 
-    env = create_env(n, str(dev), 0, training_config(robot, mid_task_share=TRAINING_MID_TASK_SHARE))
+    env = _training_env(n, dev, robot)
     cfg = PPOConfig()
     algo = PPO(cfg, n, env.device)
     episode = EpisodeStats(n, env.device, getattr(env, "info_vector_names", None))
@@ -160,10 +166,9 @@ def time_teacher_steps(n: int, dev, robot: str, steps: int, warmup: int = 100) -
     distillation's rollout computes each step) and the expert's share of the time, after ``warmup`` steps."""
     import torch
 
-    from nonprehensile.config import TRAINING_MID_TASK_SHARE, training_config
     from nonprehensile.expert import Expert
 
-    env = create_env(n, str(dev), 0, training_config(robot, mid_task_share=TRAINING_MID_TASK_SHARE))
+    env = _training_env(n, dev, robot)
     expert = Expert(env)
     obs = env.reset()
     expert_s = total_s = 0.0
