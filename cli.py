@@ -122,9 +122,10 @@ def train(
     ),
     teacher: str = typer.Option(
         None,
-        help="Distil a scripted teacher into the policy first (expert: the scripted expert of all six stages, with the "
-        "true state), then fine-tune with PPO from it (the critic warmed up, a behaviour-cloning term annealed); "
-        "--set distill.… tunes it. Without it: pure PPO, the paper's method.",
+        help="Distil a teacher into the policy first, then fine-tune with PPO from it (the critic warmed up, a "
+        "behaviour-cloning term annealed): expert (the scripted expert of all six stages, with the true state) or "
+        "students, comma-separated checkpoints or runs whose actors' mean action teaches (e.g. students of "
+        "--teacher expert of several seeds); --set distill.… tunes it. Without it: pure PPO, the paper's method.",
     ),
     gpus: int = typer.Option(
         None,
@@ -251,7 +252,11 @@ def play(
 
 @command(name="eval")
 def eval_(
-    checkpoint: str = typer.Option(None, help=_CHECKPOINT_HELP),
+    checkpoint: str = typer.Option(
+        None,
+        help=_CHECKPOINT_HELP + " Several, comma-separated: the mean of their actors, a teacher of train "
+        "--teacher (not with --deploy-sim).",
+    ),
     policy: str = typer.Option(
         "checkpoint",
         help="checkpoint (the trained policy of --checkpoint), expert (the scripted expert of all six stages) or "
@@ -291,6 +296,8 @@ def eval_(
     from nonprehensile.config import SensingConfig
 
     if deploy_sim:
+        if checkpoint and "," in checkpoint:
+            fail("--deploy-sim runs one checkpoint (its exported network), not the mean of several")
         if set_:
             fail("--set is not taken with --deploy-sim (it runs the deployment runner's own env)")
         sensing = SensingConfig(tracker_rate_hz=tracker_rate, tracker_noise_m=tracker_noise,

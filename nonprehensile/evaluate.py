@@ -63,7 +63,8 @@ from nonprehensile.inputs import (
 )
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import LAYOUT_VERSION, NUM_STAGES, STAGE_LABELS, Stage
-from nonprehensile.train.checkpoint import load_policy, read_checkpoint
+from nonprehensile.train.checkpoint import checkpoint_robot, load_policy, read_checkpoint
+from nonprehensile.train.distill import StudentEnsemble, describe_teacher
 
 POLICIES = ("checkpoint", "expert", "scripted")
 """``--policy``: a checkpoint's deterministic actor, the scripted expert of all six stages (``nonprehensile.expert``)
@@ -360,11 +361,15 @@ def evaluate(
         raise EvalError(f"--policy {policy!r}: use {' or '.join(POLICIES)}")
     if policy != "checkpoint" and checkpoint is not None:
         raise EvalError(f"--policy {policy} takes no --checkpoint")
+    students = []  # --checkpoint A,B,…: the mean of their actors, a teacher of train --teacher A,B,…
     if policy == "checkpoint":
-        path = resolve_checkpoint(checkpoint)
+        path, *students = [resolve_checkpoint(c) for c in (str(checkpoint).split(",") if checkpoint else [None])]
         ckpt = read_checkpoint(path)
         cfg = config if config is not None else checkpoint_env_config(ckpt, stage, noise, str(path))
         layout = ckpt["layout_version"]
+        for other in students:
+            if checkpoint_robot(read_checkpoint(other)) != checkpoint_robot(ckpt):
+                raise EvalError(f"--checkpoint {other}: trained on another robot than {path}")
     else:
         from nonprehensile.config import training_config
 
@@ -373,7 +378,11 @@ def evaluate(
     cfg = with_env_overrides(cfg, overrides)
     robot = cfg.sim.robot
     device = resolve_device(device)
-    actor = load_policy(path, device) if path is not None else None
+    actor = None
+    if students:
+        actor = StudentEnsemble.from_files([path, *students], device)
+    elif path is not None:
+        actor = load_policy(path, device)
     num_envs = min(envs or default_envs(device, EVAL_GPU_ENVS), episodes)
 
     from nonprehensile.env import make_env
@@ -391,7 +400,7 @@ def evaluate(
     records, steps = run_episodes(env, actor, episodes, progress=console)
     wall = time.perf_counter() - t0
     result = {
-        "checkpoint": str(path) if path is not None else None,
+        "checkpoint": ",".join(str(p) for p in [path, *students]) if path is not None else None,
         "policy": policy,
         "robot": robot,
         "layout_version": layout,
@@ -418,7 +427,10 @@ def print_report(r: dict, console: Console) -> None:
     start = r.get("start_stage", "C")
     start = "from a throw" if start == "C" else f"from {start} starts"
     noise = ", noise on" if r.get("noise") else ""
-    who = Path(r["checkpoint"]).name if r.get("checkpoint") else f"the {r.get('policy', 'checkpoint')} policy"
+    names = [Path(c).name for c in (r.get("checkpoint") or "").split(",") if c]
+    who = f"the {r.get('policy', 'checkpoint')} policy" if not names else names[0]
+    if len(names) > 1:
+        who = f"the mean of {len(names)} checkpoints' actors"
     title = f"{r['episodes']} episodes {start} of {who} ({r['robot']}, {r['worlds']} worlds{noise})"
     table = Table(title=title, title_justify="left")
     table.add_column("stage reached")
@@ -434,7 +446,9 @@ def print_report(r: dict, console: Console) -> None:
     trained = r.get("trained")
     if trained:  # the shipped policy says how it was made
         teacher = trained.get("teacher")
-        distilled = f" ({trained['distill_iterations']} of them distilling the {teacher})" if teacher else ""
+        distilled = ""
+        if teacher:
+            distilled = f" ({trained['distill_iterations']} of them distilling {describe_teacher(teacher)})"
         console.print(
             f"trained: {trained['iterations']} iterations{distilled}, {trained['env_steps']:,} env steps, "
             f"{trained['wall_time_s'] / 60:.0f} min on {trained['machine']}"

@@ -286,3 +286,27 @@ def test_eval_results_are_never_lost(checkpoint, tmp_path, monkeypatch):
     r = json.loads(Path(spare).read_text())
     assert r["episodes"] == 2 and r["checkpoint"] == str(checkpoint)
     Path(spare).unlink()
+
+
+def test_several_checkpoints_are_evaluated_as_the_mean_of_their_actors(checkpoint, tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluate, "env_config", lambda robot, *_: short_config(30))
+    other = make_checkpoint(tmp_path / "other" / "model_000000.pt")
+    ckpt = torch.load(other, map_location="cpu", weights_only=True)
+    ckpt["model"] = {k: v + 0.1 * torch.randn_like(v) for k, v in ckpt["model"].items()}  # another student
+    torch.save(ckpt, other)
+    acted = []
+    run = evaluate.run_episodes
+    monkeypatch.setattr(
+        evaluate, "run_episodes", lambda env, actor, *a, **kw: acted.append(actor) or run(env, actor, *a, **kw)
+    )
+    out = tmp_path / "eval.json"
+    args = ("--episodes", "2", "--envs", "2", "--device", "cpu", "--json", str(out))
+    result = invoke("eval", "--checkpoint", f"{checkpoint},{other}", *args)
+    assert result.exit_code == 0, result.output
+    assert "the mean of 2 checkpoints'" in result.output
+    assert json.loads(out.read_text())["checkpoint"] == f"{checkpoint},{other}"
+    obs = torch.randn(8, 52)
+    one, two = (evaluate.load_policy(p) for p in (checkpoint, other))
+    torch.testing.assert_close(acted[0](obs), (one(obs) + two(obs)) / 2)
+    assert not torch.allclose(one(obs), two(obs))
+    assert_one_line_error(invoke("eval", "--checkpoint", f"{checkpoint},{other}", "--deploy-sim"), "one checkpoint")

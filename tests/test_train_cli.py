@@ -433,3 +433,34 @@ def test_a_resumed_teacher_run_prints_and_records_its_distillation_changes(tmp_p
     assert "distill.bc_coef 1.0 → 5.0" in result.output, result.output
     changes = json.loads((tmp_path / "t" / "config.json").read_text())["resumed"][0]["changes"]
     assert changes["distill.bc_coef"] == {"from": 1.0, "to": 5.0}
+
+
+def test_students_teach_by_the_mean_of_their_actors_and_a_resume_checks_they_are_the_same(tmp_path, toy_env):
+    common = ("--device", "cpu", "--log-dir", str(tmp_path), "--envs", "8")
+    small = ("--set", "distill.iterations=1", "--set", "distill.updates_per_round=2")
+    for seed, name in ((1, "a"), (2, "b")):
+        assert invoke(*common, "--run-name", name, "--iterations", "1", "--seed", str(seed)).exit_code == 0
+    result = invoke(*common, "--run-name", "s", "--teacher", "a,b", "--iterations", "1", *small)
+    assert result.exit_code == 0, result.output
+    files = [tmp_path / name / "checkpoints" / "model_000001.pt" for name in ("a", "b")]
+    record = train.read_checkpoint(tmp_path / "s" / "checkpoints" / "model_000001.pt")["distill"]
+    assert record["teacher"] == ",".join(str(f.resolve()) for f in files)
+    assert len(set(record["teacher_sha256"])) == 2  # two different students, each file's own hash
+
+    teacher = runner_module.make_teacher(record["teacher"], ToyReachEnv(4))
+    obs = torch.randn(16, 52)
+    actors = [train.load_policy(f) for f in files]
+    torch.testing.assert_close(teacher(obs), (actors[0](obs) + actors[1](obs)) / 2)
+    assert not torch.allclose(actors[0](obs), actors[1](obs))
+
+    moved = tmp_path / "a.pt"
+    files[0].rename(moved)
+    gone = invoke(*common, "--resume", "s", "--iterations", "2")
+    assert_one_line_error(gone, "no such checkpoint", "--teacher may name its students' files where they are now")
+    there = invoke(*common, "--resume", "s", "--iterations", "2", "--teacher", f"{moved},b")
+    assert there.exit_code == 0, there.output
+    files[1].write_bytes(moved.read_bytes())  # b's file now holds another student
+    other = invoke(*common, "--resume", "s", "--iterations", "3", "--teacher", f"{moved},b")
+    assert_one_line_error(other, "not the students the run learnt from")
+    assert_one_line_error(invoke(*common, "--run-name", "x", "--teacher", "nosuch"), "--teacher 'nosuch'")
+    assert_one_line_error(invoke(*common, "--run-name", "y", "--teacher", "a,"), "an empty name")

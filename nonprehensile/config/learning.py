@@ -100,10 +100,10 @@ class PPOConfig(Checked):
 
 @dataclass(frozen=True, kw_only=True)
 class DistillConfig(Checked):
-    """``train --teacher expert``: DAgger distillation of the scripted expert into the actor (the student acts, the
-    teacher labels every step, the actor's mean regresses on the labels), then PPO kickstarted from the student: the
-    critic learns first with the actor held, the action std starts low, and a behaviour-cloning term on the
-    teacher's labels is annealed away (nonprehensile/train/distill.py)."""
+    """``train --teacher``: DAgger distillation of the scripted expert (or of students) into the actor (the student
+    acts, the teacher labels every step, the actor's mean regresses on the labels), then PPO kickstarted from the
+    student: the critic learns first with the actor held, the action std starts low, and a behaviour-cloning term on
+    the teacher's labels is annealed away (nonprehensile/train/distill.py)."""
 
     iterations: int = 256
     """Iterations of distillation (each one rollout of ``ppo.steps_per_env`` steps); PPO takes over after them."""
@@ -167,7 +167,8 @@ class DistillConfig(Checked):
 
 
 TEACHERS = ("expert",)
-"""What ``train --teacher`` takes: the scripted expert of all six stages (``nonprehensile.expert``)."""
+"""The scripted teachers ``train --teacher`` takes: the expert of all six stages (``nonprehensile.expert``); anything
+else it takes as student checkpoints (``distill.StudentEnsemble``)."""
 
 
 @dataclass(frozen=True, kw_only=True)

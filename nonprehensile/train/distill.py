@@ -1,5 +1,6 @@
-"""``train --teacher expert``: DAgger distillation of a scripted teacher into the paper's actor, and the teacher's
-labels for the behaviour-cloning term that kickstarts PPO after it.
+"""``train --teacher``: DAgger distillation of a teacher into the paper's actor, and the teacher's labels for the
+behaviour-cloning term that kickstarts PPO after it. The teacher is the scripted expert (``--teacher expert``, with
+the true state) or an ensemble of students distilled from it (``--teacher CKPT,CKPT,…``: ``StudentEnsemble``).
 
 DAgger in rounds (Ross et al. 2011, as the probe of ``shared/reference/feasibility.md`` section 6 ran it): in each
 round of ``DistillConfig.round_iterations`` iterations every world executes, step by step, the teacher's action with
@@ -7,7 +8,7 @@ probability β and the student's mean otherwise (β halves each round and is 0 f
 labels every observation the student sees; the labelled observations are aggregated in a buffer (the most recent
 ``buffer_size``, on the env's device), and at the round's end the actor's mean (the Softsign head of Table II)
 regresses on all of it by mean squared error, ``updates_per_round`` Adam steps with the learning rate falling by a
-cosine, each sample weighted by its stage's ``stage_weights``. The student sees only the 52 observations; the teacher
+cosine, each sample weighted by its stage's ``stage_weights``. The student sees only the 52 observations; the expert
 reads the true state. Plain cloning (β = 1 throughout) fails: the student's errors compound where the teacher never
 went. rsl_rl's ``Distillation`` instead takes a few gradient steps after every rollout at a constant rate; here that
 left the student too imprecise to hold the ball (docs/results.md, "Distillation: session 7's policy").
@@ -15,7 +16,9 @@ left the student too imprecise to hold the ball (docs/results.md, "Distillation:
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
 
 import torch
 
@@ -28,12 +31,46 @@ PHASES = ("distill", "critic", "ppo")
 
 
 def make_teacher(name: str, env):
-    """The teacher ``name`` on ``env`` (``config.TEACHERS``)."""
+    """The teacher ``name`` on ``env``: ``"expert"`` (``config.TEACHERS``), or a comma-separated list of student
+    checkpoint files (``launch.resolve_teacher`` has checked them): their ``StudentEnsemble``."""
     if name == "expert":
         from nonprehensile.expert import Expert
 
         return Expert(env)
-    raise ValueError(f"unknown teacher {name!r}")
+    return StudentEnsemble.from_files(name.split(","), env.device)
+
+
+def describe_teacher(teacher: str) -> str:
+    """A run's recorded teacher in words."""
+    return "the scripted expert" if teacher == "expert" else f"the mean of {len(teacher.split(','))} students"
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+class StudentEnsemble(torch.nn.Module):
+    """A teacher made of students: the mean of their actors' mean actions. Students of one command differ with the
+    seed (49-75 % success from throws on validation, seeds 1-9), and their mean did better than the best of them
+    (82 %, the expert's level; docs/results.md, "A teacher made of students"). Its labels are a function of the
+    observation alone, which the paper's network clones more closely than the expert's, whose catch and push depend
+    on what the student cannot observe."""
+
+    def __init__(self, actors: list[torch.nn.Module], sha256: list[str] | None = None):
+        super().__init__()
+        self.actors = torch.nn.ModuleList(actors)
+        self.sha256 = list(sha256 or [])
+        """The checkpoint files' hashes, in the run's record: a resume refuses a teacher whose files changed."""
+
+    @classmethod
+    def from_files(cls, paths: list[str | Path], device) -> StudentEnsemble:
+        from nonprehensile.train.checkpoint import load_policy
+
+        return cls([load_policy(p, device) for p in paths], [file_sha256(p) for p in paths])
+
+    @torch.inference_mode()
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.stack([actor(obs) for actor in self.actors]).mean(0)
 
 
 class Distiller:

@@ -53,6 +53,7 @@ from nonprehensile.train.checkpoint import (
     trained_env_config,
     write_json_atomic,
 )
+from nonprehensile.train.distill import file_sha256
 from nonprehensile.train.lock import RunFolderBusyError, RunLock
 from nonprehensile.train.runner import Runner, TrainResult
 from nonprehensile.train.signals import sigterm_interrupts
@@ -73,18 +74,45 @@ def create_env(num_envs: int, device: str, seed: int, cfg: EnvConfig):
     return make_env(num_envs, device, seed, cfg)
 
 
-def resolve_resume(resume: str, log_root: str | Path) -> Path:
+def resolve_resume(resume: str, log_root: str | Path, flag: str = "--resume") -> Path:
     """``--resume``: a checkpoint file, a run folder, or the name of a run in ``log_root``; the checkpoint path."""
     p = Path(resume)
     if p.is_file():
         return p
     run_dir = p if p.is_dir() else Path(log_root) / resume
     if not run_dir.is_dir():
-        raise TrainSetupError(f"--resume {resume!r}: no such checkpoint, run folder, or run in {Path(log_root)}/")
+        raise TrainSetupError(f"{flag} {resume!r}: no such checkpoint, run folder, or run in {Path(log_root)}/")
     ckpt = latest_checkpoint(run_dir)
     if ckpt is None:
-        raise TrainSetupError(f"--resume {resume!r}: {run_dir} holds no checkpoint (checkpoints/model_*.pt)")
+        raise TrainSetupError(f"{flag} {resume!r}: {run_dir} holds no checkpoint (checkpoints/model_*.pt)")
     return ckpt
+
+
+def resolve_teacher(teacher: str, log_root: str | Path, robot: str, recorded_sha256: list[str] | None = None) -> str:
+    """``--teacher``: ``expert``, or students whose mean action teaches (``distill.StudentEnsemble``), given as
+    comma-separated checkpoint files, run folders or run names in ``log_root``; returns the teacher as the run
+    records it (the students' checkpoint files, absolute). Every student must be a checkpoint of this code's
+    observation layout and network trained for ``robot``; a resumed run's students (``recorded_sha256``) must be the
+    files it learnt from."""
+    if teacher in TEACHERS:
+        return teacher
+    items = [item.strip() for item in teacher.split(",")]
+    if not all(items):
+        raise TrainSetupError(f"--teacher {teacher!r}: an empty name in the list of students")
+    paths = []
+    for item in items:
+        path = resolve_resume(item, log_root, "--teacher")
+        ckpt = read_checkpoint(path)
+        check_compatible(ckpt, source=str(path))
+        if checkpoint_robot(ckpt) != robot:
+            trained = checkpoint_robot(ckpt)
+            raise TrainSetupError(f"--teacher {item!r}: {path} was trained on the {trained}, not the {robot}")
+        paths.append(path.resolve())
+    if recorded_sha256 is not None and [file_sha256(p) for p in paths] != list(recorded_sha256):
+        raise TrainSetupError(
+            f"--teacher {teacher}: not the students the run learnt from (their SHA-256 differs from the run's record)"
+        )
+    return ",".join(str(p) for p in paths)
 
 
 # The legacy global NumPy generator is saved and restored on purpose: it is the one that code without a
@@ -307,14 +335,24 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
         seed = seed if seed is not None else int(run.get("seed", 1))
         envs = envs if envs is not None else (int(run["num_envs"]) if run.get("num_envs") else None)
         trained_teacher = (ckpt.get("distill") or {}).get("teacher")
-        if teacher is not None and teacher != trained_teacher:
+        students = trained_teacher not in (None, *TEACHERS)
+        if teacher is not None and teacher != trained_teacher and not (students and teacher not in TEACHERS):
             was = f"with the teacher {trained_teacher}" if trained_teacher else "without a teacher (pure PPO)"
             raise TrainSetupError(f"--teacher {teacher}: {ckpt_path} was trained {was}, and a resumed run keeps it")
-        teacher = trained_teacher
+        # students may be named where they are now (e.g. the shipped policy's, in docs/checkpoints/teachers/): the
+        # run's record of their hashes decides whether they are the same ones
+        teacher = teacher or trained_teacher
+        if students:
+            recorded = ckpt["distill"].get("teacher_sha256")
+            try:
+                teacher = resolve_teacher(teacher, log_root, robot, recorded)
+            except (TrainSetupError, CheckpointError) as e:
+                hint = f"the teacher of {ckpt_path}; --teacher may name its students' files where they are now"
+                raise TrainSetupError(f"{e} ({hint})") from None
     else:
         done_iterations, target = 0, iterations
-    if teacher is not None and teacher not in TEACHERS:
-        raise TrainSetupError(f"--teacher {teacher!r}: use {' or '.join(TEACHERS)}")
+    if teacher is not None and ckpt is None:
+        teacher = resolve_teacher(teacher, log_root, robot or "iiwa7")
     try:
         sets = parse_overrides(overrides, ("ppo", "runner", "env", "distill"))
         if sets.get("distill") and teacher is None:

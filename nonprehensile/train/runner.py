@@ -31,7 +31,7 @@ from nonprehensile.train.checkpoint import (
     save_atomic,
     set_rng_state,
 )
-from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient, make_teacher
+from nonprehensile.train.distill import PHASES, Distiller, StudentEnsemble, bc_coefficient, make_teacher
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
@@ -135,6 +135,7 @@ class Runner:
                 {
                     "distill": {
                         "teacher": self.teacher,
+                        **self._teacher_files(),
                         "config": asdict(self.distill_cfg),
                         **self.distiller.state_dict(),
                     }
@@ -147,6 +148,11 @@ class Runner:
             "saved_at": datetime.now().isoformat(timespec="seconds"),
             "nonprehensile_version": __version__,
         }
+
+    def _teacher_files(self) -> dict:
+        """A student ensemble's file hashes for the checkpoint's record (the scripted expert has none)."""
+        teacher = self.distiller.teacher
+        return {"teacher_sha256": teacher.sha256} if isinstance(teacher, StudentEnsemble) else {}
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write a checkpoint (rank 0 only; every rank holds the same state) and return its path. While distilling
