@@ -2,8 +2,9 @@
 is left out) and ``assets/policy.json`` (how it was trained and what it achieves).
 
 The checkpoint is copied whole (resume works from it) with a ``record``: the run's command and commit, teacher,
-iterations, env steps, wall time and machine; the JSON holds that record, the env config it was trained with and the
-eval JSONs given (``nonprehensile eval --json``), by name.
+iterations, env steps, wall time and machine; a teacher of students in this checkout is named from its root
+(``docs/checkpoints/teachers/…``, where a resume from a clone's root finds them). The JSON holds that record, the
+env config it was trained with and the eval JSONs given (``nonprehensile eval --json``), by name.
 
     python examples/ship_policy.py runs/distill4/checkpoints/model_000256.pt --wall-time 1234 \\
         --machine "2-core CPU" --eval throws=docs/evals/policy_C.json --eval S=docs/evals/policy_S.json
@@ -20,6 +21,11 @@ from nonprehensile.train.checkpoint import read_checkpoint, save_atomic, write_j
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
 
+def _from_root(path: str) -> str:
+    p = Path(path)
+    return str(p.relative_to(ASSETS.parent)) if p.is_relative_to(ASSETS.parent) else path
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
@@ -34,11 +40,16 @@ def main() -> None:
     config_json = Path(args.checkpoint).resolve().parent.parent / "config.json"
     started = json.loads(config_json.read_text())["run"] if config_json.is_file() else {}
     argv = started.get("command")
+    teacher = distill.get("teacher")
+    if teacher not in (None, "expert"):  # students in this checkout are named from its root, as a clone has them
+        teacher = ",".join(_from_root(p) for p in teacher.split(","))
+        ckpt["distill"] = {**distill, "teacher": teacher}
     record = {
         "source": f"{run.get('name')}/checkpoints/{Path(args.checkpoint).name}",
         "command": " ".join(["nonprehensile", *argv[1:]]) if argv else None,
         "commit": started.get("commit"),  # the code the run started with (runs before session 11 did not record it)
-        "teacher": distill.get("teacher"),
+        "teacher": teacher,
+        "teacher_sha256": distill.get("teacher_sha256"),  # students: their files' hashes (a resume checks them)
         "distill_iterations": (distill.get("config") or {}).get("iterations"),
         "iterations": ckpt["iteration"],
         "env_steps": ckpt["env_steps"],

@@ -15,6 +15,7 @@ from test_export import invoke
 from nonprehensile import evaluate, inputs
 from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint
+from nonprehensile.train.distill import file_sha256
 
 SHIPPED = inputs.shipped_policy()
 pytestmark = pytest.mark.skipif(SHIPPED is None, reason="no policy ships with this install")
@@ -34,6 +35,22 @@ def test_the_shipped_policy_loads_and_says_how_it_was_made():
     assert info["record"] == json.loads(json.dumps(record))  # the JSON says what the checkpoint says
     throws = info["eval"]["throws"]
     assert throws["episodes"] >= 1000 and throws["start_stage"] == "C" and not throws["noise"]
+
+
+def test_the_shipped_policys_teacher_is_in_the_repository():
+    """A policy taught by students names their files from the checkout's root, as it was shipped; they are there, the
+    same files (the hashes a resume checks), and the run's record agrees."""
+    ckpt = read_checkpoint(SHIPPED)
+    teacher = ckpt["record"]["teacher"]
+    if teacher == "expert":
+        pytest.skip("the shipped policy was taught by the scripted expert")
+    root = Path(__file__).resolve().parent.parent
+    paths = [root / p for p in teacher.split(",")]
+    assert (
+        ckpt["distill"]["teacher"] == teacher and ckpt["distill"]["teacher_sha256"] == ckpt["record"]["teacher_sha256"]
+    )
+    assert [file_sha256(p) for p in paths] == ckpt["record"]["teacher_sha256"]
+    assert len(paths) >= 2 and all(read_checkpoint(p)["layout_version"] == LAYOUT_VERSION for p in paths)
 
 
 def test_eval_reports_how_the_policy_was_trained():

@@ -51,10 +51,10 @@ def file_sha256(path: str | Path) -> str:
 
 class StudentEnsemble(torch.nn.Module):
     """A teacher made of students: the mean of their actors' mean actions. Students of one command differ with the
-    seed (49-75 % success from throws on validation, seeds 1-9), and their mean did better than the best of them
-    (82 %, the expert's level; docs/results.md, "A teacher made of students"). Its labels are a function of the
-    observation alone, which the paper's network clones more closely than the expert's, whose catch and push depend
-    on what the student cannot observe."""
+    seed (49-75 % success from the validation throws, seeds 1-9), and the mean of three of them did better than the
+    best (81 %, the expert's level), its students 71-79 % (docs/results.md, "A teacher made of students"). Its labels
+    are a function of the observation alone, which the paper's network clones more closely than the expert's, whose
+    catch and push depend on what the student cannot observe."""
 
     def __init__(self, actors: list[torch.nn.Module], sha256: list[str] | None = None):
         super().__init__()
