@@ -115,6 +115,24 @@ def resolve_teacher(teacher: str, log_root: str | Path, robot: str, recorded_sha
     return ",".join(str(p) for p in paths)
 
 
+def _resumed_teacher(teacher: str | None, ckpt: dict, ckpt_path: Path, log_root: Path, robot: str) -> str | None:
+    """A resumed run's teacher: its own (``--teacher`` may only name the same one). Students may be named where they
+    are now (e.g. the shipped policy's, in docs/checkpoints/teachers/): the run's record of their hashes decides
+    whether they are the same ones."""
+    trained = (ckpt.get("distill") or {}).get("teacher")
+    students = trained not in (None, *TEACHERS)
+    if teacher is not None and teacher != trained and not (students and teacher not in TEACHERS):
+        was = f"with the teacher {trained}" if trained else "without a teacher (pure PPO)"
+        raise TrainSetupError(f"--teacher {teacher}: {ckpt_path} was trained {was}, and a resumed run keeps it")
+    if not students:
+        return trained
+    try:
+        return resolve_teacher(teacher or trained, log_root, robot, ckpt["distill"].get("teacher_sha256"))
+    except (TrainSetupError, CheckpointError) as e:
+        hint = f"the teacher of {ckpt_path}; --teacher may name its students' files where they are now"
+        raise TrainSetupError(f"{e} ({hint})") from None
+
+
 # The legacy global NumPy generator is saved and restored on purpose: it is the one that code without a
 # Generator of its own draws from.
 
@@ -334,21 +352,7 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
         robot = trained_robot
         seed = seed if seed is not None else int(run.get("seed", 1))
         envs = envs if envs is not None else (int(run["num_envs"]) if run.get("num_envs") else None)
-        trained_teacher = (ckpt.get("distill") or {}).get("teacher")
-        students = trained_teacher not in (None, *TEACHERS)
-        if teacher is not None and teacher != trained_teacher and not (students and teacher not in TEACHERS):
-            was = f"with the teacher {trained_teacher}" if trained_teacher else "without a teacher (pure PPO)"
-            raise TrainSetupError(f"--teacher {teacher}: {ckpt_path} was trained {was}, and a resumed run keeps it")
-        # students may be named where they are now (e.g. the shipped policy's, in docs/checkpoints/teachers/): the
-        # run's record of their hashes decides whether they are the same ones
-        teacher = teacher or trained_teacher
-        if students:
-            recorded = ckpt["distill"].get("teacher_sha256")
-            try:
-                teacher = resolve_teacher(teacher, log_root, robot, recorded)
-            except (TrainSetupError, CheckpointError) as e:
-                hint = f"the teacher of {ckpt_path}; --teacher may name its students' files where they are now"
-                raise TrainSetupError(f"{e} ({hint})") from None
+        teacher = _resumed_teacher(teacher, ckpt, ckpt_path, log_root, robot)
     else:
         done_iterations, target = 0, iterations
     if teacher is not None and ckpt is None:
