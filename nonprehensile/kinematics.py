@@ -49,6 +49,7 @@ class ArmKinematics:
         """(8, 3, 3) each body's frame in its parent's frame (before its joint turns)."""
         self.q_limit = torch.tensor(robot.q_limit, device=self.device, dtype=dtype)
         self._chain = None
+        self._stream = None  # the Warp wrapper of a PyTorch stream that is not Warp's (``_launch_args``)
 
     def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(joint origins (N, 7, 3), joint axes (N, 7, 3), tray position (N, 3), tray rotation (N, 3, 3)) at joint
@@ -147,5 +148,14 @@ class ArmKinematics:
 
     def _launch_args(self) -> dict:
         dev = wp.device_from_torch(self.device)
-        # on the stream PyTorch is ordering its work on (the env puts PyTorch on Warp's)
-        return {"device": dev, "stream": wp.stream_from_torch(self.device)} if dev.is_cuda else {"device": dev}
+        if not dev.is_cuda:
+            return {"device": dev}
+        # On the stream PyTorch is ordering its work on (the env puts PyTorch on Warp's). Never a fresh wrapper of
+        # Warp's own stream: a wrapper unregisters its CUDA stream when it is collected, and Warp then refuses to
+        # capture on that stream ("unknown stream"); a wrapper of any other stream is made once and kept.
+        torch_stream = torch.cuda.current_stream(self.device)
+        if torch_stream.cuda_stream == dev.stream.cuda_stream:
+            return {"device": dev, "stream": dev.stream}
+        if self._stream is None or self._stream.cuda_stream != torch_stream.cuda_stream:
+            self._stream = wp.stream_from_torch(torch_stream)
+        return {"device": dev, "stream": self._stream}
