@@ -21,6 +21,10 @@ release_minus_ball and vreq_minus_ball_vel are zero before TB.
 The tray quaternion is passed as given (no sign canonicalization: it is continuous in time as
 integrated). Non-finite values are written as 0 (such a world is terminated and reset anyway).
 ``add_observation_noise``: world w's draws of step t come from wp.rand_init(step_noise_key(noise_seed, t), w).
+
+``compute_critic_observations`` runs last: the critic's 67 values (``layout.CRITIC_OBS``), the 52 above followed by
+the hold's progress, the frontier stage's budget left, the episode's time, the frontier one-hot and the true ball
+state in the tray's frame.
 """
 
 from __future__ import annotations
@@ -29,10 +33,17 @@ import numpy as np
 import warp as wp
 
 from nonprehensile.config import ObservationConfig
-from nonprehensile.layout import OBS, OBS_DIM, OBS_SCALE
+from nonprehensile.layout import CRITIC_OBS, CRITIC_OBS_DIM, CRITIC_OBS_SCALE, OBS, OBS_DIM, OBS_SCALE
 
 from .randomize import ResetDraws
-from .stages import NUM_STAGES, STAGE_HOVER, STAGE_MOVE_TO_TARGET, STAGE_THROW_BACK, StageState
+from .stages import (
+    NUM_STAGES,
+    STAGE_HOVER,
+    STAGE_HOVER_AT_TARGET,
+    STAGE_MOVE_TO_TARGET,
+    STAGE_THROW_BACK,
+    StageState,
+)
 from .task_math import TaskParams
 from .world import JOINTS, WorldKinematics
 
@@ -63,6 +74,16 @@ S_TARGET = wp.constant(OBS_SCALE["target_minus_ball"])
 S_RELEASE = wp.constant(OBS_SCALE["release_minus_ball"])
 S_VREQ = wp.constant(OBS_SCALE["vreq_minus_ball_vel"])
 S_STAGE = wp.constant(OBS_SCALE["stage_onehot"])
+
+C_HOLD = wp.constant(CRITIC_OBS["hold_progress"].start)
+C_STAGE_TIME = wp.constant(CRITIC_OBS["stage_time_left"].start)
+C_EPISODE_TIME = wp.constant(CRITIC_OBS["episode_time"].start)
+C_FRONTIER = wp.constant(CRITIC_OBS["frontier_onehot"].start)
+C_BALL_POS = wp.constant(CRITIC_OBS["ball_in_tray"].start)
+C_BALL_VEL = wp.constant(CRITIC_OBS["ball_vel_in_tray"].start)
+S_C_BALL_POS = wp.constant(CRITIC_OBS_SCALE["ball_in_tray"])
+S_C_BALL_VEL = wp.constant(CRITIC_OBS_SCALE["ball_vel_in_tray"])
+NUM_CRITIC_OBS = wp.constant(CRITIC_OBS_DIM)
 
 # Parts whose layout the kernel hard-codes (sizes); a test checks them against layout.OBS_PARTS.
 assert OBS["prev_action"].stop - OBS["prev_action"].start == 7
@@ -125,6 +146,62 @@ def compute_observations(
     _put3(obs_out, worldid, O_VREQ, wp.where(throw_active, v_req[worldid] - vb, zero), S_VREQ)
     for k in range(NUM_STAGES):
         obs_out[worldid, O_STAGE + k] = wp.where(k == s, S_STAGE, 0.0)
+
+
+@wp.func
+def _put3_clipped(out: wp.array2d(dtype=wp.float32), worldid: int, start: int, v: wp.vec3, scale: float, bound: float):
+    for i in range(3):
+        out[worldid, start + i] = wp.clamp(_finite_or_zero(v[i] * scale), -bound, bound)
+
+
+@wp.kernel(enable_backward=False)
+def compute_critic_observations(
+    # In:
+    params: TaskParams,
+    obs: wp.array2d(dtype=wp.float32),
+    tray_pos: wp.array(dtype=wp.vec3),
+    tray_quat: wp.array(dtype=wp.quat),
+    tray_vel: wp.array(dtype=wp.vec3),
+    ball_pos: wp.array(dtype=wp.vec3),
+    ball_vel: wp.array(dtype=wp.vec3),
+    stage: wp.array(dtype=wp.int32),
+    hold_steps: wp.array(dtype=wp.int32),
+    frontier: wp.array(dtype=wp.int32),
+    frontier_steps: wp.array(dtype=wp.int32),
+    episode_step: wp.array(dtype=wp.int32),
+    # Out:
+    critic_obs_out: wp.array2d(dtype=wp.float32),
+):
+    """The critic's observation (``layout.CRITIC_OBS``): the policy's 52 values as the policy saw them (noise
+    included), then the stage clocks and the true ball state in the tray's frame. Runs after the observation (and its
+    noise), on the same state: after a reset, the new episode's."""
+    worldid = wp.tid()
+    for i in range(NUM_OBS):
+        critic_obs_out[worldid, i] = obs[worldid, i]
+    s = stage[worldid]
+    need = wp.int32(0)
+    if s == STAGE_HOVER:
+        need = params.hover_steps
+    elif s == STAGE_HOVER_AT_TARGET:
+        need = params.target_hover_steps
+    hold = wp.float32(0.0)
+    if need > 0:
+        hold = float(hold_steps[worldid]) / float(need)
+    critic_obs_out[worldid, C_HOLD] = hold
+    f = frontier[worldid]
+    budget = params.stage_budget[f]
+    left = wp.float32(1.0)
+    if budget > 0:
+        left = wp.clamp(1.0 - float(frontier_steps[worldid]) / float(budget), 0.0, 1.0)
+    critic_obs_out[worldid, C_STAGE_TIME] = left
+    critic_obs_out[worldid, C_EPISODE_TIME] = float(episode_step[worldid]) / float(wp.max(params.time_out_steps, 1))
+    for k in range(NUM_STAGES):
+        critic_obs_out[worldid, C_FRONTIER + k] = wp.where(k == f, 1.0, 0.0)
+    q = tray_quat[worldid]
+    _put3_clipped(critic_obs_out, worldid, C_BALL_POS, wp.quat_rotate_inv(q, ball_pos[worldid] - tray_pos[worldid]),
+                  S_C_BALL_POS, S_C_BALL_POS)  # fmt: skip
+    _put3_clipped(critic_obs_out, worldid, C_BALL_VEL, wp.quat_rotate_inv(q, ball_vel[worldid] - tray_vel[worldid]),
+                  S_C_BALL_VEL, 10.0 * S_C_BALL_VEL)  # fmt: skip
 
 
 def noise_std_per_value(cfg: ObservationConfig, q_limit) -> np.ndarray:
@@ -211,3 +288,21 @@ def launch_observations(
         wp.launch(add_observation_noise, dim=n, inputs=[params, noise_std, state.stage, noise_counter],
                   outputs=[obs])  # fmt: skip
         wp.launch(advance_noise_counter, dim=1, inputs=[noise_counter])
+
+
+def launch_critic_observations(
+    params: TaskParams,
+    obs: wp.array,
+    kin: WorldKinematics,
+    state: StageState,
+    episode_step: wp.array,
+    critic_obs: wp.array,
+) -> None:
+    """``compute_critic_observations`` into ``critic_obs`` (N, 67) from the policy's ``obs`` (N, 52), written first."""
+    wp.launch(
+        compute_critic_observations,
+        dim=critic_obs.shape[0],
+        inputs=[params, obs, *kin.task_inputs(), state.stage, state.hold_steps, state.frontier, state.frontier_steps,
+                episode_step],
+        outputs=[critic_obs],
+    )  # fmt: skip

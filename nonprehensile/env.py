@@ -34,7 +34,7 @@ from nonprehensile.kernels import stages as stage_k
 from nonprehensile.kernels import task_math
 from nonprehensile.kernels import terminations as term_k
 from nonprehensile.kernels import world as world_k
-from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS
+from nonprehensile.layout import ACTION_DIM, CRITIC_OBS_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS
 from nonprehensile.scene import Scene
 
 
@@ -53,10 +53,10 @@ class Env:
 
     and as torch views: ``stage_t``, ``cause_t``, ``success_t``, ``target_t``, ``launch_point_t``, ``v_req_t``,
     ``episode_step_t``, and of the episode that ended last in each world ``last_threw_t``, ``last_throw_landing_t``,
-    ``last_throw_distance_t``, ``last_throw_short_t``. ``release`` is the robot's release reference
-    (``throwback.ReleaseReference``). Worlds that end in a step are reset
-    inside it: ``events`` and ``ends`` still describe the ending step, ``stages`` and ``scene.kin`` the new
-    episode."""
+    ``last_throw_distance_t``, ``last_throw_short_t``; ``critic_obs`` (N, 67) is the critic's observation of the
+    state ``obs`` shows (``layout.CRITIC_OBS``), current after ``reset`` and every ``step``. ``release`` is the
+    robot's release reference (``throwback.ReleaseReference``). Worlds that end in a step are reset inside it:
+    ``events`` and ``ends`` still describe the ending step, ``stages`` and ``scene.kin`` the new episode."""
 
     def __init__(self, num_envs: int, device: str | None = None, seed: int = 0, config: EnvConfig | None = None):
         self.cfg = cfg = config or EnvConfig()
@@ -122,6 +122,7 @@ class Env:
         self.ends = term_k.EpisodeEnds.allocate(n)
         self.rewards = reward_k.RewardBuffers.allocate(n)
         self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
+        self.critic_obs_wp = wp.zeros((n, CRITIC_OBS_DIM), dtype=wp.float32)
         self.noise_counter = zeros_i(1)
         self.action_noise_counter = zeros_i(1)
         self.obs_noise_std = wp.array(obs_k.noise_std_per_value(cfg.observation, q_lim), dtype=wp.float32)
@@ -142,6 +143,7 @@ class Env:
 
         t = wp.to_torch
         self._obs_t = t(self.obs)
+        self.critic_obs = t(self.critic_obs_wp)
         self._reward_t = t(self.rewards.reward)
         self._done_t = t(self.ends.done)
         self._time_out_t = t(self.ends.time_out)
@@ -183,6 +185,8 @@ class Env:
         noise = (self.obs_noise_std, self.noise_counter) if self.obs_noise_on else (None, None)
         obs_k.launch_observations(self.params, self.scene.action, kin, self.q_limit, self.draws, self.stages,
                                   self.obs, *noise)  # fmt: skip
+        obs_k.launch_critic_observations(self.params, self.obs, kin, self.stages, self.episode_step,
+                                         self.critic_obs_wp)  # fmt: skip
 
     def _simulate(self) -> None:
         """The one place the launch order of a control step is written (the kernels' docstrings refer here)."""

@@ -1,4 +1,5 @@
-"""The env contract in one place: stage ids, throw results, observation layout, action size.
+"""The env contract in one place: stage ids, throw results, observation layouts (the policy's and the critic's),
+action size.
 
 Export, deployment and the network all slice observations through ``OBS`` so that the layout is named
 exactly once. Frames: robot base frame (= world frame of each world; worlds share the origin).
@@ -72,3 +73,30 @@ assert OBS_DIM == 52
 LAYOUT_VERSION = "v2-52"
 """Stored in checkpoints and exports; a checkpoint with another layout is refused. v2: target_minus_ball shows
 the hover point in H (v1, the paper's, zeroed it before MT)."""
+
+# (name, size, scale): what the critic reads after the policy's 52 values (``CRITIC_OBS_DIM`` in all; SPEC section 8).
+# The actor never sees these, so export and deployment keep the 52; the critic sees what decides the return and the
+# policy cannot observe: the stage clocks and the true (noise-free) ball state relative to the tray.
+CRITIC_EXTRA_PARTS: tuple[tuple[str, int, float], ...] = (
+    ("hold_progress", 1, 1.0),  # H and HT: the hold's count over the count it needs; 0 in other stages
+    ("stage_time_left", 1, 1.0),  # the frontier stage's budget left, as a share of it (0: its time-out)
+    ("episode_time", 1, 1.0),  # the episode's step over its time-out
+    ("frontier_onehot", NUM_STAGES, 1.0),  # the highest stage the episode reached
+    ("ball_in_tray", 3, 5.0),  # true ball centre minus tray centre in the tray's frame, m (clipped to +-1 m)
+    ("ball_vel_in_tray", 3, 0.5),  # true ball velocity minus the tray's, tray frame, m/s (clipped to +-10 m/s)
+)
+
+
+def _critic_slices() -> dict[str, slice]:
+    out, start = {}, OBS_DIM
+    for name, size, _ in CRITIC_EXTRA_PARTS:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+CRITIC_OBS: dict[str, slice] = {**OBS, **_critic_slices()}
+"""Slice of each part of the critic's observation: the policy's 52 (``OBS``), then ``CRITIC_EXTRA_PARTS``."""
+CRITIC_OBS_SCALE: dict[str, float] = {**OBS_SCALE, **{name: scale for name, _, scale in CRITIC_EXTRA_PARTS}}
+CRITIC_OBS_DIM = OBS_DIM + sum(size for _, size, _ in CRITIC_EXTRA_PARTS)
+assert CRITIC_OBS_DIM == 67

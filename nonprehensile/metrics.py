@@ -18,7 +18,14 @@ EPISODES_FINISHED = "episode/finished"
 SUMMED_OVER_RANKS = (EPISODES_FINISHED, "perf/steps_per_s", "robustness/nonfinite_obs", "robustness/nonfinite_reward")
 SLOWEST_RANK = ("perf/collection_s", "perf/learn_s")
 """Timings: the iteration waits for the slowest rank."""
-RANK_0 = ("perf/eta_s", "perf/env_steps", "policy/learning_rate", "policy/entropy_coef", "policy/mean_std")
+RANK_0 = (
+    "perf/eta_s",
+    "perf/env_steps",
+    "policy/learning_rate",
+    "policy/critic_learning_rate",
+    "policy/entropy_coef",
+    "policy/mean_std",
+)
 """The schedules (the same on every rank) and the global counters."""
 
 

@@ -11,7 +11,10 @@
         adds up), all optional; an optional info["final_obs"] (N, 52) bootstraps the time-outs from where they were
         cut off.
 
-Optional, read where present: ``env.close()``; ``env.info_vector_names`` ({info key: the names of a vector's
+Optional, read where present: ``env.critic_obs`` (N, 67), the critic's observation (``layout.CRITIC_OBS``) of the
+state the last returned ``obs`` shows, a view kept current by ``reset`` and ``step`` (``ppo.critic_obs=privileged``
+needs it, with ``info["final_critic_obs"]`` in place of ``final_obs``); ``env.close()``;
+``env.info_vector_names`` ({info key: the names of a vector's
 entries}); ``env.episode_counters()`` with ``env.end_count_labels`` and ``env.solver_pools`` (cumulative device
 counters of episode ends, stages reached and the solver's pools: ``train/logger.py:EnvCounters``).
 """

@@ -89,7 +89,7 @@ def test_the_phases_and_the_switch_to_ppo(tmp_path, monkeypatch):
     runner.learn(CFG.iterations + 2)
     for p, q in zip(runner.algo.policy.actor.parameters(), held, strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
-    assert runner.algo.learning_rate == SMALL.learning_rate  # the critic warms up at PPO's own rate
+    assert runner.algo.learning_rate == pytest.approx(SMALL.learning_rate)  # the critic warms up at PPO's own rate
     result = runner.learn(CFG.iterations + 3)  # the actor's first update starts from the distillation's PPO rate
     most = CFG.ppo_learning_rate * 1.5 ** (SMALL.num_epochs * SMALL.num_minibatches) * (1 + 1e-6)  # 1.5 x per step
     assert CFG.ppo_learning_rate <= result.stats["policy/learning_rate"] <= most

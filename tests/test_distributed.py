@@ -116,7 +116,7 @@ def _train_rank(rank: int, world_size: int, port: int, out: str, iterations: int
         {
             "interrupted": result.interrupted,
             "model": r.algo.policy.state_dict(),
-            "optimizer": r.algo.optimizer.state_dict(),
+            "optimizer": [opt.state_dict() for opt in r.algo.optimizers],
             "learning_rate": r.algo.learning_rate,
             "entropy_coef": r.algo.entropy_coef,
             "iteration": result.iteration,
@@ -144,7 +144,8 @@ def test_two_ranks_end_identical_and_only_rank_0_writes(two_rank_run):
     assert r0["model"].keys() == r1["model"].keys()
     for key in r0["model"]:
         assert torch.equal(r0["model"][key], r1["model"][key]), key
-    for s0, s1 in zip(r0["optimizer"]["state"].values(), r1["optimizer"]["state"].values(), strict=True):
+    states = [[st for opt in r["optimizer"] for st in opt["state"].values()] for r in (r0, r1)]
+    for s0, s1 in zip(*states, strict=True):
         assert torch.equal(s0["exp_avg"], s1["exp_avg"]) and torch.equal(s0["exp_avg_sq"], s1["exp_avg_sq"])
     assert r0["learning_rate"] == r1["learning_rate"] and r0["entropy_coef"] == r1["entropy_coef"]
     assert r0["stats"] == r1["stats"]  # the merged statistics

@@ -267,3 +267,46 @@ def test_solver_pool_use_is_tracked():
     contacts, rows = env.episode_counters()["solver_peak"].cpu().tolist()
     pool, max_rows = env.solver_pools
     assert 4 <= contacts < pool and 4 <= rows < max_rows  # a condim-3 contact is 4 pyramid rows
+
+
+def test_the_critic_observation_is_the_policys_plus_the_clocks_and_the_true_ball():
+    """``env.critic_obs`` (layout.CRITIC_OBS): the 52 as the policy saw them (noise included), then the hold's
+    progress, the frontier's budget left, the episode's time, the frontier one-hot and the noise-free ball state in
+    the tray's frame, each against the env's own state."""
+    from nonprehensile.layout import CRITIC_OBS, CRITIC_OBS_DIM
+
+    stages = (int(Stage.STABILIZE), int(Stage.HOVER), int(Stage.HOVER_AT_TARGET))
+    cfg = EnvConfig(observation=replace(ObservationConfig(), noise_scale=1.0, noise_seed=3), mid_task_share=1.0,
+                    mid_task_stages=stages)  # fmt: skip
+    env = make_env(12, seed=4, config=cfg)
+    obs = env.reset()
+    for _ in range(40):
+        obs = env.step(torch.zeros(12, ACTION_DIM))[0]
+    c = env.critic_obs.numpy()
+    assert c.shape == (12, CRITIC_OBS_DIM)
+    np.testing.assert_array_equal(c[:, :OBS_DIM], obs.numpy())
+    p = env.params
+    st = env.stages
+    stage, hold = st.stage.numpy(), st.hold_steps.numpy()
+    frontier, since = st.frontier.numpy(), st.frontier_steps.numpy()
+    assert {int(Stage.HOVER), int(Stage.HOVER_AT_TARGET)} & set(stage.tolist())  # holds are under way
+    need = np.where(stage == Stage.HOVER, p.hover_steps, np.where(stage == Stage.HOVER_AT_TARGET,
+                                                                  p.target_hover_steps, 0))  # fmt: skip
+    want_hold = np.where(need > 0, hold / np.maximum(need, 1), 0.0)
+    np.testing.assert_allclose(c[:, CRITIC_OBS["hold_progress"]][:, 0], want_hold, atol=1e-6)
+    budget = np.array([p.stage_budget[int(f)] for f in frontier])
+    np.testing.assert_allclose(c[:, CRITIC_OBS["stage_time_left"]][:, 0], np.clip(1 - since / budget, 0, 1), atol=1e-6)
+    np.testing.assert_allclose(c[:, CRITIC_OBS["episode_time"]][:, 0], env.episode_step_t.numpy() / p.time_out_steps,
+                               atol=1e-6)  # fmt: skip
+    np.testing.assert_array_equal(c[:, CRITIC_OBS["frontier_onehot"]].argmax(1), frontier)
+    v = env.scene.views
+    x, y, z, w = v.tray_quat.numpy().T.astype(np.float64)
+    rot = np.stack([  # the tray's frame in the world's, from Warp's (x, y, z, w)
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], 1)  # fmt: skip
+    rel = np.einsum("nji,nj->ni", rot, (v.ball_pos - v.tray_pos).numpy())
+    np.testing.assert_allclose(c[:, CRITIC_OBS["ball_in_tray"]], np.clip(5.0 * rel, -5, 5), atol=1e-5)
+    vel = np.einsum("nji,nj->ni", rot, (v.ball_vel - v.tray_vel).numpy())
+    np.testing.assert_allclose(c[:, CRITIC_OBS["ball_vel_in_tray"]], np.clip(0.5 * vel, -5, 5), atol=1e-5)

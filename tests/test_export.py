@@ -17,14 +17,14 @@ from typer.testing import CliRunner
 from nonprehensile import train
 from nonprehensile.cli import app
 from nonprehensile.config import PPOConfig, RunnerConfig
-from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM, OBS_PARTS, Stage
+from nonprehensile.layout import CRITIC_OBS_DIM, LAYOUT_VERSION, OBS_DIM, OBS_PARTS, Stage
 from nonprehensile.robots import IIWA7
 
 
 def make_checkpoint(path: Path, robot: str = "iiwa7") -> Path:
     """A randomly initialised policy saved in the training checkpoint format (train.Runner.save)."""
     torch.manual_seed(0)
-    stub_env = SimpleNamespace(num_envs=1, device=torch.device("cpu"))
+    stub_env = SimpleNamespace(num_envs=1, device=torch.device("cpu"), critic_obs=torch.zeros(1, CRITIC_OBS_DIM))
     run_info = {"name": "test", "seed": 1, "num_envs": 1, "device": "cpu", "robot": robot}
     r = train.Runner(stub_env, PPOConfig(), RunnerConfig(), path.parent, run_info=run_info)
     return r.save(path)

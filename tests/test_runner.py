@@ -3,6 +3,7 @@ tiny torch env that follows the contract of ``nonprehensile.env``, is shared wit
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -12,12 +13,13 @@ import pytest
 import torch
 
 from nonprehensile.config import PPOConfig, RunnerConfig
-from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS, OBS_DIM, STAGE_LABELS
+from nonprehensile.layout import ACTION_DIM, CRITIC_OBS, CRITIC_OBS_DIM, NUM_STAGES, OBS, OBS_DIM, STAGE_LABELS
 from nonprehensile.train import (
     CheckpointError,
     EpisodeStats,
     IncompatibleCheckpointError,
     Runner,
+    check_compatible,
     latest_checkpoint,
     load_policy,
     read_checkpoint,
@@ -52,6 +54,8 @@ class ToyReachEnv:
         self.stage = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         self.t = torch.zeros(num_envs, dtype=torch.long, device=self.device)
         self.obs = torch.zeros(num_envs, OBS_DIM, device=self.device)
+        self.critic_obs = torch.zeros(num_envs, CRITIC_OBS_DIM, device=self.device)
+        """The 52 and the episode's time (the rest of the privileged parts stay 0 here)."""
         self.reward = torch.zeros(num_envs, device=self.device)
         self.done = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
         self.time_out = torch.zeros(num_envs, dtype=torch.bool, device=self.device)
@@ -70,6 +74,9 @@ class ToyReachEnv:
         self.obs[:, :ACTION_DIM] = self.target
         self.obs[:, ACTION_DIM] = 1.0 - self.t.float() / self.episode_length
         self.obs[:, OBS["stage_onehot"]] = torch.nn.functional.one_hot(self.stage, NUM_STAGES).float()
+        self.critic_obs.zero_()
+        self.critic_obs[:, :OBS_DIM] = self.obs
+        self.critic_obs[:, CRITIC_OBS["episode_time"]] = self.t.float()[:, None] / self.episode_length
 
     def desired(self) -> torch.Tensor:
         return self.target + 0.3 * (self.stage.float()[:, None] / (NUM_STAGES - 1) - 0.5)
@@ -127,21 +134,47 @@ def test_save_load_gives_identical_outputs(tmp_path):
     assert result.checkpoint == tmp_path / "run" / "checkpoints" / "model_000002.pt"
     obs = torch.randn(32, OBS_DIM)
     obs[:, OBS["stage_onehot"]] = torch.nn.functional.one_hot(torch.arange(32) % NUM_STAGES, NUM_STAGES).float()
+    critic_obs = torch.cat((obs, torch.rand(32, CRITIC_OBS_DIM - OBS_DIM)), dim=1)
     with torch.no_grad():
         want_action = runner.algo.policy.actor(obs)
-        want_value = runner.algo.policy.value(obs)
+        want_value = runner.algo.policy.value(critic_obs)
 
     other = make_runner(tmp_path / "other", seed=123)
     other.load(result.checkpoint)
     with torch.no_grad():
         torch.testing.assert_close(other.algo.policy.actor(obs), want_action, rtol=0, atol=0)
-        torch.testing.assert_close(other.algo.policy.value(obs), want_value, rtol=0, atol=0)
+        torch.testing.assert_close(other.algo.policy.value(critic_obs), want_value, rtol=0, atol=0)
     assert other.algo.learning_rate == runner.algo.learning_rate
     assert other.iteration == 2
 
     actor = load_policy(result.checkpoint, "cpu")
     assert not actor.training and not any(p.requires_grad for p in actor.parameters())
     torch.testing.assert_close(actor(obs), want_action, rtol=0, atol=0)
+
+
+def test_a_checkpoint_with_the_policys_critic_goes_on_with_a_new_privileged_critic(tmp_path):
+    # The shipped student and every checkpoint before ppo.critic_obs have a critic of the 52 inputs: a run that asks
+    # for the privileged critic keeps their actor, std and actor optimizer, and starts its critic anew.
+    from nonprehensile.train.checkpoint import trained_ppo_config
+
+    old = make_runner(tmp_path / "old", dataclasses.replace(SMALL, critic_obs="policy"))
+    old_path = old.learn(2).checkpoint
+    ckpt = read_checkpoint(old_path)
+    del ckpt["ppo_config"]["critic_obs"]  # as a record from before the field
+    assert trained_ppo_config(ckpt).critic_obs == "policy"
+    new = make_runner(tmp_path / "new", seed=5)
+    fresh_critic = copy.deepcopy(new.algo.policy.critic.state_dict())
+    with pytest.raises(IncompatibleCheckpointError):  # without the new critic's leave, the networks differ
+        check_compatible(ckpt, new.algo.spec)
+    new.load(ckpt)
+    assert new.algo.privileged and new.iteration == 2
+    for name, p in old.algo.policy.actor.state_dict().items():
+        torch.testing.assert_close(new.algo.policy.actor.state_dict()[name], p, rtol=0, atol=0)
+    torch.testing.assert_close(new.algo.policy.log_std, old.algo.policy.log_std, rtol=0, atol=0)
+    for name, p in fresh_critic.items():
+        torch.testing.assert_close(new.algo.policy.critic.state_dict()[name], p, rtol=0, atol=0)
+    assert len(new.algo.actor_optimizer.state) > 0 and len(new.algo.critic_optimizer.state) == 0
+    new.learn(3)  # and it trains on
 
 
 def test_resume_continues_iteration_count_schedule_and_rng(tmp_path):
@@ -175,14 +208,14 @@ def test_resume_with_another_learning_rate_or_a_fixed_schedule_takes_the_configs
     ckpt["learning_rate"] = 1e-5  # as adapted down in training
     changed = make_runner(tmp_path / "a", dataclasses.replace(SMALL, learning_rate=3e-4))
     changed.load(ckpt)
-    assert changed.algo.learning_rate == 3e-4
-    assert all(group["lr"] == 3e-4 for group in changed.algo.optimizer.param_groups)
+    assert changed.algo.learning_rate == pytest.approx(3e-4)  # a float32 on the device
+    assert all(g["lr"].item() == pytest.approx(3e-4) for opt in changed.algo.optimizers for g in opt.param_groups)
     fixed = make_runner(tmp_path / "b", dataclasses.replace(SMALL, adaptive_lr=False))
     fixed.load(ckpt)
-    assert fixed.algo.learning_rate == SMALL.learning_rate
+    assert fixed.algo.learning_rate == pytest.approx(SMALL.learning_rate)
     same = make_runner(tmp_path / "c")
     same.load(ckpt)
-    assert same.algo.learning_rate == 1e-5  # the adapted rate goes on
+    assert same.algo.learning_rate == pytest.approx(1e-5)  # the adapted rate goes on
 
 
 def test_checkpoint_for_another_layout_or_network_is_refused(tmp_path):

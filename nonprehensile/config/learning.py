@@ -12,7 +12,10 @@ from nonprehensile.config.checks import (
     check_positive,
     check_range,
 )
-from nonprehensile.layout import ACTION_DIM, NUM_STAGES, OBS_DIM
+from nonprehensile.layout import ACTION_DIM, CRITIC_OBS_DIM, NUM_STAGES, OBS_DIM
+
+CRITIC_INPUTS = {"policy": OBS_DIM, "privileged": CRITIC_OBS_DIM}
+"""``ppo.critic_obs``: what the critic reads, and its input width."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,13 +45,28 @@ class PPOConfig(Checked):
     clip_value_loss: bool = True
     """Clip the value loss (rsl_rl's ``use_clipped_value_loss``)."""
     learning_rate: float = 1e-3
-    """Initial Adam learning rate."""
+    """Initial Adam learning rate (the actor's, and the critic's unless ``critic_learning_rate`` is set)."""
+    critic_learning_rate: float | None = None
+    """The critic's own Adam learning rate, fixed; None: the critic follows the actor's adapted rate (rsl_rl's one
+    optimizer). The actor and the critic have an Adam each either way: the critic's warm-up steps the critic alone."""
+    critic_obs: str = "privileged"
+    """What the critic reads: "privileged", the policy's 52 values plus the stage clocks and the true ball state
+    (``layout.CRITIC_OBS``, 67 values; the env's ``critic_obs``), or "policy", the policy's 52 (the paper's, rsl_rl's
+    default). The actor reads the 52 either way, so export and deployment do not change (SPEC section 8).
+    Checkpoints from before this choice had the policy's critic."""
     adaptive_lr: bool = True
     """Adapt the learning rate to ``desired_kl`` (rsl_rl's "adaptive" schedule) after each minibatch."""
     desired_kl: float = 0.01
     """KL target: above 2× it the learning rate is divided by 1.5, below 1/2 of it multiplied by 1.5."""
     lr_bounds: tuple[float, float] = (1e-5, 1e-2)
     """Range of the adaptive learning rate."""
+    cuda_graphs: bool = True
+    """On a GPU, capture the policy's rollout step, the returns and each minibatch step as CUDA graphs (one launch
+    each instead of hundreds; the same arithmetic). Off: the same operations launched one by one."""
+    tf32: bool = True
+    """On a GPU, the network's float32 matrix products on TF32 tensor cores (``torch.set_float32_matmul_precision``
+    "high": a 10-bit mantissa in the products, float32 sums, as cuDNN's convolutions do by default); off: full
+    float32 products ("highest"). It sets PyTorch's process-wide precision when PPO is made; the CPU ignores it."""
     max_grad_norm: float = 1.0
     """Gradients are clipped to this global norm."""
     normalize_advantages: bool = True
@@ -86,6 +104,10 @@ class PPOConfig(Checked):
         for name in ("clip_ratio", "learning_rate", "desired_kl", "max_grad_norm", "init_std"):
             check_positive(f"ppo.{name}", getattr(self, name))
         check_nonnegative("ppo.value_coef", self.value_coef)
+        if self.critic_learning_rate is not None:
+            check_positive("ppo.critic_learning_rate", self.critic_learning_rate)
+        if self.critic_obs not in CRITIC_INPUTS:
+            raise ConfigError(f"ppo.critic_obs: one of {', '.join(CRITIC_INPUTS)}, got {self.critic_obs!r}")
         check_range("ppo.lr_bounds", self.lr_bounds, 0.0)
         check_range("ppo.std_bounds", self.std_bounds, 0.0)
         if self.lr_bounds[0] <= 0.0 or self.std_bounds[0] <= 0.0:
@@ -176,6 +198,8 @@ class NetworkSpec:
     """What a checkpoint must match to be loaded into a network: sizes and the fixed choices of Table II."""
 
     obs_dim: int = OBS_DIM
+    critic_obs_dim: int = OBS_DIM
+    """The critic's input width (``CRITIC_INPUTS``); a record without it is from the policy-input critic."""
     action_dim: int = ACTION_DIM
     num_stages: int = NUM_STAGES
     stage_embedding_size: int = 9
@@ -185,7 +209,8 @@ class NetworkSpec:
 
     @classmethod
     def from_config(cls, cfg: PPOConfig) -> NetworkSpec:
-        return cls(stage_embedding_size=cfg.stage_embedding_size, hidden_sizes=tuple(cfg.hidden_sizes))
+        return cls(stage_embedding_size=cfg.stage_embedding_size, hidden_sizes=tuple(cfg.hidden_sizes),
+                   critic_obs_dim=CRITIC_INPUTS[cfg.critic_obs])  # fmt: skip
 
     @classmethod
     def from_dict(cls, d: dict) -> NetworkSpec:

@@ -28,8 +28,11 @@ def parse_overrides(
 
 
 def _coerce(name: str, text: str, current):
-    """``text`` as a value of the type of ``current`` (bool, int, float, str, or a tuple of those)."""
+    """``text`` as a value of the type of ``current`` (bool, int, float, str, or a tuple of those; a field that is
+    None, such as ``ppo.critic_learning_rate``, takes a number or ``none``)."""
     try:
+        if current is None:
+            return None if text.lower() == "none" else float(text)
         if isinstance(current, bool):
             if text.lower() not in ("true", "false", "1", "0"):
                 raise ValueError

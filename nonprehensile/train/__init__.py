@@ -16,8 +16,11 @@ Checkpoint format (a dict, ``torch.save``; loads with ``weights_only=True``)::
     format "nonprehensile-ppo", format_version 1
     layout_version, obs_dim, action_dim, stage_labels      the observation layout it was trained on
     network            NetworkSpec as a dict (sizes, activation, actor output)
-    model, optimizer   state dicts of ActorCritic and Adam
-    learning_rate, entropy_coef, skipped_updates           schedule and robustness state
+    model              the state dict of ActorCritic
+    optimizer          {actor, critic}: the state dicts of their two Adams (before: one Adam over every parameter,
+                       which ``PPO.load_state_dict`` splits)
+    learning_rate, entropy_coef, skipped_updates           schedule and robustness state (critic_learning_rate
+                       where ppo.critic_learning_rate gives the critic a rate of its own)
     iteration, target_iterations, env_steps             env_steps: the worlds of all ranks
     ppo_config, runner_config                              the dataclasses as dicts
     env_config         the EnvConfig the run trains on, as a dict (noise, curriculum, γ, every --set env.… in);

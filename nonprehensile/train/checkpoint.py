@@ -3,6 +3,7 @@ observation layout and network, the policy for play / eval / export, resume, and
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -23,6 +24,7 @@ from nonprehensile.config import (
     config_from_dict,
     training_config,
 )
+from nonprehensile.config.learning import CRITIC_INPUTS
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
 from nonprehensile.ppo import ActorCritic, StageMLP
 
@@ -64,11 +66,17 @@ def write_json_atomic(obj: Any, path: Path) -> None:
 
 
 def _describe(spec: NetworkSpec) -> str:
-    return f"stage embedding {spec.stage_embedding_size}, hidden {list(spec.hidden_sizes)}, {spec.activation}"
+    return (
+        f"stage embedding {spec.stage_embedding_size}, hidden {list(spec.hidden_sizes)}, {spec.activation}, "
+        f"critic of {spec.critic_obs_dim} inputs"
+    )
 
 
-def check_compatible(ckpt: dict, expected: NetworkSpec | None = None, source: str = "checkpoint") -> NetworkSpec:
-    """The checkpoint's network spec, after refusing another format, layout or (if given) network."""
+def check_compatible(
+    ckpt: dict, expected: NetworkSpec | None = None, source: str = "checkpoint", new_critic: bool = False
+) -> NetworkSpec:
+    """The checkpoint's network spec, after refusing another format, layout or (if given) network. ``new_critic``:
+    a critic of other inputs than ``expected``'s passes (``Runner.load`` then starts the critic anew)."""
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{source} is not a nonprehensile training checkpoint")
     if int(ckpt.get("format_version", 0)) > CHECKPOINT_VERSION:
@@ -85,9 +93,14 @@ def check_compatible(ckpt: dict, expected: NetworkSpec | None = None, source: st
         spec = NetworkSpec.from_dict(ckpt["network"])
     except (KeyError, TypeError) as e:
         raise IncompatibleCheckpointError(f"{source} has no readable network record ({e})") from None
-    built = NetworkSpec(stage_embedding_size=spec.stage_embedding_size, hidden_sizes=spec.hidden_sizes)
-    if spec != built:
+    built = NetworkSpec(stage_embedding_size=spec.stage_embedding_size, hidden_sizes=spec.hidden_sizes,
+                        critic_obs_dim=spec.critic_obs_dim)  # fmt: skip
+    if spec != built or spec.critic_obs_dim not in CRITIC_INPUTS.values():
         raise IncompatibleCheckpointError(f"{source} holds a network this code cannot build: {spec}")
+    if new_critic and expected is not None:
+        spec_as_run = dataclasses.replace(spec, critic_obs_dim=expected.critic_obs_dim)
+        if spec_as_run == expected:
+            return spec
     if expected is not None and spec != expected:
         raise IncompatibleCheckpointError(
             f"{source} was made for another network ({_describe(spec)}); this run builds {_describe(expected)}"
@@ -176,6 +189,16 @@ def checkpoint_robot(ckpt: dict) -> str:
     """The robot a checkpoint was trained for (its run record; iiwa7 where it says nothing)."""
     run = ckpt.get("run") or {}
     return str(run.get("robot") or "iiwa7")
+
+
+def trained_ppo_config(ckpt: dict) -> PPOConfig:
+    """The PPO config the checkpoint was trained with (its ``ppo_config`` record). A record from before
+    ``ppo.critic_obs`` had the critic its network record shows (the policy's 52 inputs)."""
+    record = dict(ckpt.get("ppo_config") or {})
+    if "critic_obs" not in record:
+        width = int((ckpt.get("network") or {}).get("critic_obs_dim", OBS_DIM))
+        record["critic_obs"] = next((name for name, dim in CRITIC_INPUTS.items() if dim == width), "policy")
+    return config_from_dict(PPOConfig, record)
 
 
 def trained_env_config(ckpt: dict, source: str = "checkpoint") -> EnvConfig:

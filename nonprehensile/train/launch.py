@@ -51,6 +51,7 @@ from nonprehensile.train.checkpoint import (
     read_checkpoint,
     seed_everything,
     trained_env_config,
+    trained_ppo_config,
     write_json_atomic,
 )
 from nonprehensile.train.distill import file_sha256
@@ -369,7 +370,7 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
             share = TRAINING_MID_TASK_SHARE if mid_task_share is None else mid_task_share
             env_cfg = training_config(robot or "iiwa7", mid_task_share=share, gamma=ppo_cfg.gamma)
         else:
-            trained_ppo = config_from_dict(PPOConfig, ckpt.get("ppo_config") or {})
+            trained_ppo = trained_ppo_config(ckpt)
             ppo_cfg = apply_overrides(trained_ppo, "ppo", sets.get("ppo", []))
             runner_base = config_from_dict(RunnerConfig, ckpt.get("runner_config") or {})
             env_cfg = trained_env_config(ckpt, str(ckpt_path))
@@ -391,7 +392,7 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
         why = "a resumed run keeps its robot" if ckpt is not None else f"--robot says {robot}"
         raise TrainSetupError(f"--set env.sim.robot={env_cfg.sim.robot}: {why}")
     if ckpt is not None:
-        check_compatible(ckpt, NetworkSpec.from_config(ppo_cfg), source=str(ckpt_path))
+        check_compatible(ckpt, NetworkSpec.from_config(ppo_cfg), source=str(ckpt_path), new_critic=True)
 
     run_dir, new_folder = _run_folder(ckpt_path, run_name, log_root)
     return _RunPlan(
@@ -446,7 +447,8 @@ def _resume_changes(plan: _RunPlan, run_info: dict) -> dict[str, dict]:
     before = _flat({
         "num_envs": run.get("num_envs"), "device": run.get("device"), "ranks": run.get("ranks"),
         "target_iterations": ckpt.get("target_iterations"),
-        "env": asdict(trained_env_config(ckpt)), "ppo": ckpt.get("ppo_config") or {},
+        "env": asdict(trained_env_config(ckpt)),
+        "ppo": {**(ckpt.get("ppo_config") or {}), "critic_obs": trained_ppo_config(ckpt).critic_obs},
         "runner": {k: v for k, v in (ckpt.get("runner_config") or {}).items() if k != "num_iterations"},
         "distill": (ckpt.get("distill") or {}).get("config") or {},
     })  # fmt: skip

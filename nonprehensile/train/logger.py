@@ -204,6 +204,7 @@ class LiveView:
                 ("entropy coef", _fmt(s, "policy/entropy_coef", ".5f")),
                 ("mean std", _fmt(s, "policy/mean_std", ".3f")),
                 ("learning rate", _fmt(s, "policy/learning_rate", ".2e")),
+                ("critic's explained variance", _fmt(s, "loss/explained_variance", ".3f")),
             ]
             if s.get("policy/bc_coef", 0.0) > 0.0:
                 rows.append(("behaviour cloning", f"{s['loss/behaviour_cloning']:.5f} × {s['policy/bc_coef']:.3f}"))

@@ -14,7 +14,7 @@ import torch
 from rich.console import Console
 
 from nonprehensile import __version__
-from nonprehensile.config import DistillConfig, PPOConfig, RunnerConfig
+from nonprehensile.config import ConfigError, DistillConfig, PPOConfig, RunnerConfig
 from nonprehensile.distributed import Distributed
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.metrics import merge_rank_stats
@@ -82,6 +82,11 @@ class Runner:
         self.dist = dist or Distributed()
         self.console = console or Console(quiet=not self.dist.is_main)
         self.algo = PPO(ppo_cfg, env.num_envs, self.device, self.dist)
+        if self.algo.privileged and getattr(env, "critic_obs", None) is None:
+            raise ConfigError(
+                "ppo.critic_obs=privileged: this env gives no critic observation (env.critic_obs); "
+                "use --set ppo.critic_obs=policy"
+            )
         self.iteration = 0
         """Iterations completed."""
         self.target_iterations = runner_cfg.num_iterations
@@ -197,9 +202,17 @@ class Runner:
         folder = Path(ckpt).parent if not isinstance(ckpt, dict) else self.checkpoint_dir
         if not isinstance(ckpt, dict):
             ckpt = read_checkpoint(ckpt)
-        check_compatible(ckpt, self.algo.spec, source=source)
+        spec = check_compatible(ckpt, self.algo.spec, source=source, new_critic=True)
+        critic = spec.critic_obs_dim == self.algo.spec.critic_obs_dim
+        if not critic:
+            self.console.print(
+                f"the checkpoint's critic reads {spec.critic_obs_dim} values and this run's "
+                f"{self.algo.spec.critic_obs_dim} (ppo.critic_obs={self.algo.cfg.critic_obs}): the critic starts "
+                "untrained; the actor, its std and their optimizer state are the checkpoint's",
+                highlight=False, soft_wrap=True,
+            )  # fmt: skip
         try:
-            self.algo.load_state_dict(ckpt)
+            self.algo.load_state_dict(ckpt, critic=critic)
         except (KeyError, RuntimeError, ValueError) as e:
             first = (str(e).strip().splitlines() or [""])[0][:160]
             raise IncompatibleCheckpointError(f"{source}: state does not fit this network ({first})") from None
@@ -231,13 +244,17 @@ class Runner:
                     continue
                 if bc > 0.0:  # the teacher's label of the observation the policy acts on
                     algo.storage.teacher_actions[step].copy_(self.distiller.label(obs))
-                actions = algo.act(obs)
+                actions = algo.act(obs, self._critic_obs())
                 obs, reward, done, time_out, info = env.step(actions)
-                algo.record(reward, done, time_out, info.get("final_obs"))
+                algo.record(reward, done, time_out, info.get("final_critic_obs" if algo.privileged else "final_obs"))
                 episode.step(algo.storage.rewards[step], done, info)
             if phase != "distill":
-                algo.compute_returns(obs)
+                algo.compute_returns(obs, self._critic_obs())
         return obs
+
+    def _critic_obs(self) -> torch.Tensor | None:
+        """The env's critic observation of the state ``obs`` shows, where the critic reads it."""
+        return self.env.critic_obs if self.algo.privileged else None
 
     def learn(self, num_iterations: int | None = None) -> TrainResult:
         """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
