@@ -57,18 +57,27 @@ def bench(
     robot: str = typer.Option("iiwa7", help="iiwa7 or iiwa14."),
     steps: int = typer.Option(200, help="Timed control steps per configuration."),
     json_out: str = typer.Option(None, "--json", help="Also write the results to this JSON file."),
-    train_envs: int = typer.Option(4096, help="Worlds for the training-iteration row (0 skips it)."),
-    teacher_envs: int = typer.Option(
-        0, help="Worlds for a row of the scripted expert acting, the rollout of train --teacher expert (0 skips it)."
+    train_envs: str = typer.Option(
+        "4096,16384", help="Comma-separated world counts of the training-iteration rows (0 skips them)."
     ),
+    teacher_envs: int = typer.Option(
+        0, help="Worlds for the rows of train --teacher's rollout, one per --teacher (0 skips them)."
+    ),
+    teacher: list[str] = typer.Option(  # noqa: B008 (typer reads the default; nothing mutates it)
+        None, help="A teacher to time at --teacher-envs: expert (the default) or students A,B,C; repeatable."
+    ),
+    compare: list[str] = typer.Option(  # noqa: B008
+        None, help="Time each training row again with this PPO setting, e.g. ppo.cuda_graphs=false; repeatable."
+    ),
+    profile: bool = typer.Option(False, help="Time the env step's kernels one by one (GPU) at the largest --envs."),
     deploy: bool = typer.Option(
         False, "--deploy", help="Only time one deployment-runner cycle (estimation + ONNX) on one CPU core."
     ),
 ) -> None:
-    """Steps per second on one device, as ratios inside one run: the bare physics step, + impact and
-    impedance laws, the full env step, one PPO iteration (rollout + update), with --teacher-envs the scripted
-    expert's rollout of a distillation; --deploy times the
-    deployment runner's cycle on one CPU core instead."""
+    """Steps per second on one device, as ratios inside one run: the compile first (its time apart), then the bare
+    physics step, + impact and impedance laws, the full env step, PPO iterations (rollout + update) at each
+    --train-envs, with --teacher-envs the rollout of train --teacher for each --teacher, with --profile the env
+    step's kernels; --deploy times the deployment runner's cycle on one CPU core instead."""
     from nonprehensile import bench as bench_mod
 
     if deploy:
@@ -76,12 +85,22 @@ def bench(
         typer.echo(f"deployment runner cycle on one CPU core: median {t['median_us']:.0f} µs, "
                    f"99th percentile {t['p99_us']:.0f} µs (FRI cycle at 250 Hz: 4000 µs)")  # fmt: skip
         return
+    counts, train_counts = _int_list(envs, "--envs"), _int_list(train_envs, "--train-envs")
+    teachers = []
+    if teacher_envs:
+        from nonprehensile.train.launch import resolve_teacher
+
+        teachers = [resolve_teacher(t, "runs", robot) for t in teacher or ["expert"]]
+    bench_mod.run(counts, device=device, robot=robot, steps=steps, json_out=json_out, train_worlds=train_counts,
+                  teacher_worlds=teacher_envs, teachers=teachers, compare=compare or (),
+                  profile=profile)  # fmt: skip
+
+
+def _int_list(text: str, flag: str) -> list[int]:
     try:
-        counts = [int(s) for s in envs.split(",") if s.strip()]
+        return [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
-        fail(f"--envs must be a comma-separated list of integers, got {envs!r}")
-    bench_mod.run(counts, device=device, robot=robot, steps=steps, json_out=json_out, train_worlds=train_envs,
-                  teacher_worlds=teacher_envs)  # fmt: skip
+        fail(f"{flag} must be a comma-separated list of integers, got {text!r}")
 
 
 @command()

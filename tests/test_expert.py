@@ -188,4 +188,4 @@ def test_bench_times_the_teacher_rollout(device):
 
     row = time_teacher_steps(8, warp_device(device), "iiwa7", steps=5, warmup=2)
     assert row["worlds"] == 8 and row["steps_per_s"] > 0.0
-    assert 0.0 < row["expert_share"] < 1.0
+    assert 0.0 < row["teacher_share"] < 1.0
