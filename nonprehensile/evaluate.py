@@ -209,12 +209,16 @@ class EpisodeRecords:
     length: np.ndarray
 
 
+PROGRESS_LINE_S = 5.0
+"""Without a terminal (a log file, a pipe), ``run_episodes`` prints its count this often."""
+
+
 def run_episodes(
     env, actor, episodes: int, max_steps: int | None = None, progress: Console | None = None
 ) -> tuple[EpisodeRecords, int]:
     """Deterministic episodes (the actor's mean action) until every world has played its quota; returns the
     records and the control steps simulated. ``progress``: a console to show a progress bar of the episodes
-    counted on (a terminal only; it is updated at the host sync every 32 steps)."""
+    counted on (at the host sync every 32 steps; not on a terminal, a line every ``PROGRESS_LINE_S`` seconds)."""
     n, dev = env.num_envs, env.device
     quota = torch.full((n,), episodes // n, dtype=torch.int64, device=dev)
     quota[: episodes % n] += 1
@@ -239,7 +243,8 @@ def run_episodes(
     tracker = EpisodeTracker(env)
     obs = env.reset()
     steps = 0
-    bar = None
+    bar, t0 = None, time.perf_counter()
+    last_line = t0
     if progress is not None and progress.is_terminal:
         bar = Progress(TextColumn("episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                        TimeRemainingColumn(), console=progress, transient=True)  # fmt: skip
@@ -259,6 +264,10 @@ def run_episodes(
             if steps % 32 == 0:  # one host sync every 32 steps
                 if bar is not None:
                     bar.update(task, completed=int(count.sum()))
+                elif progress is not None and time.perf_counter() - last_line >= PROGRESS_LINE_S:
+                    last_line = time.perf_counter()
+                    progress.print(f"episodes {int(count.sum()):,}/{episodes:,} after {last_line - t0:.0f} s",
+                                   highlight=False)  # fmt: skip
                 if bool((count >= quota).all()):
                     break
     if bar is not None:
@@ -384,6 +393,9 @@ def evaluate(
     elif path is not None:
         actor = load_policy(path, device)
     num_envs = min(envs or default_envs(device, EVAL_GPU_ENVS), episodes)
+    if envs is not None and envs > episodes:
+        console.print(f"note: --envs {envs:,} is more than --episodes {episodes:,}: {num_envs:,} worlds run",
+                      highlight=False)  # fmt: skip
 
     from nonprehensile.env import make_env
     from nonprehensile.memory import check_fits, check_worlds_fit

@@ -155,6 +155,9 @@ def _check_flags(policy, checkpoint, worlds: list[int], episodes: int, envs, max
         raise PlayError(f"--envs must be at least 1, got {envs}")
     if max_steps is not None and max_steps < 1:
         raise PlayError(f"--max-steps must be at least 1, got {max_steps}")
+    negative = [w for w in worlds if w < 0]
+    if negative:
+        raise PlayError(f"--worlds {','.join(map(str, negative))}: world indices count from 0")
     num_envs = envs if envs is not None else max(worlds) + 1
     bad = [w for w in worlds if not 0 <= w < num_envs]
     if bad:

@@ -92,7 +92,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def check_video(path: str | Path, fps: float, control_dt: float) -> Path:
     """``--video``'s file and ``--fps``, checked before anything runs: the suffix, a writable place, the writer's
-    package (the extra ``video``)."""
+    package (the extra ``video``) and an offscreen OpenGL backend (``gl_backend``)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in VIDEO_SUFFIXES:
@@ -109,20 +109,45 @@ def check_video(path: str | Path, fps: float, control_dt: float) -> Path:
             f"--video {path}: writing {suffix} needs {package}, which is not installed: "
             "pip install 'nonprehensile[video]'"
         ) from None
+    gl_backend()
     return path
 
 
 # --- offscreen rendering of one world -----------------------------------------------------------------------------
 
 
-def _gl_context(width: int, height: int):
-    """An OpenGL context made current: the backend ``MUJOCO_GL`` names, EGL where it is unset on Linux. MuJoCo reads
-    ``MUJOCO_GL`` when it is first imported (long before ``play`` knows it will render), so the context is made
-    here rather than through ``mujoco.Renderer``."""
+GL_BACKENDS = ("egl", "osmesa", "glfw")
+"""The ``MUJOCO_GL`` values MuJoCo can render offscreen with."""
+
+
+def gl_backend() -> str:
+    """The offscreen backend ``MUJOCO_GL`` names (EGL where it is unset on Linux), VideoError in one line where it
+    cannot work here: an unknown name, glfw without a display, OSMesa without its library."""
     backend = os.environ.get("MUJOCO_GL", "").strip().lower()
     if not backend and sys.platform.startswith("linux"):
         backend = "egl"
         os.environ["MUJOCO_GL"] = backend  # what MuJoCo itself would use from now on, e.g. in a child process
+    if backend not in GL_BACKENDS:
+        raise VideoError(f"MUJOCO_GL={backend}: MuJoCo renders offscreen with {', '.join(GL_BACKENDS)}")
+    if backend == "glfw" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise VideoError("MUJOCO_GL=glfw needs a display (DISPLAY is unset); MUJOCO_GL=egl renders without one")
+    if backend == "osmesa":
+        try:
+            import mujoco.osmesa  # first: it points PyOpenGL at OSMesa before PyOpenGL loads
+
+            # else mujoco's GLContext fails half made, and its __del__ again
+            found = bool(mujoco.osmesa.osmesa.OSMesaCreateContextExt)
+        except Exception:  # PyOpenGL raises several kinds where the platform library is missing
+            found = False
+        if not found:
+            raise VideoError("MUJOCO_GL=osmesa: OSMesa's library (libOSMesa) was not found on this machine")
+    return backend
+
+
+def _gl_context(width: int, height: int):
+    """An OpenGL context made current, of ``gl_backend``. MuJoCo reads ``MUJOCO_GL`` when it is first imported (long
+    before ``play`` knows it will render), so the context is made here rather than through ``mujoco.Renderer``."""
+    backend = gl_backend()
     try:
         if backend == "egl":
             from mujoco.egl import GLContext

@@ -143,6 +143,9 @@ def test_bench_bad_input_is_one_line():
         ["bench", "--envs", "abc"],
         ["bench", "--device", "tpu"],
         ["bench", "--envs", "2", "--device", "cpu", "--robot", "ur5", "--train-envs", "0"],
+        ["bench", "--envs", "2", "--device", "cpu", "--train-envs", "-1"],
+        ["bench", "--envs", "2", "--device", "cpu", "--train-envs", "0", "--teacher-envs", "-5"],
+        ["bench", "--envs", "2", "--device", "cpu", "--train-envs", "2", "--compare", "cuda_graphs=false"],
     ):
         result = CliRunner().invoke(app, args)
         assert result.exit_code != 0

@@ -172,6 +172,9 @@ def test_eval_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--json", str(tmp_path / "nope" / "e.json")), "--json")
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--json", str(tmp_path)), "is a folder")
     assert_one_line_error(invoke("eval", "--checkpoint", ck, "--device", "tpu"), "tpu")
+    clamped = invoke("eval", "--checkpoint", ck, "--device", "cpu", "--envs", "1000000000000", "--episodes", "2")
+    assert clamped.exit_code == 0, clamped.output
+    assert "note: --envs 1,000,000,000,000 is more than --episodes 2: 2 worlds run" in clamped.output
     monkeypatch.setattr(inputs, "shipped_policy", lambda: None)
     assert_one_line_error(invoke("eval"), "pass --checkpoint")
 

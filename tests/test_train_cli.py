@@ -464,3 +464,4 @@ def test_students_teach_by_the_mean_of_their_actors_and_a_resume_checks_they_are
     assert_one_line_error(other, "not the students the run learnt from")
     assert_one_line_error(invoke(*common, "--run-name", "x", "--teacher", "nosuch"), "--teacher 'nosuch'")
     assert_one_line_error(invoke(*common, "--run-name", "y", "--teacher", "a,"), "an empty name")
+    assert_one_line_error(invoke(*common, "--run-name", "z", "--teacher", "expert,x.pt"), "'expert' is a scripted")

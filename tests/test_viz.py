@@ -142,3 +142,19 @@ def test_play_refuses_unwritable_outputs_and_absurd_sizes_before_any_work(checkp
     for flag in (("--rrd", "a.rrd"), ("--log-rerun",)):
         assert_one_line_error(invoke(*ck, *flag), flag[0], "rerun-sdk", "nonprehensile[viewer]")
     assert_one_line_error(invoke(*ck, "--usd", "a.usda"), "--usd", "usd-core")
+    assert_one_line_error(invoke(*ck, "--worlds", "-1"), "--worlds -1", "count from 0")
+
+
+def test_play_video_without_an_offscreen_backend_is_one_line_before_any_work(checkpoint, tmp_path, monkeypatch):
+    import nonprehensile.env
+
+    def no_env(*args, **kwargs):
+        raise AssertionError("an env was built before the bad input was found")
+
+    monkeypatch.setattr(nonprehensile.env, "make_env", no_env)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    video = ("play", "--checkpoint", str(checkpoint), "--device", "cpu", "--video", str(tmp_path / "v.mp4"))
+    for backend, words in (("glx", "egl, osmesa, glfw"), ("glfw", "needs a display")):
+        monkeypatch.setenv("MUJOCO_GL", backend)
+        assert_one_line_error(invoke(*video), f"MUJOCO_GL={backend}", words)

@@ -100,6 +100,12 @@ def resolve_teacher(teacher: str, log_root: str | Path, robot: str, recorded_sha
     items = [item.strip() for item in teacher.split(",")]
     if not all(items):
         raise TrainSetupError(f"--teacher {teacher!r}: an empty name in the list of students")
+    scripted = [item for item in items if item in TEACHERS]
+    if scripted:
+        raise TrainSetupError(
+            f"--teacher {teacher!r}: {scripted[0]!r} is a scripted teacher and stands alone; a list names students "
+            "(checkpoint files, run folders or run names)"
+        )
     paths = []
     for item in items:
         path = resolve_resume(item, log_root, "--teacher")
