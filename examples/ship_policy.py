@@ -26,6 +26,26 @@ def _from_root(path: str) -> str:
     return str(p.relative_to(ASSETS.parent)) if p.is_relative_to(ASSETS.parent) else path
 
 
+def portable(text: str) -> str:
+    """An absolute path as the shipped files may hold it: from the checkout's root inside it, else its last part
+    (``/work/runs`` -> ``runs``); anything else as it is. The files leave the machine that made them."""
+    p = Path(text)
+    if not p.is_absolute():
+        return text
+    return _from_root(text) if p.is_relative_to(ASSETS.parent) else p.name
+
+
+def portable_record(obj):
+    """``obj`` (a JSON-like record) with every absolute path in it made ``portable``, lists of them included."""
+    if isinstance(obj, dict):
+        return {k: portable_record(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [portable_record(v) for v in obj]
+    if isinstance(obj, str) and obj.startswith("/"):
+        return " ".join(",".join(portable(p) for p in word.split(",")) for word in obj.split(" "))
+    return obj
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
@@ -46,7 +66,7 @@ def main() -> None:
         ckpt["distill"] = {**distill, "teacher": teacher}
     record = {
         "source": f"{run.get('name')}/checkpoints/{Path(args.checkpoint).name}",
-        "command": " ".join(["nonprehensile", *argv[1:]]) if argv else None,
+        "command": " ".join(["nonprehensile", *(portable(a) for a in argv[1:])]) if argv else None,
         "commit": started.get("commit"),  # the code the run started with (runs before session 11 did not record it)
         "teacher": teacher,
         "teacher_sha256": distill.get("teacher_sha256"),  # students: their files' hashes (a resume checks them)
@@ -62,8 +82,9 @@ def main() -> None:
     evals = {}
     for item in args.eval:
         name, _, path = item.partition("=")
-        evals[name] = json.loads(Path(path).read_text())
+        evals[name] = portable_record(json.loads(Path(path).read_text()))
     ckpt["record"] = record
+    ckpt["run"] = portable_record(run)
     save_atomic(ckpt, ASSETS / "policy.pt")
     write_json_atomic({"record": record, "env_config": ckpt.get("env_config"), "eval": evals}, ASSETS / "policy.json")
     steps = f"{ckpt['iteration']} iterations, {ckpt['env_steps']:,} env steps"

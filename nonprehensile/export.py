@@ -18,7 +18,8 @@ in, ``trained_env_config``)::
     env_config    the EnvConfig the policy was trained with, as a dict (training's noise and curriculum included):
                   the stage machine's thresholds (``task``) for the runner, the env for ``eval --deploy-sim``
     network       the checkpoint's NetworkSpec
-    source        {checkpoint, iteration, run, saved_at}
+    source        {checkpoint (its file name), checkpoint_sha256, iteration, run (students named by file), saved_at}:
+                  no path of the machine that made it
 """
 
 from __future__ import annotations
@@ -33,13 +34,14 @@ from pathlib import Path
 import torch
 
 from nonprehensile import __version__
-from nonprehensile.config import NetworkSpec
+from nonprehensile.config import TEACHERS, NetworkSpec
 from nonprehensile.deploy.policy import OnnxPolicy
-from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint
+from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint, shipped_policy
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, OBS_PARTS, STAGE_LABELS
 from nonprehensile.ppo import ActorCritic
 from nonprehensile.robots import get_robot
 from nonprehensile.train.checkpoint import load_policy, read_checkpoint, trained_env_config
+from nonprehensile.train.distill import file_sha256
 
 FORMATS = ("onnx", "torchscript")
 SUFFIX = {"onnx": ".onnx", "torchscript": ".torchscript.pt"}
@@ -66,6 +68,8 @@ def policy_metadata(ckpt: dict, checkpoint: Path) -> dict:
         for name, size, scale in OBS_PARTS
     ]
     run = {k: v for k, v in (ckpt.get("run") or {}).items() if isinstance(v, (str, int, float, bool))}
+    if run.get("teacher") not in (None, *TEACHERS):  # students: their file names (the files leave this machine)
+        run["teacher"] = ",".join(Path(p).name for p in str(run["teacher"]).split(","))
     return {
         "format": METADATA_FORMAT,
         "format_version": METADATA_VERSION,
@@ -107,7 +111,8 @@ def policy_metadata(ckpt: dict, checkpoint: Path) -> dict:
         "env_config": dataclasses.asdict(cfg),
         "network": ckpt.get("network"),
         "source": {
-            "checkpoint": str(checkpoint),
+            "checkpoint": checkpoint.name,
+            "checkpoint_sha256": file_sha256(checkpoint) if checkpoint.is_file() else None,
             "iteration": ckpt.get("iteration"),
             "run": run,
             "saved_at": ckpt.get("saved_at"),
@@ -116,7 +121,11 @@ def policy_metadata(ckpt: dict, checkpoint: Path) -> dict:
 
 
 def default_out(checkpoint: Path, fmt: str) -> Path:
-    """Next to the checkpoint: ``model_000100.pt`` → ``model_000100.onnx`` / ``model_000100.torchscript.pt``."""
+    """Next to the checkpoint: ``model_000100.pt`` → ``model_000100.onnx`` / ``model_000100.torchscript.pt``; for the
+    shipped policy, in the working folder (never inside the installed package)."""
+    shipped = shipped_policy()
+    if shipped is not None and checkpoint.resolve() == shipped.resolve():
+        return Path.cwd() / (checkpoint.stem + SUFFIX[fmt])
     return checkpoint.with_name(checkpoint.stem + SUFFIX[fmt])
 
 

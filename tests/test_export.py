@@ -78,6 +78,18 @@ def check_metadata(meta: dict) -> None:
     np.testing.assert_allclose(meta["robot"]["joint_pos_limit"], IIWA7.q_limit, rtol=1e-6)
     np.testing.assert_allclose(meta["robot"]["joint_vel_limit"], IIWA7.qd_limit, rtol=1e-6)
     assert meta["source"]["iteration"] == 0 and meta["source"]["run"]["robot"] == "iiwa7"
+    assert meta["source"]["checkpoint"] == "model_000007.pt" and len(meta["source"]["checkpoint_sha256"]) == 64
+    assert not absolute_paths(meta), absolute_paths(meta)  # the file leaves the machine that made it
+
+
+def absolute_paths(obj) -> list[str]:
+    """Every string in a JSON-like record that holds an absolute path (of a POSIX machine)."""
+    if isinstance(obj, dict):
+        return [p for v in obj.values() for p in absolute_paths(v)]
+    if isinstance(obj, list | tuple):
+        return [p for v in obj for p in absolute_paths(v)]
+    words = obj.replace(",", " ").split() if isinstance(obj, str) else []
+    return [obj for w in words if w.startswith("/") and len(w) > 1][:1]
 
 
 def test_onnx_matches_the_torch_policy_and_carries_metadata(checkpoint):

@@ -69,3 +69,17 @@ def test_eval_without_a_checkpoint_runs_the_shipped_policy(tmp_path):
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert Path(data["checkpoint"]).name == "policy.pt" and data["trained"]["iterations"] >= 1
+
+
+def test_the_shipped_files_hold_no_path_of_the_machine_that_made_them(tmp_path, monkeypatch):
+    from test_export import absolute_paths
+
+    ckpt = read_checkpoint(SHIPPED)
+    assert not absolute_paths({k: ckpt[k] for k in ("run", "record", "distill") if k in ckpt})
+    data = json.loads((Path(SHIPPED).parent / "policy.json").read_text())
+    assert not absolute_paths(data), absolute_paths(data)
+    # export without --out writes the shipped policy into the working folder, not into the package
+    monkeypatch.chdir(tmp_path)
+    result = invoke("export", "--format", "onnx")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "policy.onnx").is_file() and not (Path(SHIPPED).parent / "policy.onnx").exists()
