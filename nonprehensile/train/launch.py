@@ -290,6 +290,13 @@ def _learn(env, plan: _RunPlan, run_info: dict, changes: dict, new_overrides, co
     if plan.ckpt is not None:
         runner.load(plan.ckpt, restore_rng=dist.is_main)
         runner.target_iterations = plan.target
+    elif plan.teacher is None and runner.device.type != "cuda" and dist.is_main:
+        console.print(
+            "note: pure PPO on a CPU is a smoke run (at a CPU's speed it learns little of the task); on a CPU the "
+            "task is learned by distillation from the scripted expert (--teacher expert): the README's \"Reproduce "
+            'the shipped policy" has the commands',
+            highlight=False, soft_wrap=True,
+        )  # fmt: skip
     if dist.is_main:
         _write_run_config(runner, plan.ckpt_path, changes, new_overrides)
     where = f"{run_info['num_envs']} worlds on {run_info['device']}" + (
