@@ -108,7 +108,8 @@ def train(
     ctx: typer.Context,
     envs: int = typer.Option(
         None,
-        help="Simulated worlds per GPU / process (default: 4096 on a GPU, 16 on the CPU, or a resumed run's).",
+        help="Simulated worlds per GPU / process (default: 4096 on a GPU; on the CPU 16, a smoke run, and 256 with "
+        "--teacher; or a resumed run's).",
     ),
     device: str = typer.Option(
         None, help="cpu, cuda or cuda:N (default: cuda:0 if present, else cpu; under torchrun cuda:LOCAL_RANK)."
@@ -209,10 +210,12 @@ def _checkpoint_help() -> str:
 
     if resources.files("nonprehensile.assets").joinpath("policy.pt").is_file():
         return (
-            "Checkpoint file (runs/<run>/checkpoints/model_*.pt; default: the policy shipped in nonprehensile/assets)."
+            "Checkpoint file (runs/<run>/checkpoints/model_*.pt) or run folder (runs/<run>: its latest checkpoint; "
+            "default: the policy shipped in nonprehensile/assets)."
         )
     return (
-        "Checkpoint file (runs/<run>/checkpoints/model_*.pt). Needed: no policy ships with this install yet, so "
+        "Checkpoint file (runs/<run>/checkpoints/model_*.pt) or run folder (its latest checkpoint). Needed: no policy "
+        "ships with this install yet, so "
         "leaving it out stops with an error that asks for it."
     )
 

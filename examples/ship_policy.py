@@ -16,7 +16,8 @@ import argparse
 import json
 from pathlib import Path
 
-from nonprehensile.train.checkpoint import read_checkpoint, save_atomic, write_json_atomic
+from nonprehensile.policies import read_checkpoint
+from nonprehensile.train.checkpoint import save_atomic, write_json_atomic
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 

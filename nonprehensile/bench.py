@@ -198,8 +198,9 @@ def time_teacher_steps(n: int, dev, robot: str, steps: int, teacher: str = "expe
     import torch
 
     from nonprehensile.config import DistillConfig
+    from nonprehensile.policies import make_teacher
     from nonprehensile.ppo import ActorCritic
-    from nonprehensile.train.distill import Distiller, make_teacher
+    from nonprehensile.train.distill import Distiller
 
     env = _training_env(n, dev, robot)
     cfg = DistillConfig()

@@ -261,7 +261,7 @@ def evaluate_deploy_sim(
         "estimation": deploy_actor.estimation(),
         "runner_us_per_world_step": 1e6 * deploy_actor.runner_time_s / max(deploy_actor.runner_steps, 1),
     }
-    evaluate.print_report(result, console)
+    evaluate.print_report(result, console, run="the deployment runner (tracker and encoders, state estimated)")
     print_comparison(result, console)
     if json_out is not None:
         write_results(result, json_out)

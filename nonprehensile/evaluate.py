@@ -63,12 +63,17 @@ from nonprehensile.inputs import (
 )
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import LAYOUT_VERSION, NUM_STAGES, STAGE_LABELS, Stage
-from nonprehensile.train.checkpoint import checkpoint_robot, load_policy, read_checkpoint
-from nonprehensile.train.distill import StudentEnsemble, describe_teacher
+from nonprehensile.policies import (
+    POLICIES,
+    StudentEnsemble,
+    checkpoint_robot,
+    describe_teacher,
+    load_policy,
+    read_checkpoint,
+    scripted_actor,
+    trained_env_config,
+)
 
-POLICIES = ("checkpoint", "expert", "scripted")
-"""``--policy``: a checkpoint's deterministic actor, the scripted expert of all six stages (``nonprehensile.expert``)
-or the scripted catcher (``nonprehensile.scripted``)."""
 EVAL_SEED_OFFSET = 10**6
 """Added to ``--seed`` for the env: training seeds are small (the run's seed plus its iterations)."""
 EPISODE_RECORD_BYTES = 108
@@ -101,7 +106,6 @@ def checkpoint_env_config(ckpt: dict, start_stage: Stage = Stage.CATCH, noise: b
     """The env config of a checkpoint for play, eval, export and deploy-sim: what it was trained with
     (``trained_env_config``; a checkpoint from before that record: ``training_config`` for its robot) made an
     evaluation by ``env_config``."""
-    from nonprehensile.train.checkpoint import trained_env_config
 
     return env_config(trained_env_config(ckpt, source or "checkpoint"), start_stage, noise)
 
@@ -316,17 +320,6 @@ def summarize(records: EpisodeRecords, control_dt: float) -> dict:
     }
 
 
-def scripted_actor(name: str, env):
-    """The scripted policy ``name`` ("expert" or "scripted") on ``env``, with the trained actor's call signature."""
-    if name == "expert":
-        from nonprehensile.expert import Expert
-
-        return Expert(env)
-    from nonprehensile.scripted import ScriptedCatcher
-
-    return ScriptedCatcher(env)
-
-
 def with_env_overrides(cfg, overrides: tuple[str, ...] | list[str] = ()):
     """``cfg`` (an EnvConfig) with ``--set env.…=value`` overrides applied and checked (ConfigError, one line);
     eval and play run an env, so ``env`` is the only section they take."""
@@ -435,7 +428,9 @@ def evaluate(
     return result
 
 
-def print_report(r: dict, console: Console) -> None:
+def print_report(r: dict, console: Console, run: str | None = None) -> None:
+    """The stage table, the episode ends and the throw of one eval; ``run`` names which run it was (deploy-sim
+    prints two)."""
     start = r.get("start_stage", "C")
     start = "from a throw" if start == "C" else f"from {start} starts"
     noise = ", noise on" if r.get("noise") else ""
@@ -444,6 +439,8 @@ def print_report(r: dict, console: Console) -> None:
     if len(names) > 1:
         who = f"the mean of {len(names)} checkpoints' actors"
     title = f"{r['episodes']} episodes {start} of {who} ({r['robot']}, {r['worlds']} worlds{noise})"
+    if run is not None:
+        title = f"{run}: {title}"
     table = Table(title=title, title_justify="left")
     table.add_column("stage reached")
     table.add_column("episodes", justify="right")

@@ -80,6 +80,9 @@ def resolve_device(device: str | None, local_rank: int = 0) -> str:
 
 CPU_DEFAULT_ENVS = 16
 """Worlds on the CPU when ``--envs`` is not given (the CPU is for smoke runs, not for learning)."""
+CPU_DISTILL_ENVS = 256
+"""Worlds ``train --teacher`` runs on the CPU when ``--envs`` is not given: the shipped policy's distillation setting
+(on 2 cores a student of the expert in about 11 minutes: docs/results.md, "The first run on a CPU")."""
 TRAIN_GPU_ENVS = 4096
 """Worlds ``train`` runs on a GPU (per GPU) when ``--envs`` is not given."""
 EVAL_GPU_ENVS = 1024
@@ -103,10 +106,28 @@ def shipped_policy() -> Path | None:
     return Path(str(path)) if path.is_file() else None
 
 
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint with the highest iteration in ``run_dir/checkpoints`` (or ``run_dir`` itself)."""
+    best, best_it = None, -1
+    for folder in (run_dir / "checkpoints", run_dir):
+        for p in folder.glob("model_*.pt") if folder.is_dir() else ():
+            m = re.fullmatch(r"model_(\d+)\.pt", p.name)
+            if m and int(m.group(1)) > best_it:
+                best, best_it = p, int(m.group(1))
+    return best
+
+
 def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
-    """``--checkpoint``, or the shipped policy when not given; InputError with one line if there is none."""
+    """``--checkpoint``: a checkpoint file, or a run folder (its latest checkpoint); the shipped policy when not
+    given. InputError with one line if there is none."""
     if checkpoint is not None:
-        return Path(checkpoint)
+        path = Path(checkpoint)
+        if path.is_dir():
+            latest = latest_checkpoint(path)
+            if latest is None:
+                raise InputError(f"--checkpoint {path}: a folder that holds no checkpoint (checkpoints/model_*.pt)")
+            return latest
+        return path
     path = shipped_policy()
     if path is None:
         raise InputError(

@@ -18,8 +18,8 @@ from nonprehensile import evaluate
 from nonprehensile import video as video_mod
 from nonprehensile.config import training_config
 from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint, resolve_device
+from nonprehensile.policies import POLICIES, load_policy, read_checkpoint, scripted_actor
 from nonprehensile.throwback import release_reference
-from nonprehensile.train.checkpoint import load_policy, read_checkpoint
 from nonprehensile.viz import (
     USD_SUFFIXES,
     FrameGrabber,
@@ -30,7 +30,6 @@ from nonprehensile.viz import (
     world_bodies,
 )
 
-POLICIES = evaluate.POLICIES
 DEFAULT_RRD = "play.rrd"
 """Written by ``--log-rerun`` where no viewer can open and no ``--rrd`` was given."""
 
@@ -125,7 +124,7 @@ def play(
             filmer.close()
         raise
     if actor is None:
-        actor = evaluate.scripted_actor(policy, env)
+        actor = scripted_actor(policy, env)
     if max_steps is None:
         max_steps = episodes * int(cfg.termination.time_out_steps) + 1
     sinks = [*_open_rerun_and_usd(env, worlds, out, console), *([filmer] if filmer is not None else [])]

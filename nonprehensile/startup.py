@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -75,47 +76,114 @@ def kernels_cached(device: str) -> bool:
 
 PROGRESS_EVERY_S = 10.0
 """Seconds between the lines that count the modules compiled so far."""
+SLOW_MODULE_S = 5.0
+"""A module that takes longer than this to build is not a cache hit: a run whose own kernels were cached (a resumed
+one, say, that builds a solver module of another size) says from then on that it compiles."""
 
 
 def announce_compile(device: str, console=None) -> bool:
     """Before a command's first env build: where the cache lacks our kernels for ``device``, say that they compile
-    now (first run only, where they are cached) and, from then on, every ``PROGRESS_EVERY_S`` seconds while modules
-    keep compiling, how many are done (Warp compiles the solver's modules at the first reset and step, after the
-    build). Returns whether it compiles. ``console``: a rich Console (default: stderr)."""
-    if kernels_cached(device):
-        return False
+    now (first run only, where they are cached). From then on, every ``PROGRESS_EVERY_S`` seconds while a module
+    builds, how many are done and which one is building (Warp compiles the solver's modules at the first reset and
+    step, after the build, some for a minute alone); where the cache had ours, the same lines once a module takes
+    over ``SLOW_MODULE_S`` to build. Returns whether it announced a compile. ``console``: a rich Console (default:
+    stderr)."""
     from rich.console import Console
 
     console = console or Console(stderr=True)
-    kind = "the GPU" if device.startswith("cuda") else "the CPU"
-    console.print(f"compiling kernels for {kind} (first run only, a few minutes; cached in {kernel_cache_dir()})",
-                  highlight=False, soft_wrap=True)  # fmt: skip
-    _count_compiles(console)
-    return True
+    cold = not kernels_cached(device)
+    if cold:
+        kind = "the GPU" if device.startswith("cuda") else "the CPU"
+        console.print(f"compiling kernels for {kind} (first run only, a few minutes; cached in {kernel_cache_dir()})",
+                      highlight=False, soft_wrap=True)  # fmt: skip
+    _WATCH.install(console, announced=cold)
+    return cold
 
 
-def _count_compiles(console) -> None:
-    # Through Warp's private compile step of a module; if a Warp release renames it, only the count is lost.
-    module_cls = getattr(getattr(getattr(wp, "_src", None), "context", None), "Module", None)
-    original = getattr(module_cls, "_compile", None)
-    if original is None or getattr(original, "_counting", False):
-        return
-    t0 = time.perf_counter()
-    seen = {"modules": 0, "said": t0}
+class _CompileWatch:
+    """The modules Warp builds, counted through its private compile step (``Module._compile``, called for every
+    module it loads, cache hits included; if a Warp release renames it, only the count is lost), and a daemon thread
+    that speaks while one builds: a single module may take a minute, and a count printed only when one ends went
+    silent for that long."""
 
-    def counting(self, *args, **kwargs):
-        built = original(self, *args, **kwargs)
-        if built:
-            seen["modules"] += 1
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.console = None
+        self.announced = False
+        self.modules = 0
+        self.t0: float | None = None  # when the first module that built began (or the announcement)
+        self.building: str | None = None  # the module in Warp's compile step now
+        self.since = 0.0
+        self.said = 0.0
+        self.thread: threading.Thread | None = None
+        self.stop = threading.Event()
+
+    def install(self, console, announced: bool) -> None:
+        with self.lock:
+            self.console = console
+            if announced and not self.announced:
+                self.announced, self.t0, self.said = True, time.perf_counter(), time.perf_counter()
+        module_cls = getattr(getattr(getattr(wp, "_src", None), "context", None), "Module", None)
+        original = getattr(module_cls, "_compile", None)
+        if original is None or getattr(original, "_counting", False):
+            return
+        watch = self
+
+        def counting(module, *args, **kwargs):
+            watch.begin(module.name)
+            built = False
+            try:
+                built = original(module, *args, **kwargs)
+            finally:
+                watch.end(bool(built))
+            return built
+
+        counting._counting = True
+        module_cls._compile = counting
+        self.thread = threading.Thread(target=self._speak_while_building, name="compile-watch", daemon=True)
+        self.thread.start()
+
+    def begin(self, name: str) -> None:
+        with self.lock:
+            self.building, self.since = name, time.perf_counter()
+
+    def end(self, built: bool) -> None:
+        with self.lock:
             now = time.perf_counter()
-            if now - seen["said"] >= PROGRESS_EVERY_S:
-                seen["said"] = now
-                console.print(f"  compiling kernels: {seen['modules']} modules in {now - t0:.0f} s (the last "
-                              f"{self.name})", highlight=False, soft_wrap=True)  # fmt: skip
-        return built
+            if built:
+                self.modules += 1
+                if self.t0 is None:
+                    self.t0 = self.since
+                if self.announced and now - self.said >= PROGRESS_EVERY_S:
+                    self._say(f"  compiling kernels: {self.modules} modules in {now - self.t0:.0f} s (the last "
+                              f"{self.building})")  # fmt: skip
+            self.building = None
 
-    counting._counting = True
-    module_cls._compile = counting
+    def _speak_while_building(self) -> None:
+        while not self.stop.wait(0.5):
+            with self.lock:
+                if self.building is None:
+                    continue
+                now = time.perf_counter()
+                if not self.announced and now - self.since >= SLOW_MODULE_S:
+                    self.announced = True
+                    self.t0 = self.t0 if self.t0 is not None else self.since
+                    self._say(
+                        f"compiling kernels not in Warp's cache (cached in {kernel_cache_dir()} for the next run)"
+                    )
+                elif self.announced and now - self.said >= PROGRESS_EVERY_S:
+                    self._say(f"  compiling kernels: {self.modules} modules in {now - self.t0:.0f} s, now "
+                              f"{self.building} ({now - self.since:.0f} s so far)")  # fmt: skip
+
+    def _say(self, line: str) -> None:
+        self.said = time.perf_counter()
+        try:
+            self.console.print(line, highlight=False, soft_wrap=True)
+        except Exception:  # a console closed under us (a test's) must not kill the thread or the build
+            pass
+
+
+_WATCH = _CompileWatch()
 
 
 CPU_TORCH_THREADS_ENV = "NONPREHENSILE_TORCH_THREADS"

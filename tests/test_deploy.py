@@ -3,6 +3,7 @@ against the simulator's own observation, the deploy-sim evaluation and the FRI d
 
 from __future__ import annotations
 
+import io
 import math
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from rich.console import Console
 from task_twin import Task, World, quat_from_axis_angle, quat_rotate
 
 from nonprehensile import deploy, deploy_sim
@@ -385,9 +387,13 @@ def test_deploy_sim_evaluation_reports_both_runs(tmp_path):
     cfg = EnvConfig(termination=replace(TerminationConfig(), time_out_steps=20))
     sensing = deploy.SensingConfig(encoder_noise_rad=1e-5)
     out = tmp_path / "deploy.json"
+    printed = io.StringIO()
     r = deploy_sim.evaluate_deploy_sim(path, episodes=3, seed=0, sensing=sensing, num_envs=2, device="cpu", config=cfg,
-                                   json_out=out)  # fmt: skip
+                                       json_out=out, console=Console(file=printed, width=200))  # fmt: skip
     assert out.is_file()
+    # the table printed is the deploy run's, and says so (the ideal run's is in the comparison beside it)
+    text = " ".join(printed.getvalue().split())  # a title wraps at the table's width
+    assert text.startswith("the deployment runner (tracker and encoders, state estimated): 3 episodes")
     for key in ("stages", "success", "ends", "throw_back", "episode_length_s", "ideal", "success_drop",
                 "stage_drop", "estimation", "sensing", "runner_us_per_world_step"):  # fmt: skip
         assert key in r

@@ -205,3 +205,34 @@ def test_ppos_behaviour_cloning_weighs_each_stages_samples_as_the_distillation_d
     stage_weights = None if weights is None else torch.tensor(weights)
     stats = algo.update(0, value_only=True, bc_stage_weights=stage_weights)
     assert stats["loss/behaviour_cloning"] == pytest.approx(loss, abs=1e-4)
+
+
+def test_the_eta_times_each_phase_and_the_fits_and_leaves_out_the_first_iteration():
+    from nonprehensile.train.logger import IterationClock
+
+    clock = IterationClock()
+    assert clock.eta({"distill": 3}) == math.inf  # nothing timed yet
+    for seconds in (60.0, 1.0, 3.0):  # the first one held the compile
+        clock.add("distill", seconds)
+    assert clock.mean("distill") == 2.0 and clock.mean("fit") is None
+    # a fit not timed yet costs its estimate; PPO, not timed yet, costs what the last phase's iteration cost
+    assert clock.eta({"distill": 3, "fit": 1, "critic": 0, "ppo": 2}, fit_estimate=5.0) == 3 * 2.0 + 5.0 + 2 * 2.0
+    clock.add("fit", 7.0)  # the only fit so far: it counts, and the estimate no longer does
+    assert clock.eta({"fit": 2}, fit_estimate=5.0) == 14.0
+    assert clock.eta({"distill": 0, "fit": 0}) == 0.0
+
+
+def test_the_fits_time_is_estimated_without_touching_the_student_or_the_random_numbers(tmp_path, monkeypatch):
+    runner = make(tmp_path, monkeypatch)
+    assert runner.distiller.fit_seconds() is None  # nothing labelled yet
+    runner.learn(1)
+    held = [p.detach().clone() for p in runner.algo.policy.actor.parameters()]
+    rng = torch.get_rng_state()
+    seconds = runner.distiller.fit_seconds()
+    assert seconds > 0.0 and runner.distiller.fit_seconds() == seconds  # measured once
+    assert torch.equal(torch.get_rng_state(), rng)
+    for p, q in zip(runner.algo.policy.actor.parameters(), held, strict=True):
+        assert torch.equal(p, q)
+    assert [runner.distiller.fits_at(i) for i in range(CFG.iterations)] == [i % 3 == 2 for i in range(12)]
+    result = runner.learn(2)
+    assert math.isfinite(result.stats["perf/eta_s"])

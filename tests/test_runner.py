@@ -155,7 +155,7 @@ def test_save_load_gives_identical_outputs(tmp_path):
 def test_a_checkpoint_with_the_policys_critic_goes_on_with_a_new_privileged_critic(tmp_path):
     # The shipped student and every checkpoint before ppo.critic_obs have a critic of the 52 inputs: a run that asks
     # for the privileged critic keeps their actor, std and actor optimizer, and starts its critic anew.
-    from nonprehensile.train.checkpoint import trained_ppo_config
+    from nonprehensile.policies import trained_ppo_config
 
     old = make_runner(tmp_path / "old", dataclasses.replace(SMALL, critic_obs="policy"))
     old_path = old.learn(2).checkpoint

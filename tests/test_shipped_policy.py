@@ -14,8 +14,7 @@ from test_export import invoke
 
 from nonprehensile import evaluate, inputs
 from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM
-from nonprehensile.train.checkpoint import load_policy, read_checkpoint
-from nonprehensile.train.distill import file_sha256
+from nonprehensile.policies import file_sha256, load_policy, read_checkpoint
 
 SHIPPED = inputs.shipped_policy()
 pytestmark = pytest.mark.skipif(SHIPPED is None, reason="no policy ships with this install")

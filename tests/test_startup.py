@@ -8,6 +8,8 @@ import io
 import signal
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 import warp as wp
@@ -93,3 +95,40 @@ def test_stop_signals_have_one_exit_code_each():
     assert signals.exit_code(signals.stop_signal(signals.Terminated())) == 143
     assert isinstance(signals.interrupt_for([signal.SIGINT, signal.SIGTERM]), signals.Terminated)
     assert not isinstance(signals.interrupt_for([signal.SIGINT]), signals.Terminated)
+
+
+def test_a_module_that_builds_for_long_is_announced_and_counted_while_it_builds(monkeypatch):
+    # a resumed run has our kernels cached, yet a solver module of another size may build for a minute
+    monkeypatch.setattr(startup, "SLOW_MODULE_S", 0.2)
+    monkeypatch.setattr(startup, "PROGRESS_EVERY_S", 0.6)
+    out = io.StringIO()
+    watch = startup._CompileWatch()
+    watch.console = Console(file=out, width=300)
+    speaker = threading.Thread(target=watch._speak_while_building, daemon=True)
+    speaker.start()
+    try:
+        watch.begin("cached_module")
+        watch.end(False)  # a cache hit says nothing
+        watch.begin("big_solver_module")
+        time.sleep(1.6)
+        watch.end(True)
+    finally:
+        watch.stop.set()
+        speaker.join(timeout=2)
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("compiling kernels not in Warp's cache") and "cached_module" not in out.getvalue()
+    assert any("0 modules in" in line and "now big_solver_module" in line for line in lines[1:]), lines
+    assert watch.modules == 1 and watch.building is None
+
+
+def test_a_run_folder_names_its_latest_checkpoint(tmp_path):
+    from nonprehensile.inputs import InputError, resolve_checkpoint
+
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    with pytest.raises(InputError, match="holds no checkpoint"):
+        resolve_checkpoint(tmp_path / "run")
+    for it in (2, 10, 9):
+        (folder / f"model_{it:06d}.pt").write_bytes(b"")
+    assert resolve_checkpoint(tmp_path / "run") == folder / "model_000010.pt"
+    assert resolve_checkpoint(str(folder / "model_000002.pt")) == folder / "model_000002.pt"

@@ -109,6 +109,14 @@ def test_deploy_imports_nothing_that_imports_warp_or_torch_and_stands_below_eval
         assert _level(m) < min(_level("nonprehensile.evaluate"), _level("nonprehensile.train.runner"))
 
 
+def test_the_tools_that_run_a_policy_take_it_from_the_policies_room_not_from_training():
+    # eval, play, export and deploy-sim read checkpoints through nonprehensile.policies; train/ writes them
+    for m in ("nonprehensile.evaluate", "nonprehensile.play", "nonprehensile.export", "nonprehensile.deploy_sim",
+              "nonprehensile.policies"):  # fmt: skip
+        training = {r for r in _reaches(m) if r.startswith("nonprehensile.train")}
+        assert not training, (m, training)
+
+
 def test_the_kernels_import_nothing_of_nonprehensile_but_config_and_layout():
     kernels = [m for m in MODULES if m.startswith("nonprehensile.kernels")]
     above = {m: {d for d in GRAPH[m] if not d.startswith(("nonprehensile.kernels", "nonprehensile.config"))}

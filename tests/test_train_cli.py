@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_export import absolute_paths
 from test_runner import ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse fixture)
 from typer.testing import CliRunner
 
@@ -22,6 +23,7 @@ from nonprehensile.cli import app
 from nonprehensile.layout import LAYOUT_VERSION
 from nonprehensile.train import launch, lock
 from nonprehensile.train import runner as runner_module
+from nonprehensile.train.distill import teacher_files
 
 made: list[ToyReachEnv] = []
 
@@ -94,6 +96,17 @@ def test_train_defaults_to_few_worlds_on_the_cpu_with_a_warning(tmp_path, toy_en
     assert result.exit_code == 0, result.output
     assert made[0].num_envs == inputs.CPU_DEFAULT_ENVS and str(made[0].device) == "cpu"
     assert "warning:" in result.stderr and "--envs" in result.stderr
+
+
+def test_a_distillation_on_the_cpu_defaults_to_its_own_worlds_with_a_note(tmp_path, toy_env):
+    assert invoke("--device", "cpu", "--envs", "8", "--iterations", "1", "--log-dir", str(tmp_path),
+                  "--run-name", "a").exit_code == 0  # fmt: skip
+    small = ("--set", "distill.iterations=1", "--set", "distill.updates_per_round=2")
+    result = invoke("--device", "cpu", "--teacher", "a", "--iterations", "1", "--log-dir", str(tmp_path), *small)
+    assert result.exit_code == 0, result.output
+    assert made[-1].num_envs == inputs.CPU_DISTILL_ENVS
+    assert f"distilling on the CPU with {inputs.CPU_DISTILL_ENVS} worlds" in result.output
+    assert "warning:" not in result.stderr and "smoke run" not in result.output
 
 
 def test_train_resume_continues_the_run(tmp_path, toy_env):
@@ -443,11 +456,14 @@ def test_students_teach_by_the_mean_of_their_actors_and_a_resume_checks_they_are
     result = invoke(*common, "--run-name", "s", "--teacher", "a,b", "--iterations", "1", *small)
     assert result.exit_code == 0, result.output
     files = [tmp_path / name / "checkpoints" / "model_000001.pt" for name in ("a", "b")]
-    record = train.read_checkpoint(tmp_path / "s" / "checkpoints" / "model_000001.pt")["distill"]
-    assert record["teacher"] == ",".join(str(f.resolve()) for f in files)
+    ckpt = train.read_checkpoint(tmp_path / "s" / "checkpoints" / "model_000001.pt")
+    record = ckpt["distill"]
+    # the students from the run folder: a checkpoint leaves the machine, and names none of its folders
+    assert record["teacher"] == "../a/checkpoints/model_000001.pt,../b/checkpoints/model_000001.pt"
+    assert ckpt["run"]["teacher"] == record["teacher"] and not absolute_paths(ckpt), absolute_paths(ckpt)
     assert len(set(record["teacher_sha256"])) == 2  # two different students, each file's own hash
 
-    teacher = runner_module.make_teacher(record["teacher"], ToyReachEnv(4))
+    teacher = runner_module.make_teacher(teacher_files(record["teacher"], tmp_path / "s"), ToyReachEnv(4))
     obs = torch.randn(16, 52)
     actors = [train.load_policy(f) for f in files]
     torch.testing.assert_close(teacher(obs), (actors[0](obs) + actors[1](obs)) / 2)
@@ -459,8 +475,14 @@ def test_students_teach_by_the_mean_of_their_actors_and_a_resume_checks_they_are
     assert_one_line_error(gone, "no such checkpoint", "--teacher may name its students' files where they are now")
     there = invoke(*common, "--resume", "s", "--iterations", "2", "--teacher", f"{moved},b")
     assert there.exit_code == 0, there.output
+    config = json.loads((tmp_path / "s" / "config.json").read_text())
+    assert config["resumed"][-1]["checkpoint"] == "checkpoints/model_000001.pt"
+    resumed = train.read_checkpoint(tmp_path / "s" / "checkpoints" / "model_000002.pt")
+    assert resumed["distill"]["teacher"] == "../a.pt,../b/checkpoints/model_000001.pt"
+    again = invoke(*common, "--resume", "s", "--iterations", "3")  # found from the run folder, where it was moved
+    assert again.exit_code == 0, again.output
     files[1].write_bytes(moved.read_bytes())  # b's file now holds another student
-    other = invoke(*common, "--resume", "s", "--iterations", "3", "--teacher", f"{moved},b")
+    other = invoke(*common, "--resume", "s", "--iterations", "4", "--teacher", f"{moved},b")
     assert_one_line_error(other, "not the students the run learnt from")
     assert_one_line_error(invoke(*common, "--run-name", "x", "--teacher", "nosuch"), "--teacher 'nosuch'")
     assert_one_line_error(invoke(*common, "--run-name", "y", "--teacher", "a,"), "an empty name")

@@ -139,19 +139,20 @@ class DistillConfig(Checked):
     """The labelled observations kept for the regression, the most recent ones (per rank)."""
     batch_size: int = 512
     """Samples of one distillation gradient step."""
-    updates_per_round: int = 6000
-    """Adam steps on the buffer at the end of each round (about three passes over a full buffer)."""
+    updates_per_round: int = 12000
+    """Adam steps on the buffer at the end of each round (about six passes over a full buffer; the shipped policy's
+    setting: at 6000 its students threw less precisely, docs/results.md, "Where the student drops the ball")."""
     learning_rate: float = 1e-3
     """Adam's learning rate at the start of each round's fit."""
     learning_rate_final: float = 1e-4
     """… falling to this one by a cosine over the fit (at a constant 1e-3 the student stayed too imprecise to hold the
     ball: H completed from 36% of S starts, against 100% with the decay; docs/results.md, "Distillation: session 7's
     policy")."""
-    stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    stage_weights: tuple[float, ...] = (8.0, 1.0, 1.0, 1.0, 1.0, 6.0)
     """Weight of each stage's samples (C, S, H, MT, HT, TB: the stage the observation shows) in the imitation loss
     and in PPO's behaviour-cloning term after it, normalized over the minibatch. The catch pose is what the student
-    clones worst; the shipped policy was distilled with (8, 1, 1, 1, 1, 6): more balls kept to H, the throw as precise
-    (with 3 on TB it threw less precisely; docs/results.md, "Where the student drops the ball")."""
+    clones worst; the shipped policy was distilled with these weights: more balls kept to H than with all 1, the throw
+    as precise (with 3 on TB it threw less precisely; docs/results.md, "Where the student drops the ball")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
     gradients come from a value function fitted to the student's own returns."""
@@ -190,7 +191,7 @@ class DistillConfig(Checked):
 
 TEACHERS = ("expert",)
 """The scripted teachers ``train --teacher`` takes: the expert of all six stages (``nonprehensile.expert``); anything
-else it takes as student checkpoints (``distill.StudentEnsemble``)."""
+else it takes as student checkpoints (``policies.StudentEnsemble``)."""
 
 
 @dataclass(frozen=True, kw_only=True)

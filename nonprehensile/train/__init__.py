@@ -31,19 +31,19 @@ Checkpoint format (a dict, ``torch.save``; loads with ``weights_only=True``)::
     saved_at           ISO time
 """
 
-from nonprehensile.train.checkpoint import (
+from nonprehensile.inputs import latest_checkpoint
+from nonprehensile.policies import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     CheckpointError,
     IncompatibleCheckpointError,
     check_compatible,
     checkpoint_robot,
-    latest_checkpoint,
     load_policy,
     read_checkpoint,
-    save_atomic,
     trained_env_config,
 )
+from nonprehensile.train.checkpoint import save_atomic
 from nonprehensile.train.launch import (
     TrainOptions,
     TrainSetupError,

@@ -1,43 +1,16 @@
-"""Checkpoints of a run: the format (the package docstring), atomic writes, compatibility with this code's
-observation layout and network, the policy for play / eval / export, resume, and the RNG state."""
+"""Writing a run's files: checkpoints and JSON atomically, the paths its records keep, and the RNG state a resume
+restores. The format (the package docstring) is read by ``nonprehensile.policies``, as every command reads it."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import random
-import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-
-from nonprehensile.config import (
-    TRAINING_MID_TASK_SHARE,
-    ConfigError,
-    EnvConfig,
-    NetworkSpec,
-    NonprehensileError,
-    PPOConfig,
-    config_from_dict,
-    training_config,
-)
-from nonprehensile.config.learning import CRITIC_INPUTS
-from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
-from nonprehensile.ppo import ActorCritic, StageMLP
-
-CHECKPOINT_FORMAT = "nonprehensile-ppo"
-CHECKPOINT_VERSION = 1
-
-
-class CheckpointError(NonprehensileError):
-    """A checkpoint that is missing, unreadable or not ours."""
-
-
-class IncompatibleCheckpointError(CheckpointError):
-    """A checkpoint made for another observation layout or another network."""
 
 
 def save_atomic(obj: Any, path: Path) -> None:
@@ -56,6 +29,20 @@ def save_atomic(obj: Any, path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def portable(text: str) -> str:
+    """A path (or a comma-separated list of them) as a run's records keep it: a checkpoint and its ``config.json``
+    leave the machine that made them (they are shared, committed), so an absolute path becomes relative to the
+    working folder where it lies inside it, else its last part; anything else stays as it is."""
+    parts = []
+    for part in text.split(","):
+        p = Path(part)
+        if p.is_absolute() and len(p.parts) > 1:
+            cwd = Path.cwd().resolve()
+            part = str(p.resolve().relative_to(cwd)) if p.resolve().is_relative_to(cwd) else p.name
+        parts.append(part)
+    return ",".join(parts)
+
+
 def write_json_atomic(obj: Any, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
@@ -63,98 +50,6 @@ def write_json_atomic(obj: Any, path: Path) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-
-
-def _describe(spec: NetworkSpec) -> str:
-    return (
-        f"stage embedding {spec.stage_embedding_size}, hidden {list(spec.hidden_sizes)}, {spec.activation}, "
-        f"critic of {spec.critic_obs_dim} inputs"
-    )
-
-
-def check_compatible(
-    ckpt: dict, expected: NetworkSpec | None = None, source: str = "checkpoint", new_critic: bool = False
-) -> NetworkSpec:
-    """The checkpoint's network spec, after refusing another format, layout or (if given) network. ``new_critic``:
-    a critic of other inputs than ``expected``'s passes (``Runner.load`` then starts the critic anew)."""
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{source} is not a nonprehensile training checkpoint")
-    if int(ckpt.get("format_version", 0)) > CHECKPOINT_VERSION:
-        raise IncompatibleCheckpointError(
-            f"{source} has checkpoint format {ckpt.get('format_version')}; this code reads up to {CHECKPOINT_VERSION}"
-        )
-    layout = (ckpt.get("layout_version"), ckpt.get("obs_dim"), ckpt.get("action_dim"))
-    if layout != (LAYOUT_VERSION, OBS_DIM, ACTION_DIM):
-        raise IncompatibleCheckpointError(
-            f"{source} was made for observation layout {layout[0]} ({layout[1]} observations, {layout[2]} actions);"
-            f" this code uses layout {LAYOUT_VERSION} ({OBS_DIM} observations, {ACTION_DIM} actions)"
-        )
-    try:
-        spec = NetworkSpec.from_dict(ckpt["network"])
-    except (KeyError, TypeError) as e:
-        raise IncompatibleCheckpointError(f"{source} has no readable network record ({e})") from None
-    built = NetworkSpec(stage_embedding_size=spec.stage_embedding_size, hidden_sizes=spec.hidden_sizes,
-                        critic_obs_dim=spec.critic_obs_dim)  # fmt: skip
-    if spec != built or spec.critic_obs_dim not in CRITIC_INPUTS.values():
-        raise IncompatibleCheckpointError(f"{source} holds a network this code cannot build: {spec}")
-    if new_critic and expected is not None:
-        spec_as_run = dataclasses.replace(spec, critic_obs_dim=expected.critic_obs_dim)
-        if spec_as_run == expected:
-            return spec
-    if expected is not None and spec != expected:
-        raise IncompatibleCheckpointError(
-            f"{source} was made for another network ({_describe(spec)}); this run builds {_describe(expected)}"
-        )
-    return spec
-
-
-def read_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint on the CPU and check its format and layout; CheckpointError with one line otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path}")
-    ckpt = load_file(path, "checkpoint")
-    check_compatible(ckpt, source=str(path))
-    return ckpt
-
-
-def load_file(path: str | Path, what: str, hint: str = ""):
-    """What ``torch.save`` wrote to ``path``, on the CPU; for a file torch cannot read, CheckpointError in one line:
-    ``what`` the file should have been, and ``hint`` after it."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch.load raises many kinds (pickle, zip, EOF, runtime) for a damaged file
-        # the kind of failure only: PyTorch's messages run to paragraphs (weights-only unpickling advice)
-        kind = type(e).__name__
-        raise CheckpointError(f"{path} is not a readable {what} (damaged or not ours: {kind}){hint}") from None
-
-
-def load_policy(path: str | Path, device: str | torch.device = "cpu") -> StageMLP:
-    """The actor of a checkpoint, in eval mode without gradients: ``actor(obs (N, 52)) -> mean action (N, 7)``
-    in (-1, 1), the deterministic policy for play, eval and export. IncompatibleCheckpointError for another
-    layout."""
-    ckpt = read_checkpoint(path)
-    spec = check_compatible(ckpt, source=str(path))
-    policy = ActorCritic(spec)
-    try:
-        policy.load_state_dict(ckpt["model"])
-    except (KeyError, RuntimeError) as e:
-        first = (str(e).strip().splitlines() or [""])[0][:160]
-        raise IncompatibleCheckpointError(f"{path}: weights do not fit the network ({first})") from None
-    actor = policy.actor.to(device).eval()
-    actor.requires_grad_(False)
-    return actor
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    """The checkpoint with the highest iteration in ``run_dir/checkpoints`` (or ``run_dir`` itself)."""
-    best, best_it = None, -1
-    for folder in (run_dir / "checkpoints", run_dir):
-        for p in folder.glob("model_*.pt") if folder.is_dir() else ():
-            m = re.fullmatch(r"model_(\d+)\.pt", p.name)
-            if m and int(m.group(1)) > best_it:
-                best, best_it = p, int(m.group(1))
-    return best
 
 
 def rng_state() -> dict:
@@ -183,41 +78,3 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002
     torch.manual_seed(seed)
-
-
-def checkpoint_robot(ckpt: dict) -> str:
-    """The robot a checkpoint was trained for (its run record; iiwa7 where it says nothing)."""
-    run = ckpt.get("run") or {}
-    return str(run.get("robot") or "iiwa7")
-
-
-def trained_ppo_config(ckpt: dict) -> PPOConfig:
-    """The PPO config the checkpoint was trained with (its ``ppo_config`` record). A record from before
-    ``ppo.critic_obs`` had the critic its network record shows (the policy's 52 inputs)."""
-    record = dict(ckpt.get("ppo_config") or {})
-    if "critic_obs" not in record:
-        width = int((ckpt.get("network") or {}).get("critic_obs_dim", OBS_DIM))
-        record["critic_obs"] = next((name for name, dim in CRITIC_INPUTS.items() if dim == width), "policy")
-    return config_from_dict(PPOConfig, record)
-
-
-def trained_env_config(ckpt: dict, source: str = "checkpoint") -> EnvConfig:
-    """The env config the checkpoint was trained with, noise and curriculum included: its ``env_config`` record, or
-    for a checkpoint from before that record (format 1 without it) what ``train`` ran then: ``training_config`` for
-    its robot, its curriculum share and its learner's γ, without the ``--set env.…`` overrides it may have had.
-    CheckpointError if the record does not make a valid config."""
-    record = ckpt.get("env_config")
-    try:
-        if isinstance(record, dict):
-            cfg = config_from_dict(EnvConfig, record)
-        else:
-            run = ckpt.get("run") or {}
-            share = run.get("mid_task_share")
-            if share is None:  # checkpoints before session 5 kept the share in runner_config
-                share = (ckpt.get("runner_config") or {}).get("mid_task_share", TRAINING_MID_TASK_SHARE)
-            gamma = (ckpt.get("ppo_config") or {}).get("gamma", PPOConfig().gamma)
-            cfg = training_config(checkpoint_robot(ckpt), mid_task_share=float(share), gamma=float(gamma))
-        cfg.validate()
-    except (ConfigError, TypeError) as e:
-        raise CheckpointError(f"{source}: its env config is not one this code can build ({e})") from None
-    return cfg

@@ -16,8 +16,10 @@ left the student too imprecise to hold the ball (docs/results.md, "Distillation:
 
 from __future__ import annotations
 
-import hashlib
+import copy
 import math
+import os
+import time
 from pathlib import Path
 
 import torch
@@ -30,47 +32,20 @@ PHASES = ("distill", "critic", "ppo")
 """What an iteration of ``train --teacher`` does, in order (``Runner.phase``); logged as ``train/phase``, the index."""
 
 
-def make_teacher(name: str, env):
-    """The teacher ``name`` on ``env``: ``"expert"`` (``config.TEACHERS``), or a comma-separated list of student
-    checkpoint files (``launch.resolve_teacher`` has checked them): their ``StudentEnsemble``."""
-    if name == "expert":
-        from nonprehensile.expert import Expert
-
-        return Expert(env)
-    return StudentEnsemble.from_files(name.split(","), env.device)
-
-
-def describe_teacher(teacher: str) -> str:
-    """A run's recorded teacher in words."""
-    return "the scripted expert" if teacher == "expert" else f"the mean of {len(teacher.split(','))} students"
+def recorded_teacher(teacher: str | None, run_dir: str | Path) -> str | None:
+    """The teacher as a run records it (checkpoint, ``config.json``): the scripted teacher by name, students by their
+    files relative to the run folder. A checkpoint leaves the machine that made it, so it names none of its
+    folders; the students' SHA-256 beside it says which files they were."""
+    if teacher is None or teacher == "expert":
+        return teacher
+    base = Path(run_dir).resolve()
+    return ",".join(os.path.relpath(Path(p).resolve(), base) for p in teacher.split(","))
 
 
-def file_sha256(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-class StudentEnsemble(torch.nn.Module):
-    """A teacher made of students: the mean of their actors' mean actions. Students of one command differ with the
-    seed (49-75 % success from the validation throws, seeds 1-9), and the mean of three of them did better than the
-    best (81 %, the expert's level), its students 71-79 % (docs/results.md, "A teacher made of students"). Its labels
-    are a function of the observation alone, which the paper's network clones more closely than the expert's, whose
-    catch and push depend on what the student cannot observe."""
-
-    def __init__(self, actors: list[torch.nn.Module], sha256: list[str] | None = None):
-        super().__init__()
-        self.actors = torch.nn.ModuleList(actors)
-        self.sha256 = list(sha256 or [])
-        """The checkpoint files' hashes, in the run's record: a resume refuses a teacher whose files changed."""
-
-    @classmethod
-    def from_files(cls, paths: list[str | Path], device) -> StudentEnsemble:
-        from nonprehensile.train.checkpoint import load_policy
-
-        return cls([load_policy(p, device) for p in paths], [file_sha256(p) for p in paths])
-
-    @torch.inference_mode()
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.stack([actor(obs) for actor in self.actors]).mean(0)
+def teacher_files(recorded: str, run_dir: str | Path) -> str:
+    """The students' files of a recorded teacher (``recorded_teacher``), absolute: found from the run folder that
+    recorded them (records before 2026-12-25 hold absolute paths, kept as they are)."""
+    return ",".join(str((Path(run_dir) / p).resolve()) for p in recorded.split(","))
 
 
 class Distiller:
@@ -89,6 +64,7 @@ class Distiller:
         self._acted = 0
         self.loss = float("nan")
         """The imitation loss of the last fit (NaN before the first round ends)."""
+        self._fit_s: float | None = None
         equal = len(set(cfg.stage_weights)) == 1
         self.stage_weights = None if equal else torch.tensor(cfg.stage_weights, device=self.device)
         """Per-stage sample weights of the imitation loss, in the distillation and in PPO's behaviour-cloning term;
@@ -131,6 +107,46 @@ class Distiller:
         self.head = (self.head + n) % size
         self.filled = min(self.filled + n, size)
 
+    def fits_at(self, iteration: int) -> bool:
+        """Whether ``iteration`` ends with the student's fit (the end of a round, or of the distillation)."""
+        cfg = self.cfg
+        return iteration + 1 == cfg.iterations or (iteration + 1) % cfg.round_iterations == 0
+
+    def fit_seconds(self) -> float | None:
+        """A round's fit in seconds, before one has run (the ETA's): a few gradient steps timed on a copy of the
+        student with its own optimizer and random numbers, so that the run's own stay as they were; None while
+        the buffer is empty. Measured once."""
+        if self._fit_s is None and self.filled > 0:
+            actor = copy.deepcopy(self.actor)
+            optimizer = torch.optim.Adam(actor.parameters(), lr=self.cfg.learning_rate_final)
+            generator = torch.Generator(device=self.device).manual_seed(0)
+            warm, timed = 3, 20
+            for k in range(warm + timed):
+                if k == warm:
+                    self._sync()
+                    t0 = time.perf_counter()
+                idx = torch.randint(0, self.filled, (min(self.cfg.batch_size, self.filled),), device=self.device,
+                                    generator=generator)  # fmt: skip
+                self._step(actor, optimizer, idx)
+            self._sync()
+            self._fit_s = (time.perf_counter() - t0) / timed * self.cfg.updates_per_round
+        return self._fit_s
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    def _step(self, actor, optimizer, idx: torch.Tensor, dist=None) -> torch.Tensor:
+        """One gradient step of ``actor``'s mean on the samples ``idx``; the loss, detached."""
+        obs = self.obs[idx]
+        loss = imitation_loss(actor(obs), self.labels[idx], obs, self.stage_weights)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if dist is not None and dist.enabled:
+            dist.average_gradients_(list(actor.parameters()), loss.detach())
+        optimizer.step()
+        return loss.detach()
+
     def update(self, iteration: int, dist=None) -> dict[str, float]:
         """At the end of a round (or of the distillation), ``updates_per_round`` Adam steps of the actor's mean on
         random minibatches of the buffer, the learning rate falling from ``learning_rate`` to ``learning_rate_final``
@@ -138,9 +154,7 @@ class Distiller:
         else the last fit's), β and the buffer's fill. With several ranks the gradients are averaged so that every
         rank's student stays the same."""
         cfg = self.cfg
-        last = iteration + 1 == cfg.iterations or (iteration + 1) % cfg.round_iterations == 0
-        if last and self.filled > 0:
-            params = list(self.actor.parameters())
+        if self.fits_at(iteration) and self.filled > 0:
             steps, tail = cfg.updates_per_round, max(cfg.updates_per_round // 10, 1)
             total = torch.zeros((), device=self.device)
             for k in range(steps):
@@ -150,15 +164,9 @@ class Distiller:
                 for group in self.optimizer.param_groups:
                     group["lr"] = lr
                 idx = torch.randint(0, self.filled, (min(cfg.batch_size, self.filled),), device=self.device)
-                obs = self.obs[idx]
-                loss = imitation_loss(self.actor(obs), self.labels[idx], obs, self.stage_weights)
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if dist is not None and dist.enabled:
-                    dist.average_gradients_(params, loss.detach())
-                self.optimizer.step()
+                loss = self._step(self.actor, self.optimizer, idx, dist)
                 if k >= steps - tail:
-                    total += loss.detach()
+                    total += loss
             self.loss = float(total / tail)
         share = float(self.teacher_share) / max(self._acted, 1)
         self.teacher_share.zero_()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import subprocess
 import sys
@@ -26,35 +27,36 @@ from nonprehensile.config import (
     PPOConfig,
     RunnerConfig,
     apply_overrides,
+    config_from_dict,
     parse_overrides,
     training_config,
 )
 from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
 from nonprehensile.inputs import (
+    CPU_DISTILL_ENVS,
     TRAIN_GPU_ENVS,
     InputError,
     check_device_name,
     check_folder_writable,
     cuda_missing,
     default_envs,
+    latest_checkpoint,
     resolve_device,
 )
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
 from nonprehensile.memory import OutOfMemoryError, check_worlds_fit, rollout_bytes_per_world
-from nonprehensile.startup import announce_compile
-from nonprehensile.train.checkpoint import (
+from nonprehensile.policies import (
     CheckpointError,
     check_compatible,
     checkpoint_robot,
-    config_from_dict,
-    latest_checkpoint,
+    file_sha256,
     read_checkpoint,
-    seed_everything,
     trained_env_config,
     trained_ppo_config,
-    write_json_atomic,
 )
-from nonprehensile.train.distill import file_sha256
+from nonprehensile.startup import announce_compile
+from nonprehensile.train.checkpoint import portable, seed_everything, write_json_atomic
+from nonprehensile.train.distill import recorded_teacher, teacher_files
 from nonprehensile.train.lock import RunFolderBusyError, RunLock
 from nonprehensile.train.runner import Runner, TrainResult
 from nonprehensile.train.signals import sigterm_interrupts
@@ -90,7 +92,7 @@ def resolve_resume(resume: str, log_root: str | Path, flag: str = "--resume") ->
 
 
 def resolve_teacher(teacher: str, log_root: str | Path, robot: str, recorded_sha256: list[str] | None = None) -> str:
-    """``--teacher``: ``expert``, or students whose mean action teaches (``distill.StudentEnsemble``), given as
+    """``--teacher``: ``expert``, or students whose mean action teaches (``policies.StudentEnsemble``), given as
     comma-separated checkpoint files, run folders or run names in ``log_root``; returns the teacher as the run
     records it (the students' checkpoint files, absolute). Every student must be a checkpoint of this code's
     observation layout and network trained for ``robot``; a resumed run's students (``recorded_sha256``) must be the
@@ -133,8 +135,10 @@ def _resumed_teacher(teacher: str | None, ckpt: dict, ckpt_path: Path, log_root:
         raise TrainSetupError(f"--teacher {teacher}: {ckpt_path} was trained {was}, and a resumed run keeps it")
     if not students:
         return trained
+    if teacher is None:  # recorded from the run folder that wrote the checkpoint
+        teacher = teacher_files(trained, _run_folder_of(ckpt_path))
     try:
-        return resolve_teacher(teacher or trained, log_root, robot, ckpt["distill"].get("teacher_sha256"))
+        return resolve_teacher(teacher, log_root, robot, ckpt["distill"].get("teacher_sha256"))
     except (TrainSetupError, CheckpointError) as e:
         hint = f"the teacher of {ckpt_path}; --teacher may name its students' files where they are now"
         raise TrainSetupError(f"{e} ({hint})") from None
@@ -245,12 +249,18 @@ def train(
                 envs = default_envs(device, TRAIN_GPU_ENVS)
                 if not device.startswith("cuda"):
                     why = "" if asked is not None else f"no CUDA device ({cuda_missing()}); "
-                    err_console.print(f"warning: {why}training on the CPU with {envs} worlds (a smoke run; pass "
-                                      "--envs to change)", highlight=False, soft_wrap=True)  # fmt: skip
+                    if plan.teacher is not None:
+                        envs = CPU_DISTILL_ENVS
+                        console.print(f"note: {why}distilling on the CPU with {envs} worlds (pass --envs to change)",
+                                      highlight=False, soft_wrap=True)  # fmt: skip
+                    else:
+                        err_console.print(f"warning: {why}training on the CPU with {envs} worlds (a smoke run; pass "
+                                          "--envs to change)", highlight=False, soft_wrap=True)  # fmt: skip
             check_worlds_fit(envs, device, extra_bytes_per_world=rollout_bytes_per_world(plan.ppo_cfg.steps_per_env))
             run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
                         "robot": plan.robot, "ranks": dist.world_size, "mid_task_share": plan.env_cfg.mid_task_share,
-                        "overrides": list(plan.overrides), "teacher": plan.teacher}  # fmt: skip
+                        "overrides": list(plan.overrides),
+                        "teacher": recorded_teacher(plan.teacher, plan.run_dir)}  # fmt: skip
             changes = _resume_changes(plan, run_info) if plan.ckpt is not None else {}
             dist.run_on_main(lambda: locks.append(_take_folder(plan, console)))
             if plan.ckpt is not None and dist.is_main:
@@ -426,6 +436,11 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
     )
 
 
+def _run_folder_of(ckpt_path: Path) -> Path:
+    """The run folder a checkpoint was saved in (``<run>/checkpoints/model_*.pt``), else the checkpoint's folder."""
+    return ckpt_path.parent.parent if ckpt_path.parent.name == "checkpoints" else ckpt_path.parent
+
+
 def _run_folder(ckpt_path: Path | None, run_name: str | None, log_root: Path) -> tuple[Path, bool]:
     """(the run folder, whether this run makes it). Resuming a run's own checkpoint continues in its folder;
     otherwise a new folder that must not exist yet."""
@@ -450,6 +465,11 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+_WHERE_NOT_HOW = ("num_iterations", "log_root")
+"""Runner fields a resume's changes leave out: the target is printed on its own, and the runs' folder is where the
+run lives (its record keeps a portable form of it), not how it trains."""
+
+
 def _resume_changes(plan: _RunPlan, run_info: dict) -> dict[str, dict]:
     """What this launch changes in the resumed run: ``{name: {"from": value, "to": value}}`` over the worlds, the
     device, the ranks, the target and every field of the env, PPO, runner and distillation configs
@@ -462,13 +482,13 @@ def _resume_changes(plan: _RunPlan, run_info: dict) -> dict[str, dict]:
         "target_iterations": ckpt.get("target_iterations"),
         "env": asdict(trained_env_config(ckpt)),
         "ppo": {**(ckpt.get("ppo_config") or {}), "critic_obs": trained_ppo_config(ckpt).critic_obs},
-        "runner": {k: v for k, v in (ckpt.get("runner_config") or {}).items() if k != "num_iterations"},
+        "runner": {k: v for k, v in (ckpt.get("runner_config") or {}).items() if k not in _WHERE_NOT_HOW},
         "distill": (ckpt.get("distill") or {}).get("config") or {},
     })  # fmt: skip
     after = _flat({
         "num_envs": run_info["num_envs"], "device": run_info["device"], "ranks": run_info["ranks"],
         "target_iterations": plan.target, "env": asdict(plan.env_cfg), "ppo": asdict(plan.ppo_cfg),
-        "runner": {k: v for k, v in asdict(plan.runner_cfg).items() if k != "num_iterations"},
+        "runner": {k: v for k, v in asdict(plan.runner_cfg).items() if k not in _WHERE_NOT_HOW},
         "distill": asdict(plan.distill_cfg) if plan.distill_cfg is not None else {},
     })  # fmt: skip
     return {
@@ -515,10 +535,12 @@ def source_commit(root: Path = SOURCE_ROOT) -> str | None:
 def _write_run_config(runner: Runner, resumed_from: Path | None, changes: dict, new_overrides) -> None:
     runner.run_dir.mkdir(parents=True, exist_ok=True)
     path = runner.run_dir / "config.json"
+    # the checkpoint resumed, from the run folder (the folder may move; config.json names no folder of this machine)
+    resumed = None if resumed_from is None else os.path.relpath(resumed_from.resolve(), runner.run_dir.resolve())
     session = {
         **runner.run_info,
         "started": datetime.now().isoformat(timespec="seconds"),
-        "command": sys.argv,
+        "command": [portable(arg) for arg in sys.argv],
         "commit": source_commit(),
         "from_iteration": runner.iteration,
         "target_iterations": runner.target_iterations,
@@ -530,19 +552,19 @@ def _write_run_config(runner: Runner, resumed_from: Path | None, changes: dict, 
         except (OSError, ValueError):
             config = {}
         config.setdefault("resumed", []).append(
-            {**session, "checkpoint": str(resumed_from), "overrides_added": list(new_overrides), "changes": changes}
+            {**session, "checkpoint": resumed, "overrides_added": list(new_overrides), "changes": changes}
         )
     else:
         config = {
             "run": session,
-            "resumed_from": None if resumed_from is None else str(resumed_from),
+            "resumed_from": resumed,
             "changes": changes,
             "layout_version": LAYOUT_VERSION,
             "obs_dim": OBS_DIM,
             "action_dim": ACTION_DIM,
             "network": runner.algo.spec.to_dict(),
             "ppo": asdict(runner.ppo_cfg),
-            "runner": asdict(runner.cfg),
+            "runner": {**asdict(runner.cfg), "log_root": portable(runner.cfg.log_root)},
             "distill": asdict(runner.distill_cfg) if runner.teacher else None,
             "env": asdict(env_cfg) if dataclasses.is_dataclass(env_cfg) else None,
             "versions": {"nonprehensile": __version__, "torch": torch.__version__, "python": sys.version.split()[0]},

@@ -142,6 +142,46 @@ class EnvCounters:
         return out
 
 
+class IterationClock:
+    """The ETA of a run: the mean time of an iteration of each kind (``PHASES``, and ``"fit"``: the student's fit at
+    a distillation round's end), times how many of each are left. Each kind's first iteration after a start is left
+    out while there are others: it holds the kernels' compile and the graphs' capture (a first CPU run compiled for
+    two minutes before its first iteration, and its ETA read 4:53:41 for a run of 16 minutes)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, list[float]] = {}
+        self.last_kind: str | None = None
+
+    def add(self, kind: str, seconds: float) -> None:
+        self.seconds.setdefault(kind, []).append(seconds)
+        if kind != "fit":
+            self.last_kind = kind
+
+    def mean(self, kind: str) -> float | None:
+        """The mean of ``kind``'s iterations (its first left out while there are others), None if none ran."""
+        times = self.seconds.get(kind)
+        if not times:
+            return None
+        times = times[1:] or times
+        return sum(times) / len(times)
+
+    def eta(self, left: dict[str, int], fit_estimate: float | None = None) -> float:
+        """Seconds for ``left`` ({kind: iterations}); a kind not timed yet costs the last kind's mean (a fit: the
+        ``fit_estimate``); inf when nothing is known."""
+        fallback = self.mean(self.last_kind) if self.last_kind is not None else None
+        total = 0.0
+        for kind, count in left.items():
+            if count <= 0:
+                continue
+            mean = self.mean(kind)
+            if mean is None:
+                mean = fit_estimate if kind == "fit" else fallback
+            if mean is None:
+                return math.inf
+            total += mean * count
+        return total
+
+
 # --- the live view --------------------------------------------------------------------------------------------------
 
 

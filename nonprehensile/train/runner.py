@@ -18,21 +18,21 @@ from nonprehensile.config import ConfigError, DistillConfig, PPOConfig, RunnerCo
 from nonprehensile.distributed import Distributed
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
 from nonprehensile.metrics import merge_rank_stats
-from nonprehensile.ppo import PPO
-from nonprehensile.train.checkpoint import (
+from nonprehensile.policies import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
     CheckpointError,
     IncompatibleCheckpointError,
+    StudentEnsemble,
     check_compatible,
     load_file,
+    make_teacher,
     read_checkpoint,
-    rng_state,
-    save_atomic,
-    set_rng_state,
 )
-from nonprehensile.train.distill import PHASES, Distiller, StudentEnsemble, bc_coefficient, make_teacher
-from nonprehensile.train.logger import EnvCounters, EpisodeStats, LiveView
+from nonprehensile.ppo import PPO
+from nonprehensile.train.checkpoint import portable, rng_state, save_atomic, set_rng_state
+from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient, recorded_teacher
+from nonprehensile.train.logger import EnvCounters, EpisodeStats, IterationClock, LiveView
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
 from nonprehensile.vec_env import VecEnv
@@ -134,12 +134,12 @@ class Runner:
             "target_iterations": self.target_iterations,
             "env_steps": self.env_steps,
             "ppo_config": asdict(self.ppo_cfg),
-            "runner_config": asdict(self.cfg),
+            "runner_config": {**asdict(self.cfg), "log_root": portable(self.cfg.log_root)},
             **({"env_config": asdict(self.env_config)} if self.env_config is not None else {}),
             **(
                 {
                     "distill": {
-                        "teacher": self.teacher,
+                        "teacher": recorded_teacher(self.teacher, self.run_dir),
                         **self._teacher_files(),
                         "config": asdict(self.distill_cfg),
                         **self.distiller.state_dict(),
@@ -256,6 +256,32 @@ class Runner:
         """The env's critic observation of the state ``obs`` shows, where the critic reads it."""
         return self.env.critic_obs if self.algo.privileged else None
 
+    def _time(self, clock: IterationClock, it: int, phase: str, rollout_s: float, update_s: float) -> None:
+        if phase == "distill" and self.distiller.fits_at(it):
+            clock.add("distill", rollout_s)
+            clock.add("fit", update_s)
+        else:
+            clock.add(phase, rollout_s + update_s)
+
+    def _eta(self, clock: IterationClock) -> float:
+        """Seconds to the target: the iterations of each phase left, and the distillation's fits, at their times."""
+        now, target = self.iteration, self.target_iterations
+        distill = critic = 0  # where PPO's critic warm-up and PPO begin (``phase``)
+        if self.distiller is not None:
+            distill = self.distill_cfg.iterations
+            critic = distill + self.distill_cfg.critic_warmup_iterations
+
+        def span(lo: int, hi: int) -> int:  # iterations of [lo, hi) still to run
+            return max(0, min(hi, target) - max(lo, now))
+
+        left = {"distill": span(0, distill), "critic": span(distill, critic), "ppo": span(critic, target)}
+        fit_estimate = None
+        if self.distiller is not None:
+            left["fit"] = sum(self.distiller.fits_at(it) for it in range(now, min(distill, target)))
+            if left["fit"] and clock.mean("fit") is None:
+                fit_estimate = self.distiller.fit_seconds()
+        return clock.eta(left, fit_estimate)
+
     def learn(self, num_iterations: int | None = None) -> TrainResult:
         """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
         resumed checkpoint's target). Ctrl-C or SIGTERM writes a checkpoint and returns with
@@ -274,8 +300,7 @@ class Runner:
             writer = SummaryWriter(log_dir=str(self.run_dir), purge_step=start if self.resumed else None)
         episode = EpisodeStats(env.num_envs, self.device, getattr(env, "info_vector_names", None))
         counters = EnvCounters(env)
-        interrupted, last_saved, stats, stop_signal = False, None, {}, None
-        t_start = time.perf_counter()
+        interrupted, last_saved, stats, stop_signal, clock = False, None, {}, None, IterationClock()
         sigint = sigint_sets_flag() if dist.enabled else contextlib.nullcontext([False])
         try:
             with (
@@ -305,8 +330,7 @@ class Runner:
                         self.iteration = it + 1
                         self.env_steps += steps * total_envs
                     t2 = time.perf_counter()
-                    done_here = self.iteration - start
-                    per_iteration = (time.perf_counter() - t_start) / done_here
+                    self._time(clock, it, phase, t1 - t0, t2 - t1)
                     stats = {
                         **episode.read(),
                         **counters.read(),
@@ -314,7 +338,7 @@ class Runner:
                         "perf/steps_per_s": steps * env.num_envs / max(t2 - t0, 1e-9),
                         "perf/collection_s": t1 - t0,
                         "perf/learn_s": t2 - t1,
-                        "perf/eta_s": per_iteration * (self.target_iterations - self.iteration),
+                        "perf/eta_s": self._eta(clock),
                         "perf/env_steps": float(self.env_steps),
                     }
                     if dist.enabled:
