@@ -1,4 +1,5 @@
-"""Inverse kinematics of the tray frame, one thread per row: the scripted expert's plans.
+"""The chain's kinematics, one thread per row: the scripted expert's plans (inverse kinematics of the tray frame) and
+its every-step forward kinematics.
 
 The expert (``nonprehensile.expert``) plans a catch pose when an episode begins and a levelled carry path when TB
 begins: damped least squares iterated 60 times, and 32 waypoints × 30 iterations. In PyTorch each iteration is
@@ -174,3 +175,24 @@ def plan_level_paths(
         prev = solve_pose(chain, pos, up, prev, straight, iterations, limit_fraction, damping, max_step)
         path_out[i, j] = prev
     path_out[i, k] = q_to
+
+
+@wp.kernel(enable_backward=False)
+def chain_frames(
+    # In:
+    chain: Chain,
+    q: wp.array(dtype=vec7),
+    # Out:
+    origin_out: wp.array(dtype=mat73),
+    axis_out: wp.array(dtype=mat73),
+    tray_pos_out: wp.array(dtype=wp.vec3),
+    tray_rot_out: wp.array(dtype=wp.mat33),
+):
+    """Row i: ``forward`` at ``q[i]``, the expert's every-step kinematics: in PyTorch the chain took 160 small tensor
+    operations a call, two thirds of the expert's step (each a kernel launch on a GPU)."""
+    i = wp.tid()
+    origin, axis, pos, rot = forward(chain, q[i])
+    origin_out[i] = origin
+    axis_out[i] = axis
+    tray_pos_out[i] = pos
+    tray_rot_out[i] = rot

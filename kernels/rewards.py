@@ -96,12 +96,13 @@ from .world import JOINTS, NUM_JOINTS, WorldKinematics
 #   cannot yet do the next stage lost by completing this one (S, H, MT: the bonus is smaller than the next
 #   stage's extra penalty, 10 − 20, 15 − 25, 25 − 30), so waiting out the budget paid more than progress
 #   (docs/results.md). Failing a throw costs no more than running out TB's budget.
-# - the progress terms (session 4): without them a ball held still earned nothing until H's 250th held step,
-#   and no CPU run learned H; TB's throw position and velocity look at the release point (release_sharpness);
-# - the smoothness costs are a tenth of session 2's (which were already below the spec's 1 per joint for the
+# - the progress terms: without them a ball held still earned nothing until H's 250th held step, and no CPU run
+#   learned H (docs/results.md, "Each stage alone on the CPU"); TB's throw position and velocity look at the
+#   release point (release_sharpness);
+# - the smoothness costs are a tenth of the first ones (which were already below the spec's 1 per joint for the
 #   sign change): with no reward paid per step, a cost paid every step is worth up to 200× itself, and a
 #   policy that ends the episode escapes it. Under the initial policy (std 0.5, training noise, 64 worlds,
-#   150 steps) session 2's weights cost 0.28 per step (sign change 0.15, jerk 0.11, acceleration 0.03),
+#   150 steps) the first weights cost 0.28 per step (sign change 0.15, jerk 0.11, acceleration 0.03),
 #   about 56 over the discount horizon, more than any termination penalty: dropping the ball would have
 #   paid. These cost 0.028 per step, about 6 over the horizon, below the smallest penalty (10).
 #   term name                      C      S      H      MT     HT     TB

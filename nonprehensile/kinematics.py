@@ -1,6 +1,7 @@
 """The arm's kinematics, batched over worlds, on any device: forward kinematics of the tray frame and its Jacobian
-in PyTorch; damped-least-squares inverse kinematics for a tray pose, and a levelled joint-space path, in Warp
-kernels (``kernels/kinematics.py``: one launch per plan, where PyTorch took 150 operations per iteration).
+(one Warp launch in float32, the PyTorch chain for float64 or gradients); damped-least-squares inverse kinematics
+for a tray pose, and a levelled joint-space path, in Warp kernels (``kernels/kinematics.py``: one launch per plan,
+where PyTorch took 150 operations per iteration).
 
 Read from the robot's MJCF (every joint turns about its local +z at its body's origin; ``assets/``), so it is the
 simulator's own chain; ``tests/test_expert.py`` compares it with MuJoCo's ``mj_jacBody``. The scripted expert
@@ -53,7 +54,24 @@ class ArmKinematics:
 
     def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(joint origins (N, 7, 3), joint axes (N, 7, 3), tray position (N, 3), tray rotation (N, 3, 3)) at joint
-        positions q (N, 7), base frame."""
+        positions q (N, 7), base frame. In float32 without gradients one Warp launch (``chain_frames``), else the
+        chain in PyTorch (``torch_forward``)."""
+        if self.dtype != torch.float32 or (q.requires_grad and torch.is_grad_enabled()):
+            return self.torch_forward(q)
+        n = q.shape[0]
+        origins = torch.empty(n, NUM_JOINTS, 3, device=self.device, dtype=torch.float32)
+        axes = torch.empty(n, NUM_JOINTS, 3, device=self.device, dtype=torch.float32)
+        pos = torch.empty(n, 3, device=self.device, dtype=torch.float32)
+        rot = torch.empty(n, 3, 3, device=self.device, dtype=torch.float32)
+        if n:
+            wp.launch(kinematics_k.chain_frames, dim=n, inputs=[self.chain, self._wp(q, kinematics_k.vec7)],
+                      outputs=[wp.from_torch(origins, dtype=kinematics_k.mat73),
+                               wp.from_torch(axes, dtype=kinematics_k.mat73), wp.from_torch(pos, dtype=wp.vec3),
+                               wp.from_torch(rot, dtype=wp.mat33)], **self._launch_args())  # fmt: skip
+        return origins, axes, pos, rot
+
+    def torch_forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``forward`` in PyTorch: any dtype, differentiable."""
         q = q.to(self.dtype)
         n = q.shape[0]
         rot = torch.eye(3, device=self.device, dtype=self.dtype).expand(n, 3, 3)

@@ -30,6 +30,20 @@ def test_kinematics_match_mujoco(robot):
         np.testing.assert_allclose(jp[i].numpy(), throws.tray_jacobian(robot, q[i]), atol=1e-10)
 
 
+@pytest.mark.parametrize("robot", [IIWA7, IIWA14], ids=lambda r: r.name)
+def test_the_chain_in_one_warp_launch_is_the_chain_in_pytorch(robot, device):
+    # the expert's every-step kinematics (float32, no gradient) runs in kernels/kinematics.py's chain_frames
+    arm = ArmKinematics(robot, device=device)
+    q = torch.tensor(np.random.default_rng(1).uniform(-2.0, 2.0, (64, 7)), dtype=torch.float32, device=device)
+    for fast, slow in zip(arm.forward(q), arm.torch_forward(q), strict=True):
+        torch.testing.assert_close(fast, slow, rtol=0, atol=2e-6)
+    assert all(x.shape[0] == 0 for x in arm.forward(q[:0]))
+    q.requires_grad_(True)
+    pos = arm.forward(q)[2]  # a gradient asked for: the PyTorch chain
+    pos.sum().backward()
+    assert q.grad is not None and q.grad.abs().sum() > 0
+
+
 def test_batched_ik_reaches_tray_poses():
     arm = ArmKinematics(IIWA7, dtype=torch.float64)
     points = torch.tensor([[0.55, 0.0, 0.9], [0.6, 0.1, 0.85], [0.45, -0.15, 1.0]], dtype=torch.float64)

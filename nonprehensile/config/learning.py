@@ -163,8 +163,8 @@ class DistillConfig(Checked):
     """PPO's learning rate at its first actor update (its adaptive schedule goes on from there; the critic's warm-up
     runs at ``ppo.learning_rate``). Adam's first steps move every weight by about the rate whatever the gradient: at
     PPO's own 1e-3 the first update moved the student's mean by a KL of 23 against the target of 0.01, and the student
-    lost the hold (docs/results.md, session 9; at 1e-5 it still unlearns the throw: "Where the student drops the
-    ball")."""
+    lost the hold (docs/results.md, "The aim judged where the ball goes"; at 1e-5 it still unlearns the throw:
+    "Where the student drops the ball")."""
     bc_coef: float = 1.0
     """Weight of the behaviour-cloning term (mean squared error of the actor's mean to the teacher's label) in the
     PPO loss when PPO starts; annealed linearly to 0 over ``bc_anneal_iterations``."""
