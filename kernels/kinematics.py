@@ -130,6 +130,7 @@ def solve_pose(
 def solve_tray_poses(
     # In:
     chain: Chain,
+    rows: wp.array(dtype=wp.bool),
     point: wp.array(dtype=wp.vec3),
     normal: wp.array(dtype=wp.vec3),
     q_start: wp.array(dtype=vec7),
@@ -141,8 +142,11 @@ def solve_tray_poses(
     # Out:
     q_out: wp.array(dtype=vec7),
 ):
-    """Row i: the joint positions that put the tray at ``point[i]`` with its normal along ``normal[i]``."""
+    """Row i where ``rows[i]``: the joint positions that put the tray at ``point[i]`` with its normal along
+    ``normal[i]``; other rows keep what they hold."""
     i = wp.tid()
+    if not rows[i]:
+        return
     q_out[i] = solve_pose(chain, point[i], normal[i], q_start[i], q_rest[i], iterations, limit_fraction, damping,
                           max_step)  # fmt: skip
 
@@ -151,6 +155,7 @@ def solve_tray_poses(
 def plan_level_paths(
     # In:
     chain: Chain,
+    rows: wp.array(dtype=wp.bool),
     q_from: wp.array(dtype=vec7),
     q_to: vec7,
     iterations: int,
@@ -162,8 +167,11 @@ def plan_level_paths(
 ):
     """Row i: the straight joint-space path from ``q_from[i]`` to ``q_to`` in ``path_out.shape[1] − 1`` steps, each
     waypoint levelled (tray normal +z) where the straight path puts the tray, solved from the waypoint before (no
-    jumps) with the null space pulled to the straight path's joints; both ends as given."""
+    jumps) with the null space pulled to the straight path's joints; both ends as given. Rows where ``rows[i]`` is
+    false keep what they hold."""
     i = wp.tid()
+    if not rows[i]:
+        return
     k = path_out.shape[1] - 1
     q0 = q_from[i]
     path_out[i, 0] = q0
@@ -196,3 +204,61 @@ def chain_frames(
     axis_out[i] = axis
     tray_pos_out[i] = pos
     tray_rot_out[i] = rot
+
+
+@wp.kernel(enable_backward=False)
+def plan_catches(
+    # In:
+    chain: Chain,
+    rows: wp.array(dtype=wp.bool),
+    launch_point: wp.array(dtype=wp.vec3),
+    ball_vel: wp.array(dtype=wp.vec3),
+    gravity: wp.array(dtype=wp.vec3),
+    aim: wp.vec3,
+    radius: float,
+    face: float,
+    q_home: vec7,
+    dt: float,
+    flight_steps: int,
+    iterations: int,
+    limit_fraction: float,
+    damping: float,
+    max_step: float,
+    # Out:
+    q_goal_out: wp.array(dtype=vec7),
+):
+    """Row i where ``rows[i]`` (an episode that begins): the expert's catch pose. On the ball's known flight from
+    its launch, the point nearest ``aim`` (the ball's centre on the home tray) while it descends, searched over
+    ``flight_steps`` control steps; the tray's normal there turned ``face`` of the way from +z towards the incoming
+    ball; the pose by ``solve_pose`` from home with the base turned towards it. Other rows keep what they hold: one
+    launch a step for every world, no host test of whether one begins."""
+    i = wp.tid()
+    if not rows[i]:
+        return
+    p0 = launch_point[i]
+    v0 = ball_vel[i]
+    g = gravity[i]
+    t = dt
+    hit_ball = p0 + v0 * t + 0.5 * g * (t * t)
+    hit_vel = v0 + g * t
+    best = float(1.0e30)  # noqa: UP018 (Warp: a loop may change only a variable made by a constructor)
+    if hit_vel[2] < 0.0:
+        best = wp.length(hit_ball - aim)
+    for k in range(2, flight_steps):
+        t = float(k) * dt
+        p = p0 + v0 * t + 0.5 * g * (t * t)
+        v = v0 + g * t
+        if v[2] < 0.0:
+            d = wp.length(p - aim)
+            if d < best:
+                best = d
+                hit_ball = p
+                hit_vel = v
+    incoming = -hit_vel / wp.length(hit_vel)
+    angle = face * wp.acos(wp.clamp(incoming[2], -1.0, 1.0))
+    across = wp.max(wp.sqrt(incoming[0] * incoming[0] + incoming[1] * incoming[1]), 1.0e-9)
+    normal = wp.vec3(wp.sin(angle) * (incoming[0] / across), wp.sin(angle) * (incoming[1] / across), wp.cos(angle))
+    hit = hit_ball - radius * normal
+    start = q_home
+    start[0] = wp.atan2(hit[1], hit[0])
+    q_goal_out[i] = solve_pose(chain, hit, normal, start, start, iterations, limit_fraction, damping, max_step)

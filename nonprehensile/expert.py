@@ -166,6 +166,9 @@ class Expert:
         self.step_rad = env.cfg.control.action_scale * env.control_dt
         self.radius = env.cfg.task.ball_radius
         self.home_tray = self.arm.forward(self.home[None])[2][0]
+        self._home_q = tuple(float(x) for x in self.home.cpu())  # once, at the start: kernel arguments
+        self._catch_aim = tuple(float(x) for x in (self.home_tray.cpu() + torch.tensor([0.0, 0.0, self.radius])))
+        """Where the catch plan aims the ball's centre: on the tray at home."""
         t = wp.to_torch
         self._launch, self._ball_vel0, self._gravity = (
             t(env.draws.launch_point),
@@ -198,36 +201,20 @@ class Expert:
     # --- C: the catch plan -----------------------------------------------------------------------------------
 
     def replan(self, worlds: torch.Tensor) -> None:
-        """Plan the catch of ``worlds`` (indices) from their episode's draws."""
-        p0, v0, g = self._launch[worlds], self._ball_vel0[worlds], self._gravity[worlds]
-        dt = self.env.control_dt
-        t = torch.arange(1, FLIGHT_STEPS, device=self.device, dtype=torch.float32)[None, :, None] * dt
-        path = p0[:, None] + v0[:, None] * t + 0.5 * g[:, None] * t**2
-        vel = v0[:, None] + g[:, None] * t
-        dist = (path - (self.home_tray + torch.tensor([0.0, 0.0, self.radius], device=self.device))).norm(dim=-1)
-        dist = torch.where(vel[..., 2] < 0.0, dist, torch.inf)
-        k = dist.argmin(dim=1)
-        rows = torch.arange(len(worlds), device=self.device)
-        hit_ball, hit_vel = path[rows, k], vel[rows, k]
-        incoming = -hit_vel / hit_vel.norm(dim=1, keepdim=True)
-        angle = self.cfg.face * torch.acos(incoming[:, 2].clamp(-1.0, 1.0))
-        horizontal = incoming[:, :2] / incoming[:, :2].norm(dim=1, keepdim=True).clamp(min=1e-9)
-        normal = torch.cat((torch.sin(angle)[:, None] * horizontal, torch.cos(angle)[:, None]), dim=1)
-        hit = hit_ball - self.radius * normal
-        start = self.home.repeat(len(worlds), 1)
-        start[:, 0] = torch.atan2(hit[:, 1], hit[:, 0])
-        self.q_goal[worlds] = self.arm.solve_tray_pose(hit, normal, start)
-        self.touched[worlds] = False
-        self.phase[worlds] = -1
+        """Plan the catch of ``worlds`` (a mask over the worlds) from their episode's draws: the pose where the tray
+        meets the ball's known flight (``ArmKinematics.plan_catches``), one launch for every world."""
+        self.arm.plan_catches(worlds, self._launch, self._ball_vel0, self._gravity, aim=self._catch_aim,
+                              radius=self.radius, face=self.cfg.face, q_home=self._home_q, dt=self.env.control_dt,
+                              flight_steps=FLIGHT_STEPS, out=self.q_goal)  # fmt: skip
+        self.touched &= ~worlds
+        self.phase = torch.where(worlds, -1, self.phase)
 
     # --- the step --------------------------------------------------------------------------------------------
 
     @torch.no_grad()
     def __call__(self, obs: torch.Tensor | None = None) -> torch.Tensor:
         env, v = self.env, self.env.scene.views
-        fresh = env.episode_step_t == 0
-        if bool(fresh.any()):
-            self.replan(fresh.nonzero()[:, 0])
+        self.replan(env.episode_step_t == 0)  # no host test of whether an episode begins: one launch a step
         stage = env.stage_t.long()
         q = v.arm_q
         catch = ((self.q_goal - q) / self.step_rad).clamp(-1.0, 1.0)
@@ -257,11 +244,12 @@ class Expert:
         return q
 
     def _plan_carry(self, worlds: torch.Tensor, q: torch.Tensor) -> None:
-        """TB entry of ``worlds``: the carry from ``q`` (their joint positions) to the wind-up pose as a joint-space
-        path that keeps the tray level (the straight joint interpolation, each waypoint levelled by inverse kinematics
-        where it puts the tray, from the waypoint before, its redundancy pulled to the straight path's joints). The
-        carry pursues it from wherever the arm is (``_throw``); the elbow's swing of about 2.4 rad makes it 4–5 s."""
-        self.carry_path[worlds] = self.arm.level_path(q[worlds], self.windup_q, CARRY_WAYPOINTS)
+        """TB entry of ``worlds`` (a mask): the carry from ``q`` (their joint positions) to the wind-up pose as a
+        joint-space path that keeps the tray level (the straight joint interpolation, each waypoint levelled by inverse
+        kinematics where it puts the tray, from the waypoint before, its redundancy pulled to the straight path's
+        joints). The carry pursues it from wherever the arm is (``_throw``); the elbow's swing of about 2.4 rad makes
+        it 4–5 s."""
+        self.arm.level_path(q, self.windup_q, CARRY_WAYPOINTS, rows=worlds, out=self.carry_path)
 
     def _throw(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """TB: carry the ball to the release reference's wind-up pose along a levelled joint-space path (pursued from
@@ -271,8 +259,7 @@ class Expert:
         env, v, cfg = self.env, self.env.scene.views, self.cfg
         dt = env.control_dt
         entering = (stage == Stage.THROW_BACK) & (self.phase < 0)
-        if bool(entering.any()):
-            self._plan_carry(entering.nonzero()[:, 0], q)
+        self._plan_carry(entering, q)
         self.phase = torch.where(entering, CARRY, self.phase)
         self.phase_step = torch.where(entering, 0, self.phase_step)
 

@@ -20,6 +20,9 @@ from nonprehensile.layout import NUM_JOINTS
 from nonprehensile.robots import RobotSpec
 
 TRAY_BODY = "tray"
+IK_ITERATIONS, IK_LIMIT_FRACTION, IK_DAMPING, IK_MAX_STEP = 60, 0.95, 1e-3, 0.3
+"""Damped least squares of a tray pose (``solve_tray_pose``, the expert's catch pose): its iterations, the share of
+each joint's limit it stays inside, its damping, the largest step's norm (rad)."""
 
 
 def _quat_matrix(q) -> np.ndarray:
@@ -104,10 +107,10 @@ class ArmKinematics:
         normal: torch.Tensor,
         q_start: torch.Tensor,
         *,
-        iterations: int = 60,
-        limit_fraction: float = 0.95,
-        damping: float = 1e-3,
-        max_step: float = 0.3,
+        iterations: int = IK_ITERATIONS,
+        limit_fraction: float = IK_LIMIT_FRACTION,
+        damping: float = IK_DAMPING,
+        max_step: float = IK_MAX_STEP,
         q_rest: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Joint positions (N, 7) that put the tray frame at ``point`` (N, 3) with its normal along ``normal``
@@ -121,27 +124,55 @@ class ArmKinematics:
             start = self._f32(q_start)
             rest = start if q_rest is None else self._f32(q_rest)
             wp.launch(kinematics_k.solve_tray_poses, dim=n, inputs=[
-                self.chain, self._wp(point, wp.vec3), self._wp(normal, wp.vec3), self._wp(start, kinematics_k.vec7),
+                self.chain, self._all_rows(n), self._wp(point, wp.vec3), self._wp(normal, wp.vec3),
+                self._wp(start, kinematics_k.vec7),
                 self._wp(rest, kinematics_k.vec7), iterations, limit_fraction, damping, max_step,
                 wp.from_torch(q_out, dtype=kinematics_k.vec7)], **self._launch_args())  # fmt: skip
         return q_out.to(self.dtype)
 
     def level_path(
         self, q_from: torch.Tensor, q_to: np.ndarray, waypoints: int, *, iterations: int = 30,
-        limit_fraction: float = 0.95, damping: float = 1e-3, max_step: float = 0.3,
+        limit_fraction: float = IK_LIMIT_FRACTION, damping: float = IK_DAMPING, max_step: float = IK_MAX_STEP,
+        rows: torch.Tensor | None = None, out: torch.Tensor | None = None,
     ) -> torch.Tensor:  # fmt: skip
         """(N, waypoints + 1, 7): the straight joint-space path from each row of ``q_from`` (N, 7) to ``q_to`` (7,
         on the host: a kernel argument), each inner waypoint levelled as ``solve_tray_pose`` does it (tray normal
         +z) where the straight path puts the tray, from the waypoint before (no jumps), its null space pulled to the
-        straight path's joints; both ends as given (level already where they are the expert's poses)."""
+        straight path's joints; both ends as given (level already where they are the expert's poses). With ``rows``
+        (N, bool) and ``out`` (N, waypoints + 1, 7, float32): only those rows, planned into ``out`` in place, in one
+        launch whatever the rows (no host test of which ones)."""
         n = q_from.shape[0]
-        path = torch.empty(n, waypoints + 1, NUM_JOINTS, device=self.device, dtype=torch.float32)
+        path = out if out is not None else torch.empty(n, waypoints + 1, NUM_JOINTS, device=self.device,
+                                                       dtype=torch.float32)  # fmt: skip
         if n:
             to = np.asarray(q_to, dtype=np.float32)
+            mask = self._all_rows(n) if rows is None else wp.from_torch(rows.contiguous(), dtype=wp.bool)
             wp.launch(kinematics_k.plan_level_paths, dim=n, inputs=[
-                self.chain, self._wp(q_from, kinematics_k.vec7), kinematics_k.vec7(*to), iterations, limit_fraction,
-                damping, max_step, wp.from_torch(path, dtype=kinematics_k.vec7)], **self._launch_args())  # fmt: skip
-        return path.to(self.dtype)
+                self.chain, mask, self._wp(q_from, kinematics_k.vec7), kinematics_k.vec7(*to), iterations,
+                limit_fraction, damping, max_step, wp.from_torch(path, dtype=kinematics_k.vec7)],
+                **self._launch_args())  # fmt: skip
+        return path if out is not None else path.to(self.dtype)
+
+    def plan_catches(
+        self, rows: torch.Tensor, launch_point: torch.Tensor, ball_vel: torch.Tensor, gravity: torch.Tensor, *,
+        aim: tuple[float, float, float], radius: float, face: float, q_home: tuple[float, ...], dt: float,
+        flight_steps: int, out: torch.Tensor,
+    ) -> None:  # fmt: skip
+        """The scripted expert's catch poses of the ``rows`` (N, bool) into ``out`` (N, 7, float32) in place, one
+        launch (``kernels/kinematics.py:plan_catches``): on each ball's known flight (launch point, velocity,
+        gravity: (N, 3) each), the point nearest ``aim`` while it descends, the tray's normal turned ``face`` of
+        the way towards the incoming ball, the pose from ``q_home`` by ``solve_tray_pose``'s least squares."""
+        n = rows.shape[0]
+        if n:
+            wp.launch(kinematics_k.plan_catches, dim=n, inputs=[
+                self.chain, wp.from_torch(rows.contiguous(), dtype=wp.bool), self._wp(launch_point, wp.vec3),
+                self._wp(ball_vel, wp.vec3), self._wp(gravity, wp.vec3), wp.vec3(*aim), radius, face,
+                kinematics_k.vec7(*q_home), dt, flight_steps, IK_ITERATIONS, IK_LIMIT_FRACTION, IK_DAMPING,
+                IK_MAX_STEP], outputs=[wp.from_torch(out, dtype=kinematics_k.vec7)],
+                **self._launch_args())  # fmt: skip
+
+    def _all_rows(self, n: int) -> wp.array:
+        return wp.from_torch(torch.ones(n, dtype=torch.bool, device=self.device), dtype=wp.bool)
 
     # --- the Warp side: one launch per plan, iterating in registers (kernels/kinematics.py says why) -----------
 
@@ -159,6 +190,8 @@ class ArmKinematics:
         return self._chain
 
     def _f32(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype == torch.float32 and x.device == self.device and x.is_contiguous() and not x.requires_grad:
+            return x  # as the kernels take it: no operation (each one a launch on a GPU, the expert's every step)
         return x.detach().to(self.device, torch.float32).contiguous()
 
     def _wp(self, x: torch.Tensor, dtype) -> wp.array:

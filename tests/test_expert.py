@@ -44,6 +44,43 @@ def test_the_chain_in_one_warp_launch_is_the_chain_in_pytorch(robot, device):
     assert q.grad is not None and q.grad.abs().sum() > 0
 
 
+def test_masked_plans_change_only_their_rows_in_one_launch(device):
+    # the expert plans every step for the worlds whose episode or TB begins, without a host test of which ones
+    arm = ArmKinematics(IIWA7, device=device)
+    rng = np.random.default_rng(2)
+    n = 6
+    rows = torch.tensor([True, False, True, False, False, True], device=device)
+    q_from = torch.tensor(np.asarray(IIWA7.home) + rng.uniform(-0.2, 0.2, (n, 7)), dtype=torch.float32,
+                          device=device)  # fmt: skip
+    q_to = np.asarray(IIWA7.home, dtype=np.float32) + 0.3
+    out = torch.full((n, 9, 7), 7.0, device=device)
+    arm.level_path(q_from, q_to, 8, rows=rows, out=out)
+    assert (out[~rows] == 7.0).all()
+    torch.testing.assert_close(out[rows], arm.level_path(q_from[rows], q_to, 8), rtol=0, atol=0)
+    goal = torch.full((n, 7), 7.0, device=device)
+    launch = torch.tensor([[-3.0, 0.2 * i, 1.2] for i in range(n)], device=device)
+    vel = torch.tensor([[5.0, 0.0, 2.5]] * n, device=device)
+    gravity = torch.tensor([[0.0, 0.0, -9.81]] * n, device=device)
+    aim = arm.forward(torch.tensor([IIWA7.home], device=device))[2][0] + torch.tensor([0, 0, 0.02], device=device)
+    arm.plan_catches(rows, launch, vel, gravity, aim=tuple(float(x) for x in aim), radius=0.02, face=0.5,
+                     q_home=tuple(IIWA7.home), dt=0.004, flight_steps=400, out=goal)  # fmt: skip
+    assert (goal[~rows] == 7.0).all() and (goal[rows].abs() < 3.0).all()
+    # the flight search and the pose as the expert planned them in PyTorch
+    t = torch.arange(1, 400, device=device, dtype=torch.float32)[None, :, None] * 0.004
+    p0, v0, g = launch[rows], vel[rows], gravity[rows]
+    path, v = p0[:, None] + v0[:, None] * t + 0.5 * g[:, None] * t**2, v0[:, None] + g[:, None] * t
+    k = torch.where(v[..., 2] < 0.0, (path - aim).norm(dim=-1), torch.inf).argmin(dim=1)
+    picked = torch.arange(len(k), device=device)
+    incoming = -v[picked, k] / v[picked, k].norm(dim=1, keepdim=True)
+    angle = 0.5 * torch.acos(incoming[:, 2].clamp(-1.0, 1.0))
+    horizontal = incoming[:, :2] / incoming[:, :2].norm(dim=1, keepdim=True).clamp(min=1e-9)
+    normal = torch.cat((torch.sin(angle)[:, None] * horizontal, torch.cos(angle)[:, None]), dim=1)
+    hit = path[picked, k] - 0.02 * normal
+    start = torch.tensor([IIWA7.home] * len(k), device=device)
+    start[:, 0] = torch.atan2(hit[:, 1], hit[:, 0])
+    torch.testing.assert_close(goal[rows], arm.solve_tray_pose(hit, normal, start), rtol=0, atol=1e-4)
+
+
 def test_batched_ik_reaches_tray_poses():
     arm = ArmKinematics(IIWA7, dtype=torch.float64)
     points = torch.tensor([[0.55, 0.0, 0.9], [0.6, 0.1, 0.85], [0.45, -0.15, 1.0]], dtype=torch.float64)
