@@ -1,0 +1,28 @@
+"""The examples run, at tiny sizes, as a user runs them (a subprocess from the checkout's root): an example that
+no longer runs is a broken promise of the README. The FRI dry run is in test_deploy.py."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    ("example", "args", "says"),
+    [
+        ("profile_expert.py", ["--worlds", "2", "--warmup", "5", "--steps", "3"], "PyTorch operations per expert step"),
+        ("scripted_catch.py", ["--worlds", "2", "--steps", "30"], ""),
+        ("dagger_rounds.py", ["--worlds", "2", "--steps", "8", "--betas", "1,0", "--updates", "2"], ""),
+    ],
+    ids=lambda x: x if isinstance(x, str) and x.endswith(".py") else "",
+)
+def test_the_example_runs(example, args, says):
+    result = subprocess.run([sys.executable, str(REPO / "examples" / example), "--device", "cpu", *args],
+                            capture_output=True, text=True, timeout=600, cwd=REPO)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert says in result.stdout
