@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING
 
 import warp as wp
 
+from nonprehensile.layout import NUM_JOINTS
+
 from .task_math import tray_normal
 from .world import WorldKinematics, WorldLayout, ball_state, tray_frame
 
@@ -219,7 +221,7 @@ def read_world_state(
     """Copies the current state into fixed per-world buffers, so that the views PyTorch holds stay
     valid whichever of Newton's two State objects is current."""
     worldid = wp.tid()
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         arm_q_out[worldid, i] = joint_q[worldid * layout.coords_per_world + i]
         arm_qd_out[worldid, i] = joint_qd[worldid * layout.dofs_per_world + i]
     x, com, v_com, omega = tray_frame(layout, body_q, body_qd, body_com, worldid)

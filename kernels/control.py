@@ -14,6 +14,8 @@ with MuJoCo's own ``qM`` and ``qfrc_bias``.
 
 import warp as wp
 
+from nonprehensile.layout import NUM_JOINTS
+
 from .observations import advance_noise_counter
 from .world import WorldLayout
 
@@ -65,7 +67,7 @@ def eval_mass_and_gravity(p: ArmParams, q: vec7, gravity: wp.vec3):
     com = mat73()
     rot = mat74()
     x = p.base
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         x = wp.transform_multiply(x, p.joint_x[i])
         origin[i] = wp.transform_get_translation(x)
         axis[i] = wp.quat_rotate(wp.transform_get_rotation(x), p.joint_axis[i])
@@ -81,7 +83,7 @@ def eval_mass_and_gravity(p: ArmParams, q: vec7, gravity: wp.vec3):
     mass = mat77()
     g = vec7()
     eye = wp.identity(n=3, dtype=wp.float32)
-    for jj in range(7):
+    for jj in range(NUM_JOINTS):
         j = 6 - jj
         r4 = rot[j]
         rq = wp.quat(r4[0], r4[1], r4[2], r4[3])
@@ -97,7 +99,7 @@ def eval_mass_and_gravity(p: ArmParams, q: vec7, gravity: wp.vec3):
         oj = origin[j]
         lin = m_c * wp.cross(aj, c - oj)  # linear momentum of the composite for a unit rate of joint j
         ang_c = i_cm * aj  # angular momentum about the composite COM
-        for i in range(7):
+        for i in range(NUM_JOINTS):
             if i <= j:
                 oi = origin[i]
                 mij = wp.dot(axis[i], ang_c + wp.cross(c - oi, lin))
@@ -105,7 +107,7 @@ def eval_mass_and_gravity(p: ArmParams, q: vec7, gravity: wp.vec3):
                 mass[j, i] = mij
         # generalized gravity force: torque needed at joint j to hold the composite
         g[j] = -wp.dot(aj, wp.cross(c - oj, m_c * gravity))
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         mass[i, i] = mass[i, i] + p.armature[i]
     return mass, g
 
@@ -130,12 +132,12 @@ def compute_joint_torques(
     worldid = wp.tid()
     q = vec7()
     qd = vec7()
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         q[i] = joint_q[worldid * layout.coords_per_world + i]
         qd[i] = joint_qd[worldid * layout.dofs_per_world + i]
     # the target lives in a register: reading back what this kernel wrote would break its adjoint
     qt = vec7()
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         if set_target != 0:
             lim = p.target_fraction * p.q_limit[i]
             a = wp.clamp(actions[worldid, i], -1.0, 1.0)
@@ -144,11 +146,11 @@ def compute_joint_torques(
         else:
             qt[i] = q_target_out[worldid, i]
     qdd = vec7()
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         qdd[i] = p.stiffness[i] * (qt[i] - q[i]) - p.damping[i] * qd[i]
     mass, g = eval_mass_and_gravity(p, q, gravity[worldid % gravity.shape[0]])
     tau = mass * qdd + g
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         t = wp.clamp(tau[i], -p.tau_limit[i], p.tau_limit[i])
         joint_f_out[worldid * layout.dofs_per_world + i] = t
         tau_out[worldid, i] = t
@@ -167,11 +169,11 @@ def eval_arm_dynamics(
     """M(q) and g(q) for arbitrary joint positions (N, 7): for tests and tools."""
     worldid = wp.tid()
     q = vec7()
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         q[i] = joint_q[worldid, i]
     mass, g = eval_mass_and_gravity(p, q, gravity[worldid % gravity.shape[0]])
     mass_out[worldid] = mass
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         gravity_force_out[worldid, i] = g[i]
 
 

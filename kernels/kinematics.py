@@ -11,6 +11,8 @@ its local +z), whose torch ``forward``/``jacobian`` the tests compare with MuJoC
 
 import warp as wp
 
+from nonprehensile.layout import NUM_JOINTS
+
 from .control import mat73, vec7
 
 mat57 = wp.types.matrix(shape=(5, 7), dtype=wp.float32)
@@ -42,7 +44,7 @@ def forward(chain: Chain, q: vec7):
     pos = wp.vec3(0.0)
     origin = mat73()
     axis = mat73()
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         pos = pos + rot * chain.offset[i]
         rot = rot * chain.rotation[i]
         origin[i] = pos
@@ -60,7 +62,7 @@ def tray_jacobian(chain: Chain, q: vec7, normal: wp.vec3, point: wp.vec3):
     fy = wp.vec3(rot[0, 1], rot[1, 1], rot[2, 1])
     fz = wp.vec3(rot[0, 2], rot[1, 2], rot[2, 2])
     jac = mat57()
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         lin = wp.cross(axis[i], pos - origin[i])
         jac[0, i] = lin[0]
         jac[1, i] = lin[1]
@@ -120,7 +122,7 @@ def solve_pose(
         dq = r + wp.transpose(jac) * _solve_spd5(a, err - jac * r)
         scale = wp.min(max_step / wp.max(wp.length(dq), 1.0e-9), 1.0)
         q = q + scale * dq
-        for i in range(7):
+        for i in range(NUM_JOINTS):
             lim = limit_fraction * chain.q_limit[i]
             q[i] = wp.clamp(q[i], -lim, lim)
     return q

@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import warp as wp
 
+from nonprehensile.layout import NUM_JOINTS
+
 from .randomize import ResetDraws, ResetParams, draw_target
 from .stages import STAGE_HOVER_AT_TARGET, StageEvents, StageState
 from .task_math import tray_normal
@@ -70,7 +72,7 @@ def apply_world_resets(
         return
     qo = worldid * layout.coords_per_world
     do = worldid * layout.dofs_per_world
-    for i in range(7):
+    for i in range(NUM_JOINTS):
         joint_q_out[qo + i] = joint_q0[worldid, i]
         joint_qd_out[do + i] = 0.0
         joint_target_out[worldid, i] = joint_q0[worldid, i]

@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass
 
 from nonprehensile.config.checks import Checked, ConfigError, check_fraction, check_nonnegative, check_positive
+from nonprehensile.layout import NUM_STAGES
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -121,8 +122,10 @@ class TerminationConfig(Checked):
         check_nonnegative("env.termination.miss_margin", self.miss_margin)
         if self.time_out_steps < 1:
             raise ConfigError(f"env.termination.time_out_steps: must be >= 1, got {self.time_out_steps}")
-        if len(self.stage_budget_steps) != 6 or min(self.stage_budget_steps) < 1:
-            raise ConfigError(f"env.termination.stage_budget_steps: need 6 values >= 1, got {self.stage_budget_steps}")
+        if len(self.stage_budget_steps) != NUM_STAGES or min(self.stage_budget_steps) < 1:
+            raise ConfigError(
+                f"env.termination.stage_budget_steps: need {NUM_STAGES} values >= 1, got {self.stage_budget_steps}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -165,8 +168,8 @@ class RewardConfig(Checked):
         check_nonnegative("env.reward.potential_scale", self.potential_scale)
         check_fraction("env.reward.gamma", self.gamma)
         for row in self.weight_overrides:
-            if len(row) != 2 or len(row[1]) != 6 or not all(math.isfinite(w) for w in row[1]):
-                raise ConfigError(f"env.reward.weight_overrides: need (name, 6 finite weights), got {row!r}")
+            if len(row) != 2 or len(row[1]) != NUM_STAGES or not all(math.isfinite(w) for w in row[1]):
+                raise ConfigError(f"env.reward.weight_overrides: need (name, {NUM_STAGES} finite weights), got {row!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
