@@ -236,3 +236,26 @@ def test_the_fits_time_is_estimated_without_touching_the_student_or_the_random_n
     assert [runner.distiller.fits_at(i) for i in range(CFG.iterations)] == [i % 3 == 2 for i in range(12)]
     result = runner.learn(2)
     assert math.isfinite(result.stats["perf/eta_s"])
+
+
+def test_the_critics_warm_up_ends_on_its_fit_past_the_returns_horizon(tmp_path, monkeypatch):
+    cfg = replace(CFG, critic_warmup_iterations=30, critic_warmup_ev=0.3)
+    runner = make(tmp_path, monkeypatch, cfg)
+    assert runner.warmup_horizon() == 0  # the toy env has no time-out: the fit alone decides
+    result = runner.learn(cfg.iterations + 30)
+    fitted = runner.critic_fitted_at
+    assert fitted is not None and cfg.iterations < fitted < cfg.iterations + 30, fitted
+    assert [runner.phase(i) for i in (fitted - 1, fitted)] == ["critic", "ppo"]
+    assert runner.bc_coef(fitted) == pytest.approx(cfg.bc_coef)  # the imitation term anneals from the warm-up's end
+    ckpt = read_checkpoint(result.checkpoint)
+    assert ckpt["distill"]["critic_fitted_at"] == fitted
+    again = make(tmp_path / "again", monkeypatch, cfg)
+    again.load(result.checkpoint)
+    assert again.critic_fitted_at == fitted and again.phase(fitted) == "ppo"
+    # past the horizon only: a fit reached at once does not end a warm-up whose returns have not come back yet
+    late = make(tmp_path / "late", monkeypatch, cfg)
+    monkeypatch.setattr(late, "warmup_horizon", lambda: 10)
+    late.learn(cfg.iterations + 30)
+    assert late.critic_fitted_at is None or late.critic_fitted_at >= cfg.iterations + 10
+    with pytest.raises(ConfigError, match="distill.critic_warmup_ev"):
+        DistillConfig(critic_warmup_ev=1.0)

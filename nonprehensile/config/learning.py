@@ -155,7 +155,16 @@ class DistillConfig(Checked):
     as precise (with 3 on TB it threw less precisely; docs/results.md, "Where the student drops the ball")."""
     critic_warmup_iterations: int = 50
     """PPO's first iterations after distillation update the critic only (the actor held), so that the first policy
-    gradients come from a value function fitted to the student's own returns."""
+    gradients come from a value function fitted to the student's own returns; with ``critic_warmup_ev`` the most
+    of them."""
+    critic_warmup_ev: float = 0.0
+    """0: the warm-up runs ``critic_warmup_iterations``. Above 0: it ends at the first iteration, once the returns'
+    horizon has passed, where the critic's explained variance of its targets reaches this (logged as
+    ``loss/explained_variance``). The horizon is the episode's time-out in rollouts (``env.termination.
+    time_out_steps`` / ``ppo.steps_per_env``, 136 by default): each update fits targets that bootstrap on the critic
+    of the update before, so a return travels one rollout back per iteration, and the explained variance alone,
+    0.99 within 15 iterations in a run from scratch, ends the warm-up long before a stage's completion bonus has
+    reached the stage's onset (49 iterations to TB's, 73 to H's: reference/learner.md)."""
     ppo_init_std: float = 0.1
     """The action std PPO starts from after distillation (the student's mean is already good; a wide std would
     undo it)."""
@@ -175,6 +184,8 @@ class DistillConfig(Checked):
         for name in ("iterations", "round_iterations", "buffer_size", "batch_size", "updates_per_round"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"distill.{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.critic_warmup_ev < 1.0:
+            raise ConfigError(f"distill.critic_warmup_ev: must lie in [0, 1), got {self.critic_warmup_ev}")
         for name in ("beta_rounds", "critic_warmup_iterations", "bc_anneal_iterations"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"distill.{name}: must be >= 0, got {getattr(self, name)}")

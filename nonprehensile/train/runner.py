@@ -95,26 +95,58 @@ class Runner:
         self.teacher = teacher
         """``train --teacher``: the scripted teacher distilled into the actor first, then kickstarting PPO."""
         self.distill_cfg = distill_cfg or DistillConfig()
+        self.critic_fitted_at: int | None = None
+        """The iteration the critic's warm-up ended at by its fit (``distill.critic_warmup_ev``), else None."""
         self.distiller = None
         if teacher is not None:
             self.distiller = Distiller(self.distill_cfg, make_teacher(teacher, env), self.algo.policy.actor,
                                        env.num_envs, self.device)  # fmt: skip
+            most, horizon = self.distill_cfg.critic_warmup_iterations, self.warmup_horizon()
+            if self.distill_cfg.critic_warmup_ev > 0.0 and most <= horizon and self.dist.is_main:
+                self.console.print(f"note: distill.critic_warmup_ev cannot end the warm-up early: its most, "
+                                   f"distill.critic_warmup_iterations={most}, is within the returns' horizon of "
+                                   f"{horizon} iterations", highlight=False, soft_wrap=True)  # fmt: skip
 
     def phase(self, iteration: int) -> str:
         """What iteration ``iteration`` (from 0) does: "distill", "critic" (PPO's critic warm-up) or "ppo"."""
         if self.distiller is None:
             return "ppo"
-        cfg = self.distill_cfg
-        if iteration < cfg.iterations:
+        if iteration < self.distill_cfg.iterations:
             return "distill"
-        return "critic" if iteration < cfg.iterations + cfg.critic_warmup_iterations else "ppo"
+        return "critic" if iteration < self.warmup_end else "ppo"
+
+    @property
+    def warmup_end(self) -> int:
+        """The iteration PPO's actor starts at: after the distillation and the critic's warm-up, its most, or the
+        iteration after the one whose fit ended it (``distill.critic_warmup_ev``)."""
+        cfg = self.distill_cfg
+        most = cfg.iterations + cfg.critic_warmup_iterations
+        return most if self.critic_fitted_at is None else min(self.critic_fitted_at, most)
+
+    def warmup_horizon(self) -> int:
+        """Warm-up iterations before its fit may end it: the episode's time-out in rollouts (``DistillConfig``)."""
+        timeout = self.env_config.termination.time_out_steps if self.env_config is not None else 0
+        return math.ceil(timeout / self.ppo_cfg.steps_per_env)
+
+    def _after_update(self, it: int, phase: str, losses: dict) -> None:
+        """The phase in the logged losses; a warm-up iteration whose fit reaches ``distill.critic_warmup_ev`` past
+        the horizon ends the warm-up (the explained variance averaged over the ranks: every rank switches at once)."""
+        losses["train/phase"] = float(PHASES.index(phase))
+        cfg = self.distill_cfg
+        if phase != "critic" or cfg.critic_warmup_ev <= 0.0 or it + 1 - cfg.iterations < self.warmup_horizon():
+            return
+        ev = losses.get("loss/explained_variance", float("nan"))
+        evs = [e for e in self.dist.all_gather(ev) if math.isfinite(e)] if self.dist.enabled else [ev]
+        if evs and sum(evs) / len(evs) >= cfg.critic_warmup_ev:
+            self.critic_fitted_at = it + 1
+            self.console.print(f"the critic's warm-up ends at iteration {it + 1}: its explained variance "
+                               f"{sum(evs) / len(evs):.3f} >= {cfg.critic_warmup_ev}", highlight=False)  # fmt: skip
 
     def bc_coef(self, iteration: int) -> float:
         """The behaviour-cloning weight of PPO iteration ``iteration`` (0 without a teacher)."""
         if self.distiller is None:
             return 0.0
-        cfg = self.distill_cfg
-        return bc_coefficient(cfg, iteration - cfg.iterations - cfg.critic_warmup_iterations)
+        return bc_coefficient(self.distill_cfg, iteration - self.warmup_end)
 
     @property
     def checkpoint_dir(self) -> Path:
@@ -142,6 +174,7 @@ class Runner:
                         "teacher": recorded_teacher(self.teacher, self.run_dir),
                         **self._teacher_files(),
                         "config": asdict(self.distill_cfg),
+                        "critic_fitted_at": self.critic_fitted_at,
                         **self.distiller.state_dict(),
                     }
                 }
@@ -226,6 +259,7 @@ class Runner:
         self.resumed = True
         if self.distiller is not None and "distill" in ckpt:
             self.distiller.load_state_dict(ckpt["distill"])
+            self.critic_fitted_at = ckpt["distill"].get("critic_fitted_at")
             self._load_buffer(folder)
         if restore_rng:
             set_rng_state(ckpt["rng"])
@@ -268,8 +302,7 @@ class Runner:
         now, target = self.iteration, self.target_iterations
         distill = critic = 0  # where PPO's critic warm-up and PPO begin (``phase``)
         if self.distiller is not None:
-            distill = self.distill_cfg.iterations
-            critic = distill + self.distill_cfg.critic_warmup_iterations
+            distill, critic = self.distill_cfg.iterations, self.warmup_end
 
         def span(lo: int, hi: int) -> int:  # iterations of [lo, hi) still to run
             return max(0, min(hi, target) - max(lo, now))
@@ -326,7 +359,7 @@ class Runner:
                         else:
                             weights = self.distiller.stage_weights if self.distiller is not None else None
                             losses = algo.update(it, value_only=phase == "critic", bc_coef=bc, bc_stage_weights=weights)
-                        losses["train/phase"] = float(PHASES.index(phase))
+                        self._after_update(it, phase, losses)
                         self.iteration = it + 1
                         self.env_steps += steps * total_envs
                     t2 = time.perf_counter()
