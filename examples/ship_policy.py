@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from nonprehensile.policies import read_checkpoint
+from nonprehensile.policies import Teacher, read_checkpoint
 from nonprehensile.train.checkpoint import save_atomic, write_json_atomic
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
@@ -62,8 +62,9 @@ def main() -> None:
     started = json.loads(config_json.read_text())["run"] if config_json.is_file() else {}
     argv = started.get("command")
     teacher = distill.get("teacher")
-    if teacher not in (None, "expert"):  # students in this checkout are named from its root, as a clone has them
-        teacher = ",".join(_from_root(p) for p in teacher.split(","))
+    students = Teacher.from_record(distill, Path(args.checkpoint).resolve().parent.parent)  # the run folder
+    if students is not None and not students.scripted:  # named from this checkout's root, as a clone has them
+        teacher = ",".join(_from_root(str(p)) for p in students.files)
         ckpt["distill"] = {**distill, "teacher": teacher}
     record = {
         "source": f"{run.get('name')}/checkpoints/{Path(args.checkpoint).name}",

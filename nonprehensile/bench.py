@@ -34,6 +34,7 @@ from nonprehensile.config import NetworkSpec, NonprehensileError, PPOConfig, Sim
 from nonprehensile.inputs import check_writable, resolve_device
 from nonprehensile.layout import ACTION_DIM, Stage
 from nonprehensile.memory import check_worlds_fit, rollout_bytes_per_world
+from nonprehensile.policies import EXPERT, Teacher
 from nonprehensile.robots import get_robot
 from nonprehensile.scene import Scene, warp_device
 from nonprehensile.train.launch import create_env
@@ -190,11 +191,11 @@ def _release_memory() -> None:
         torch.cuda.empty_cache()
 
 
-def time_teacher_steps(n: int, dev, robot: str, steps: int, teacher: str = "expert", warmup: int = 100) -> dict:
+def time_teacher_steps(n: int, dev, robot: str, steps: int, teacher: Teacher = EXPERT, warmup: int = 100) -> dict:
     """Env steps per second of ``train --teacher``'s rollout (``Distiller.act``: the teacher labels, the student acts
     with the teacher's share β = 1/2, the labelled observation is stored; then the env step) in the training env after
     ``warmup`` steps, and the share of the time that is not the env step (measured against the env stepping alone).
-    ``teacher``: "expert" or student checkpoints, comma-separated (their mean, ``StudentEnsemble``)."""
+    ``teacher``: the expert or students (their mean, ``StudentEnsemble``)."""
     import torch
 
     from nonprehensile.config import DistillConfig
@@ -223,7 +224,7 @@ def time_teacher_steps(n: int, dev, robot: str, steps: int, teacher: str = "expe
     rollout(warmup, True)
     total_s = rollout(steps, True)
     env_s = rollout(steps, False)
-    return {"worlds": n, "teacher": teacher, "steps_per_s": steps * n / total_s,
+    return {"worlds": n, "teacher": teacher.names(), "steps_per_s": steps * n / total_s,
             "teacher_share": max(0.0, 1.0 - env_s / total_s)}  # fmt: skip
 
 
@@ -303,7 +304,7 @@ def run(
     json_out: str | None,
     train_worlds: list[int] | int | None = (4096,),
     teacher_worlds: int | None = 0,
-    teachers: list[str] | tuple[str, ...] = ("expert",),
+    teachers: list[Teacher] | tuple[Teacher, ...] = (EXPERT,),
     compare: list[str] | tuple[str, ...] = (),
     profile: bool = False,
 ) -> list[dict]:
@@ -372,7 +373,7 @@ def run(
             _release_memory()
             out["teacher"].append(row)
             console.print(
-                f"train --teacher {_short(teacher)} rollout at {teacher_worlds} worlds: {row['steps_per_s']:,.0f} env "
+                f"train --teacher {teacher.short()} rollout at {teacher_worlds} worlds: {row['steps_per_s']:,.0f} env "
                 f"steps/s, the teacher and the student {100 * row['teacher_share']:.1f}% of the time"
             )
             write_json()
@@ -393,11 +394,6 @@ def _ppo_variant(text: str) -> PPOConfig:
     if not sep or not path.startswith("ppo."):
         raise NonprehensileError(f"--compare needs ppo.FIELD=VALUE, got {text!r}")
     return apply_overrides(PPOConfig(), "ppo", [(path.removeprefix("ppo."), value)])
-
-
-def _short(teacher: str) -> str:
-    files = teacher.split(",")
-    return teacher if len(files) == 1 else f"<{len(files)} students>"
 
 
 def _train_line(row: dict) -> str:

@@ -66,8 +66,8 @@ from nonprehensile.layout import LAYOUT_VERSION, NUM_STAGES, STAGE_LABELS, Stage
 from nonprehensile.policies import (
     POLICIES,
     StudentEnsemble,
+    Teacher,
     checkpoint_robot,
-    describe_teacher,
     load_policy,
     read_checkpoint,
     scripted_actor,
@@ -454,10 +454,10 @@ def print_report(r: dict, console: Console, run: str | None = None) -> None:
     console.print(table)
     trained = r.get("trained")
     if trained:  # the shipped policy says how it was made
-        teacher = trained.get("teacher")
+        teacher = Teacher.from_record(trained)
         distilled = ""
-        if teacher:
-            distilled = f" ({trained['distill_iterations']} of them distilling {describe_teacher(teacher)})"
+        if teacher is not None:
+            distilled = f" ({trained['distill_iterations']} of them distilling {teacher.describe()})"
         console.print(
             f"trained: {trained['iterations']} iterations{distilled}, {trained['env_steps']:,} env steps, "
             f"{trained['wall_time_s'] / 60:.0f} min on {trained['machine']}"

@@ -34,11 +34,11 @@ from pathlib import Path
 import torch
 
 from nonprehensile import __version__
-from nonprehensile.config import TEACHERS, NetworkSpec
+from nonprehensile.config import NetworkSpec
 from nonprehensile.deploy.policy import OnnxPolicy
 from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint, shipped_policy
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, OBS_PARTS, STAGE_LABELS
-from nonprehensile.policies import file_sha256, load_policy, read_checkpoint, trained_env_config
+from nonprehensile.policies import Teacher, file_sha256, load_policy, read_checkpoint, trained_env_config
 from nonprehensile.ppo import ActorCritic
 from nonprehensile.robots import get_robot
 
@@ -67,8 +67,9 @@ def policy_metadata(ckpt: dict, checkpoint: Path) -> dict:
         for name, size, scale in OBS_PARTS
     ]
     run = {k: v for k, v in (ckpt.get("run") or {}).items() if isinstance(v, (str, int, float, bool))}
-    if run.get("teacher") not in (None, *TEACHERS):  # students: their file names (the files leave this machine)
-        run["teacher"] = ",".join(Path(p).name for p in str(run["teacher"]).split(","))
+    teacher = Teacher.from_record(run)
+    if teacher is not None:  # students by their file names (the files leave this machine)
+        run["teacher"] = teacher.names()
     return {
         "format": METADATA_FORMAT,
         "format_version": METADATA_VERSION,

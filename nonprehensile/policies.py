@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 from pathlib import Path
 
 import torch
@@ -167,17 +168,72 @@ def trained_env_config(ckpt: dict, source: str = "checkpoint") -> EnvConfig:
 # --- teachers and scripted policies ------------------------------------------------------------------------------
 
 
-def make_teacher(name: str, env):
-    """The teacher ``name`` on ``env``: ``"expert"`` (``config.TEACHERS``), or a comma-separated list of student
-    checkpoint files (``launch.resolve_teacher`` has checked them): their ``StudentEnsemble``."""
-    if name == "expert":
-        return scripted_actor(name, env)
-    return StudentEnsemble.from_files(name.split(","), env.device)
+@dataclasses.dataclass(frozen=True)
+class Teacher:
+    """A distillation teacher (``train --teacher``): the scripted expert, or students whose mean action teaches (their
+    checkpoint files and each one's SHA-256). Made once, from the flag (``train.launch.resolve_teacher``, the one
+    parser of its comma-separated list) or from a run's record (``from_record``); everything after reads it."""
+
+    files: tuple[Path, ...] = ()
+    """The students' checkpoint files; none: the scripted expert."""
+    sha256: tuple[str, ...] = ()
+    """Each student file's SHA-256 (a resume refuses files that changed)."""
+
+    @property
+    def scripted(self) -> bool:
+        return not self.files
+
+    def describe(self) -> str:
+        """The teacher in words."""
+        return "the scripted expert" if self.scripted else f"the mean of {len(self.files)} students"
+
+    def short(self) -> str:
+        """The teacher as a line of a table names it: ``expert`` or ``<3 students>``."""
+        return "expert" if self.scripted else f"<{len(self.files)} students>"
+
+    def names(self) -> str:
+        """The teacher as files that leave the machine name it: ``expert``, or the students' file names."""
+        return "expert" if self.scripted else ",".join(p.name for p in self.files)
+
+    def record(self, run_dir: str | Path) -> dict:
+        """The teacher as a run records it (checkpoint, ``config.json``): ``{"teacher": "expert"}``, or the students'
+        files relative to the run folder, comma-separated, with ``teacher_sha256``. A checkpoint leaves the machine
+        that made it, so it names none of its folders."""
+        if self.scripted:
+            return {"teacher": "expert"}
+        base = Path(run_dir).resolve()
+        files = ",".join(os.path.relpath(p.resolve(), base) for p in self.files)
+        return {"teacher": files, "teacher_sha256": list(self.sha256)}
+
+    @classmethod
+    def from_record(cls, record: dict | None, run_dir: str | Path | None = None) -> Teacher | None:
+        """The teacher a run recorded (a checkpoint's ``distill`` section, or the shipped policy's record), None for
+        none; the students found from ``run_dir``, the folder that recorded them (records before 2026-12-25 hold
+        absolute paths, kept as they are; without a folder, paths as recorded)."""
+        name = (record or {}).get("teacher")
+        if name is None:
+            return None
+        if name == "expert":
+            return cls()
+        base = Path(run_dir) if run_dir is not None else None
+        files = tuple((base / p).resolve() if base is not None else Path(p) for p in str(name).split(","))
+        return cls(files, tuple((record or {}).get("teacher_sha256") or ()))
+
+    def build(self, env):
+        """The teacher acting on ``env``: ``expert(obs) -> labels`` with the trained actor's call signature."""
+        if self.scripted:
+            return scripted_actor("expert", env)
+        return StudentEnsemble.from_files(list(self.files), env.device)
 
 
-def describe_teacher(teacher: str) -> str:
-    """A run's recorded teacher in words."""
-    return "the scripted expert" if teacher == "expert" else f"the mean of {len(teacher.split(','))} students"
+EXPERT = Teacher()
+"""``train --teacher expert``."""
+
+
+def make_teacher(teacher: Teacher, env):
+    """``teacher`` acting on ``env`` (``Teacher.build``; the training loop calls it by this name, which tests replace
+    with a teacher of their own)."""
+    return teacher.build(env)
 
 
 def file_sha256(path: str | Path) -> str:

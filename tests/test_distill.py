@@ -13,6 +13,7 @@ from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (a fi
 
 from nonprehensile.config import ConfigError, DistillConfig, PPOConfig, RunnerConfig
 from nonprehensile.layout import OBS, Stage
+from nonprehensile.policies import EXPERT
 from nonprehensile.ppo import PPO
 from nonprehensile.train import CheckpointError, Runner, read_checkpoint
 from nonprehensile.train import runner as runner_module
@@ -38,7 +39,7 @@ def make(tmp_path, monkeypatch, cfg: DistillConfig = CFG) -> Runner:
     torch.manual_seed(0)
     env = ToyReachEnv(32, seed=0)
     return Runner(env, SMALL, RunnerConfig(num_iterations=2, save_interval=100), tmp_path / "run", console=None,
-                  teacher="expert", distill_cfg=cfg)  # fmt: skip
+                  teacher=EXPERT, distill_cfg=cfg)  # fmt: skip
 
 
 def _imitation_error(runner: Runner) -> float:
@@ -259,3 +260,22 @@ def test_the_critics_warm_up_ends_on_its_fit_past_the_returns_horizon(tmp_path, 
     assert late.critic_fitted_at is None or late.critic_fitted_at >= cfg.iterations + 10
     with pytest.raises(ConfigError, match="distill.critic_warmup_ev"):
         DistillConfig(critic_warmup_ev=1.0)
+
+
+def test_a_teacher_is_recorded_from_its_run_folder_and_read_back_from_either_record(tmp_path):
+    from pathlib import Path
+
+    from nonprehensile.policies import Teacher
+
+    assert Teacher.from_record(None) is None and Teacher.from_record({"teacher": None}) is None
+    assert Teacher.from_record(EXPERT.record(tmp_path)) == EXPERT and EXPERT.names() == "expert"
+    files = (tmp_path / "runs" / "a" / "checkpoints" / "model_000001.pt", tmp_path / "b.pt")
+    students = Teacher(files, ("1" * 64, "2" * 64))
+    run_dir = tmp_path / "runs" / "s"
+    record = students.record(run_dir)
+    assert record == {"teacher": "../a/checkpoints/model_000001.pt,../../b.pt", "teacher_sha256": ["1" * 64, "2" * 64]}
+    assert Teacher.from_record(record, run_dir) == students  # found from the run folder
+    legacy = {"teacher": ",".join(str(f) for f in files), "teacher_sha256": list(students.sha256)}
+    assert Teacher.from_record(legacy, run_dir) == students  # absolute paths, as records before 2026-12-25 hold
+    assert students.names() == "model_000001.pt,b.pt" and students.short() == "<2 students>"
+    assert Teacher.from_record(record).files[1] == Path("../../b.pt")  # without a folder: as recorded

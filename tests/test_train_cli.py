@@ -21,9 +21,9 @@ from typer.testing import CliRunner
 from nonprehensile import inputs, train
 from nonprehensile.cli import app
 from nonprehensile.layout import LAYOUT_VERSION
+from nonprehensile.policies import Teacher
 from nonprehensile.train import launch, lock
 from nonprehensile.train import runner as runner_module
-from nonprehensile.train.distill import teacher_files
 
 made: list[ToyReachEnv] = []
 
@@ -463,7 +463,9 @@ def test_students_teach_by_the_mean_of_their_actors_and_a_resume_checks_they_are
     assert ckpt["run"]["teacher"] == record["teacher"] and not absolute_paths(ckpt), absolute_paths(ckpt)
     assert len(set(record["teacher_sha256"])) == 2  # two different students, each file's own hash
 
-    teacher = runner_module.make_teacher(teacher_files(record["teacher"], tmp_path / "s"), ToyReachEnv(4))
+    students = Teacher.from_record(record, tmp_path / "s")
+    assert students.files == tuple(f.resolve() for f in files) and students.describe() == "the mean of 2 students"
+    teacher = runner_module.make_teacher(students, ToyReachEnv(4))
     obs = torch.randn(16, 52)
     actors = [train.load_policy(f) for f in files]
     torch.testing.assert_close(teacher(obs), (actors[0](obs) + actors[1](obs)) / 2)

@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import time
-from pathlib import Path
 
 import torch
 
@@ -30,22 +28,6 @@ from nonprehensile.ppo import imitation_loss
 
 PHASES = ("distill", "critic", "ppo")
 """What an iteration of ``train --teacher`` does, in order (``Runner.phase``); logged as ``train/phase``, the index."""
-
-
-def recorded_teacher(teacher: str | None, run_dir: str | Path) -> str | None:
-    """The teacher as a run records it (checkpoint, ``config.json``): the scripted teacher by name, students by their
-    files relative to the run folder. A checkpoint leaves the machine that made it, so it names none of its
-    folders; the students' SHA-256 beside it says which files they were."""
-    if teacher is None or teacher == "expert":
-        return teacher
-    base = Path(run_dir).resolve()
-    return ",".join(os.path.relpath(Path(p).resolve(), base) for p in teacher.split(","))
-
-
-def teacher_files(recorded: str, run_dir: str | Path) -> str:
-    """The students' files of a recorded teacher (``recorded_teacher``), absolute: found from the run folder that
-    recorded them (records before 2026-12-25 hold absolute paths, kept as they are)."""
-    return ",".join(str((Path(run_dir) / p).resolve()) for p in recorded.split(","))
 
 
 class Distiller:

@@ -46,7 +46,9 @@ from nonprehensile.inputs import (
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
 from nonprehensile.memory import OutOfMemoryError, check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.policies import (
+    EXPERT,
     CheckpointError,
+    Teacher,
     check_compatible,
     checkpoint_robot,
     file_sha256,
@@ -56,7 +58,6 @@ from nonprehensile.policies import (
 )
 from nonprehensile.startup import announce_compile
 from nonprehensile.train.checkpoint import portable, seed_everything, write_json_atomic
-from nonprehensile.train.distill import recorded_teacher, teacher_files
 from nonprehensile.train.lock import RunFolderBusyError, RunLock
 from nonprehensile.train.runner import Runner, TrainResult
 from nonprehensile.train.signals import sigterm_interrupts
@@ -91,14 +92,15 @@ def resolve_resume(resume: str, log_root: str | Path, flag: str = "--resume") ->
     return ckpt
 
 
-def resolve_teacher(teacher: str, log_root: str | Path, robot: str, recorded_sha256: list[str] | None = None) -> str:
-    """``--teacher``: ``expert``, or students whose mean action teaches (``policies.StudentEnsemble``), given as
-    comma-separated checkpoint files, run folders or run names in ``log_root``; returns the teacher as the run
-    records it (the students' checkpoint files, absolute). Every student must be a checkpoint of this code's
-    observation layout and network trained for ``robot``; a resumed run's students (``recorded_sha256``) must be the
-    files it learnt from."""
+def resolve_teacher(
+    teacher: str, log_root: str | Path, robot: str, recorded_sha256: list[str] | tuple[str, ...] | None = None
+) -> Teacher:
+    """``--teacher``, the one parser of the flag: ``expert``, or students whose mean action teaches
+    (``policies.StudentEnsemble``), given as comma-separated checkpoint files, run folders or run names in
+    ``log_root``. Every student must be a checkpoint of this code's observation layout and network trained for
+    ``robot``; a resumed run's students (``recorded_sha256``) must be the files it learnt from."""
     if teacher in TEACHERS:
-        return teacher
+        return EXPERT
     items = [item.strip() for item in teacher.split(",")]
     if not all(items):
         raise TrainSetupError(f"--teacher {teacher!r}: an empty name in the list of students")
@@ -108,6 +110,10 @@ def resolve_teacher(teacher: str, log_root: str | Path, robot: str, recorded_sha
             f"--teacher {teacher!r}: {scripted[0]!r} is a scripted teacher and stands alone; a list names students "
             "(checkpoint files, run folders or run names)"
         )
+    return _students(teacher, items, log_root, robot, recorded_sha256)
+
+
+def _students(flag: str, items: list[str], log_root: str | Path, robot: str, recorded_sha256) -> Teacher:
     paths = []
     for item in items:
         path = resolve_resume(item, log_root, "--teacher")
@@ -117,28 +123,31 @@ def resolve_teacher(teacher: str, log_root: str | Path, robot: str, recorded_sha
             trained = checkpoint_robot(ckpt)
             raise TrainSetupError(f"--teacher {item!r}: {path} was trained on the {trained}, not the {robot}")
         paths.append(path.resolve())
-    if recorded_sha256 is not None and [file_sha256(p) for p in paths] != list(recorded_sha256):
+    sha256 = tuple(file_sha256(p) for p in paths)
+    if recorded_sha256 is not None and list(sha256) != list(recorded_sha256):
         raise TrainSetupError(
-            f"--teacher {teacher}: not the students the run learnt from (their SHA-256 differs from the run's record)"
+            f"--teacher {flag}: not the students the run learnt from (their SHA-256 differs from the run's record)"
         )
-    return ",".join(str(p) for p in paths)
+    return Teacher(tuple(paths), sha256)
 
 
-def _resumed_teacher(teacher: str | None, ckpt: dict, ckpt_path: Path, log_root: Path, robot: str) -> str | None:
+def _resumed_teacher(teacher: str | None, ckpt: dict, ckpt_path: Path, log_root: Path, robot: str) -> Teacher | None:
     """A resumed run's teacher: its own (``--teacher`` may only name the same one). Students may be named where they
     are now (e.g. the shipped policy's, in docs/checkpoints/teachers/): the run's record of their hashes decides
     whether they are the same ones."""
-    trained = (ckpt.get("distill") or {}).get("teacher")
-    students = trained not in (None, *TEACHERS)
-    if teacher is not None and teacher != trained and not (students and teacher not in TEACHERS):
-        was = f"with the teacher {trained}" if trained else "without a teacher (pure PPO)"
+    record = ckpt.get("distill") or {}
+    recorded = Teacher.from_record(record, _run_folder_of(ckpt_path))  # found from the run folder that wrote it
+    students = recorded is not None and not recorded.scripted
+    same_scripted = recorded is not None and recorded.scripted and teacher in TEACHERS
+    if teacher is not None and not same_scripted and not (students and teacher not in TEACHERS):
+        was = f"with the teacher {record['teacher']}" if recorded is not None else "without a teacher (pure PPO)"
         raise TrainSetupError(f"--teacher {teacher}: {ckpt_path} was trained {was}, and a resumed run keeps it")
     if not students:
-        return trained
-    if teacher is None:  # recorded from the run folder that wrote the checkpoint
-        teacher = teacher_files(trained, _run_folder_of(ckpt_path))
+        return recorded
     try:
-        return resolve_teacher(teacher, log_root, robot, ckpt["distill"].get("teacher_sha256"))
+        if teacher is None:
+            return _students(record["teacher"], [str(p) for p in recorded.files], log_root, robot, recorded.sha256)
+        return resolve_teacher(teacher, log_root, robot, recorded.sha256)
     except (TrainSetupError, CheckpointError) as e:
         hint = f"the teacher of {ckpt_path}; --teacher may name its students' files where they are now"
         raise TrainSetupError(f"{e} ({hint})") from None
@@ -173,8 +182,8 @@ class _RunPlan:
     ckpt_path: Path | None
     overrides: tuple[str, ...] = ()
     """Every ``--set`` of the run: a resumed run's own, then this launch's."""
-    teacher: str | None = None
-    """``--teacher``: the scripted teacher distilled into the actor before PPO (a resumed run's own)."""
+    teacher: Teacher | None = None
+    """``--teacher``: the teacher distilled into the actor before PPO (a resumed run's own)."""
     distill_cfg: DistillConfig | None = None
 
     @property
@@ -260,7 +269,7 @@ def train(
             run_info = {"name": plan.run_dir.name, "seed": plan.seed, "num_envs": envs, "device": device,
                         "robot": plan.robot, "ranks": dist.world_size, "mid_task_share": plan.env_cfg.mid_task_share,
                         "overrides": list(plan.overrides),
-                        "teacher": recorded_teacher(plan.teacher, plan.run_dir)}  # fmt: skip
+                        "teacher": plan.teacher.record(plan.run_dir)["teacher"] if plan.teacher else None}  # fmt: skip
             changes = _resume_changes(plan, run_info) if plan.ckpt is not None else {}
             dist.run_on_main(lambda: locks.append(_take_folder(plan, console)))
             if plan.ckpt is not None and dist.is_main:

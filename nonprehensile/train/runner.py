@@ -23,7 +23,7 @@ from nonprehensile.policies import (
     CHECKPOINT_VERSION,
     CheckpointError,
     IncompatibleCheckpointError,
-    StudentEnsemble,
+    Teacher,
     check_compatible,
     load_file,
     make_teacher,
@@ -31,7 +31,7 @@ from nonprehensile.policies import (
 )
 from nonprehensile.ppo import PPO
 from nonprehensile.train.checkpoint import portable, rng_state, save_atomic, set_rng_state
-from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient, recorded_teacher
+from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, IterationClock, LiveView
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
@@ -68,7 +68,7 @@ class Runner:
         env_config=None,
         console: Console | None = None,
         dist: Distributed | None = None,
-        teacher: str | None = None,
+        teacher: Teacher | None = None,
         distill_cfg: DistillConfig | None = None,
     ):
         self.env = env
@@ -171,8 +171,7 @@ class Runner:
             **(
                 {
                     "distill": {
-                        "teacher": recorded_teacher(self.teacher, self.run_dir),
-                        **self._teacher_files(),
+                        **self.teacher.record(self.run_dir),
                         "config": asdict(self.distill_cfg),
                         "critic_fitted_at": self.critic_fitted_at,
                         **self.distiller.state_dict(),
@@ -186,11 +185,6 @@ class Runner:
             "saved_at": datetime.now().isoformat(timespec="seconds"),
             "nonprehensile_version": __version__,
         }
-
-    def _teacher_files(self) -> dict:
-        """A student ensemble's file hashes for the checkpoint's record (the scripted expert has none)."""
-        teacher = self.distiller.teacher
-        return {"teacher_sha256": teacher.sha256} if isinstance(teacher, StudentEnsemble) else {}
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write a checkpoint (rank 0 only; every rank holds the same state) and return its path. While distilling
