@@ -18,10 +18,27 @@ REPO = Path(__file__).resolve().parents[1]
         ("profile_expert.py", ["--worlds", "2", "--warmup", "5", "--steps", "3"], "PyTorch operations per expert step"),
         ("scripted_catch.py", ["--worlds", "2", "--steps", "30"], ""),
         ("dagger_rounds.py", ["--worlds", "2", "--steps", "8", "--betas", "1,0", "--updates", "2"], ""),
+        (
+            "sweep.py",
+            [
+                "--envs",
+                "2",
+                "--iterations",
+                "1",
+                "--episodes",
+                "2",
+                "--log-dir",
+                "{tmp}",
+                "--variant",
+                "std=ppo.init_std=0.2",
+            ],
+            "| std | ppo.init_std=0.2 | 48 |",
+        ),
     ],
     ids=lambda x: x if isinstance(x, str) and x.endswith(".py") else "",
 )
-def test_the_example_runs(example, args, says):
+def test_the_example_runs(example, args, says, tmp_path):
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
     result = subprocess.run([sys.executable, str(REPO / "examples" / example), "--device", "cpu", *args],
                             capture_output=True, text=True, timeout=600, cwd=REPO)  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
