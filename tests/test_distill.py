@@ -279,3 +279,27 @@ def test_a_teacher_is_recorded_from_its_run_folder_and_read_back_from_either_rec
     assert Teacher.from_record(legacy, run_dir) == students  # absolute paths, as records before 2026-12-25 hold
     assert students.names() == "model_000001.pt,b.pt" and students.short() == "<2 students>"
     assert Teacher.from_record(record).files[1] == Path("../../b.pt")  # without a folder: as recorded
+
+
+def test_the_behaviour_cloning_term_can_anchor_on_the_student_without_the_teacher(tmp_path, monkeypatch):
+    cfg = replace(CFG, bc_target="student", bc_anneal_iterations=10)
+    runner = make(tmp_path, monkeypatch, cfg)
+    ppo_start = cfg.iterations + cfg.critic_warmup_iterations
+    runner.learn(ppo_start)
+    student = [p.detach().clone() for p in runner.algo.policy.actor.parameters()]
+    calls = runner.distiller.teacher.calls
+    result = runner.learn(ppo_start + 3)
+    assert runner.distiller.teacher.calls == calls  # PPO's labels came from the frozen student, not the teacher
+    for p, q in zip(runner.anchor.parameters(), student, strict=True):
+        assert torch.equal(p, q) and not p.requires_grad
+    moved = any(not torch.equal(p, q) for p, q in zip(runner.algo.policy.actor.parameters(), student, strict=True))
+    assert moved and result.stats["loss/behaviour_cloning"] > 0.0
+    obs = runner.env.reset()
+    with torch.no_grad():
+        torch.testing.assert_close(runner._bc_label(obs), runner.anchor(obs))
+    again = make(tmp_path / "again", monkeypatch, cfg)
+    again.load(result.checkpoint)  # the anchor travels in the checkpoint: a resume pulls towards the same student
+    for p, q in zip(again.anchor.parameters(), student, strict=True):
+        assert torch.equal(p, q)
+    with pytest.raises(ConfigError, match="distill.bc_target"):
+        DistillConfig(bc_target="expert")

@@ -120,6 +120,10 @@ class PPOConfig(Checked):
             raise ConfigError(f"ppo.hidden_sizes: need at least one layer, all >= 1, got {self.hidden_sizes}")
 
 
+BC_TARGETS = ("teacher", "student")
+"""``distill.bc_target``: what PPO's behaviour-cloning term after a distillation pulls towards."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class DistillConfig(Checked):
     """``train --teacher``: DAgger distillation of the scripted expert (or of students) into the actor (the student
@@ -179,6 +183,13 @@ class DistillConfig(Checked):
     PPO loss when PPO starts; annealed linearly to 0 over ``bc_anneal_iterations``."""
     bc_anneal_iterations: int = 500
     """PPO iterations over which the behaviour-cloning term goes to 0 (counted after the critic's warm-up)."""
+    bc_target: str = "teacher"
+    """What the behaviour-cloning term pulls the actor's mean towards: "teacher", the teacher's label of each
+    observation; "student", the student as PPO found it (a frozen copy of the actor taken at the term's first step,
+    kept in the checkpoint): an anchor on what the distillation learnt while PPO improves the rest, weighed by
+    ``stage_weights`` (H above all, for instance), without the teacher in the loop. With the expert labelling every
+    step PPO ran 97,000-114,000 env steps/s at 4096 worlds on one H200, without it 400,000-560,000
+    (docs/results.md, "PPO at 4096 worlds")."""
 
     def validate(self) -> None:
         for name in ("iterations", "round_iterations", "buffer_size", "batch_size", "updates_per_round"):
@@ -194,6 +205,8 @@ class DistillConfig(Checked):
         check_positive("distill.ppo_init_std", self.ppo_init_std)
         check_positive("distill.ppo_learning_rate", self.ppo_learning_rate)
         check_nonnegative("distill.bc_coef", self.bc_coef)
+        if self.bc_target not in BC_TARGETS:
+            raise ConfigError(f"distill.bc_target: use {' or '.join(BC_TARGETS)}, got {self.bc_target!r}")
         if len(self.stage_weights) != NUM_STAGES or min(self.stage_weights) < 0.0 or max(self.stage_weights) <= 0.0:
             raise ConfigError(
                 f"distill.stage_weights: need {NUM_STAGES} weights >= 0, not all 0, got {self.stage_weights}"

@@ -4,6 +4,7 @@ one run folder: rollouts, updates, logging and checkpoints."""
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -95,6 +96,8 @@ class Runner:
         self.teacher = teacher
         """``train --teacher``: the scripted teacher distilled into the actor first, then kickstarting PPO."""
         self.distill_cfg = distill_cfg or DistillConfig()
+        self.anchor: torch.nn.Module | None = None
+        """``distill.bc_target="student"``: the actor as the behaviour-cloning term's first step found it, frozen."""
         self.critic_fitted_at: int | None = None
         """The iteration the critic's warm-up ended at by its fit (``distill.critic_warmup_ev``), else None."""
         self.distiller = None
@@ -174,6 +177,7 @@ class Runner:
                         **self.teacher.record(self.run_dir),
                         "config": asdict(self.distill_cfg),
                         "critic_fitted_at": self.critic_fitted_at,
+                        **({"anchor": self.anchor.state_dict()} if self.anchor is not None else {}),
                         **self.distiller.state_dict(),
                     }
                 }
@@ -254,6 +258,9 @@ class Runner:
         if self.distiller is not None and "distill" in ckpt:
             self.distiller.load_state_dict(ckpt["distill"])
             self.critic_fitted_at = ckpt["distill"].get("critic_fitted_at")
+            if "anchor" in ckpt["distill"]:
+                self.anchor = self._frozen_actor()
+                self.anchor.load_state_dict(ckpt["distill"]["anchor"])
             self._load_buffer(folder)
         if restore_rng:
             set_rng_state(ckpt["rng"])
@@ -270,8 +277,8 @@ class Runner:
                     obs, reward, done, time_out, info = env.step(self.distiller.act(obs, it))
                     episode.step(reward, done, info)
                     continue
-                if bc > 0.0:  # the teacher's label of the observation the policy acts on
-                    algo.storage.teacher_actions[step].copy_(self.distiller.label(obs))
+                if bc > 0.0:  # the label of the observation the policy acts on
+                    algo.storage.teacher_actions[step].copy_(self._bc_label(obs))
                 actions = algo.act(obs, self._critic_obs())
                 obs, reward, done, time_out, info = env.step(actions)
                 algo.record(reward, done, time_out, info.get("final_critic_obs" if algo.privileged else "final_obs"))
@@ -279,6 +286,20 @@ class Runner:
             if phase != "distill":
                 algo.compute_returns(obs, self._critic_obs())
         return obs
+
+    def _bc_label(self, obs: torch.Tensor) -> torch.Tensor:
+        """The behaviour-cloning term's label of ``obs``: the teacher's, or the frozen student's
+        (``distill.bc_target``), taken at the term's first step (a resume restores it)."""
+        if self.distill_cfg.bc_target == "teacher":
+            return self.distiller.label(obs)
+        if self.anchor is None:
+            self.anchor = self._frozen_actor()
+            self.anchor.load_state_dict(self.algo.policy.actor.state_dict())
+        return self.anchor(obs)
+
+    def _frozen_actor(self) -> torch.nn.Module:
+        actor = copy.deepcopy(self.algo.policy.actor).eval()
+        return actor.requires_grad_(False)
 
     def _critic_obs(self) -> torch.Tensor | None:
         """The env's critic observation of the state ``obs`` shows, where the critic reads it."""
