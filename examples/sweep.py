@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 import time
@@ -29,15 +30,26 @@ def _cli() -> list[str]:
     return [sys.executable, "-m", "nonprehensile.cli"]
 
 
+_OVERRIDE = re.compile(r"(ppo|runner|env|distill)\.[\w.]+=")
+
+
 def parse_variant(text: str) -> tuple[str, list[str]]:
-    """``name=section.field=value,section.field=value`` (or ``name=`` for none) -> (name, ["section.field=value"])."""
+    """``name=section.field=value,section.field=value`` (or ``name=`` for none) -> (name, ["section.field=value"]).
+    A comma starts a new override only before ``section.field=``, so values may hold commas
+    (``distill.stage_weights=8,1,8,1,1,6``)."""
     name, _, sets = text.partition("=")
     if not name or not all(c.isalnum() or c in "._-" for c in name):
         raise SystemExit(f"--variant {text!r}: start with a name of letters, digits, . _ - and '='")
-    overrides = [s.strip() for s in sets.split(",") if s.strip()] if sets else []
+    overrides: list[str] = []
+    for part in (p.strip() for p in sets.split(",")) if sets else ():
+        if _OVERRIDE.match(part) or not overrides:
+            overrides.append(part)
+        else:
+            overrides[-1] += "," + part
     for s in overrides:
-        if s.count("=") != 1 or "." not in s.split("=")[0]:
-            raise SystemExit(f"--variant {text!r}: {s!r} is not section.field=value")
+        if not _OVERRIDE.match(s):
+            raise SystemExit(f"--variant {text!r}: {s!r} is not section.field=value (section ppo, runner, env or "
+                             "distill)")  # fmt: skip
     return name, overrides
 
 

@@ -43,3 +43,16 @@ def test_the_example_runs(example, args, says, tmp_path):
                             capture_output=True, text=True, timeout=600, cwd=REPO)  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
     assert says in result.stdout
+
+
+def test_a_sweep_variant_splits_its_overrides_but_not_their_values():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("sweep", REPO / "examples" / "sweep.py")
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    assert sweep.parse_variant("h=distill.bc_target=student,distill.stage_weights=8,1,8,1,1,6") == (
+        "h", ["distill.bc_target=student", "distill.stage_weights=8,1,8,1,1,6"])  # fmt: skip
+    assert sweep.parse_variant("base=") == ("base", [])
+    with pytest.raises(SystemExit, match="not section.field=value"):
+        sweep.parse_variant("x=foo=1")
