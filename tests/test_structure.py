@@ -173,3 +173,20 @@ def test_only_the_taped_kernels_compile_a_backward_pass():
             assert backward == taped, f"{module.__name__}.{name}: enable_backward is {backward}"
             seen.add((module.__name__, name))
     assert {(m, k) for m, ks in TAPED_KERNELS.items() for k in ks} <= seen
+
+
+def test_the_runner_walks_the_phases_without_branching_on_them():
+    # each phase's work lives in train/phases.py behind one set of verbs; the loop stays short
+    from nonprehensile.train.distill import PHASES
+
+    tree = ast.parse(MODULES["nonprehensile.train.runner"].read_text())
+    branches = [
+        node.lineno
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Compare)
+        and all(isinstance(op, ast.Eq | ast.NotEq) for op in node.ops)
+        and any(isinstance(c, ast.Constant) and c.value in PHASES for c in [node.left, *node.comparators])
+    ]
+    assert not branches, f"runner.py compares a phase by name at lines {branches}"
+    learn = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "learn")
+    assert learn.end_lineno - learn.lineno + 1 < 60

@@ -34,6 +34,7 @@ from nonprehensile.ppo import PPO
 from nonprehensile.train.checkpoint import portable, rng_state, save_atomic, set_rng_state
 from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, IterationClock, LiveView
+from nonprehensile.train.phases import CriticWarmup, Distill, Learn
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
 from nonprehensile.vec_env import VecEnv
@@ -101,6 +102,8 @@ class Runner:
         self.critic_fitted_at: int | None = None
         """The iteration the critic's warm-up ended at by its fit (``distill.critic_warmup_ev``), else None."""
         self.distiller = None
+        self._phases = {p.name: p(self) for p in (Distill, CriticWarmup, Learn)}
+        """The phases ``phase`` schedules, by name (``train/phases.py``)."""
         if teacher is not None:
             self.distiller = Distiller(self.distill_cfg, make_teacher(teacher, env), self.algo.policy.actor,
                                        env.num_envs, self.device)  # fmt: skip
@@ -131,12 +134,11 @@ class Runner:
         timeout = self.env_config.termination.time_out_steps if self.env_config is not None else 0
         return math.ceil(timeout / self.ppo_cfg.steps_per_env)
 
-    def _after_update(self, it: int, phase: str, losses: dict) -> None:
-        """The phase in the logged losses; a warm-up iteration whose fit reaches ``distill.critic_warmup_ev`` past
-        the horizon ends the warm-up (the explained variance averaged over the ranks: every rank switches at once)."""
-        losses["train/phase"] = float(PHASES.index(phase))
+    def _end_warmup_on_fit(self, it: int, losses: dict) -> None:
+        """A warm-up iteration whose fit reaches ``distill.critic_warmup_ev`` past the horizon ends the warm-up (the
+        explained variance averaged over the ranks: every rank switches at once)."""
         cfg = self.distill_cfg
-        if phase != "critic" or cfg.critic_warmup_ev <= 0.0 or it + 1 - cfg.iterations < self.warmup_horizon():
+        if cfg.critic_warmup_ev <= 0.0 or it + 1 - cfg.iterations < self.warmup_horizon():
             return
         ev = losses.get("loss/explained_variance", float("nan"))
         evs = [e for e in self.dist.all_gather(ev) if math.isfinite(e)] if self.dist.enabled else [ev]
@@ -218,7 +220,7 @@ class Runner:
             if int(state["iteration"]) == self.iteration:
                 self.distiller.load_buffer(state)
                 return
-        if self.phase(self.iteration) == "distill":
+        if self.iteration < self.distill_cfg.iterations:  # still distilling
             self.console.print(
                 f"warning: no distillation buffer of iteration {self.iteration} beside the checkpoint; it is refilled "
                 "from the student's own rollouts, and the run is not the one it continues (docs/results.md, "
@@ -265,28 +267,6 @@ class Runner:
         if restore_rng:
             set_rng_state(ckpt["rng"])
 
-    def _rollout(self, obs: torch.Tensor, it: int, phase: str, bc: float, episode: EpisodeStats) -> torch.Tensor:
-        """One rollout of ``steps_per_env`` steps from ``obs``: the student (and the teacher's share) acting while
-        distilling, else the policy, recorded with its returns and, while ``bc`` > 0, the teacher's labels; the
-        observation it ends on."""
-        env, algo = self.env, self.algo
-        algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
-        with torch.inference_mode():
-            for step in range(self.ppo_cfg.steps_per_env):
-                if phase == "distill":
-                    obs, reward, done, time_out, info = env.step(self.distiller.act(obs, it))
-                    episode.step(reward, done, info)
-                    continue
-                if bc > 0.0:  # the label of the observation the policy acts on
-                    algo.storage.teacher_actions[step].copy_(self._bc_label(obs))
-                actions = algo.act(obs, self._critic_obs())
-                obs, reward, done, time_out, info = env.step(actions)
-                algo.record(reward, done, time_out, info.get("final_critic_obs" if algo.privileged else "final_obs"))
-                episode.step(algo.storage.rewards[step], done, info)
-            if phase != "distill":
-                algo.compute_returns(obs, self._critic_obs())
-        return obs
-
     def _bc_label(self, obs: torch.Tensor) -> torch.Tensor:
         """The behaviour-cloning term's label of ``obs``: the teacher's, or the frozen student's
         (``distill.bc_target``), taken at the term's first step (a resume restores it)."""
@@ -304,13 +284,6 @@ class Runner:
     def _critic_obs(self) -> torch.Tensor | None:
         """The env's critic observation of the state ``obs`` shows, where the critic reads it."""
         return self.env.critic_obs if self.algo.privileged else None
-
-    def _time(self, clock: IterationClock, it: int, phase: str, rollout_s: float, update_s: float) -> None:
-        if phase == "distill" and self.distiller.fits_at(it):
-            clock.add("distill", rollout_s)
-            clock.add("fit", update_s)
-        else:
-            clock.add(phase, rollout_s + update_s)
 
     def _eta(self, clock: IterationClock) -> float:
         """Seconds to the target: the iterations of each phase left, and the distillation's fits, at their times."""
@@ -330,6 +303,57 @@ class Runner:
                 fit_estimate = self.distiller.fit_seconds()
         return clock.eta(left, fit_estimate)
 
+    def _iterate(self, it: int, obs: torch.Tensor, episode: EpisodeStats, counters: EnvCounters,
+                 clock: IterationClock, total_envs: int) -> tuple[torch.Tensor, dict]:  # fmt: skip
+        """Iteration ``it`` of the phase the schedule gives it (entered where the one before differs): its rollout
+        from ``obs``, its update, its count; (the observation it ends on, this rank's statistics)."""
+        env, steps = self.env, self.ppo_cfg.steps_per_env
+        t0 = time.perf_counter()
+        phase, previous = self._phases[self.phase(it)], self._phases[self.phase(it - 1)]
+        if phase is not previous:
+            phase.enter(previous)
+        self.algo.storage.step = 0  # a rollout cut short by Ctrl-C must not leave the next one offset
+        with torch.inference_mode():
+            obs = phase.rollout(obs, it, episode)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)  # once per iteration, for honest timings
+        t1 = time.perf_counter()
+        with defer_sigint():  # an interrupt here saves after the update and its count
+            losses = {**phase.update(it), "train/phase": float(PHASES.index(phase.name))}
+            self.iteration = it + 1
+            self.env_steps += steps * total_envs
+        t2 = time.perf_counter()
+        phase.time(clock, it, t1 - t0, t2 - t1)
+        return obs, {
+            **episode.read(),
+            **counters.read(),
+            **losses,
+            "perf/steps_per_s": steps * env.num_envs / max(t2 - t0, 1e-9),
+            "perf/collection_s": t1 - t0,
+            "perf/learn_s": t2 - t1,
+            "perf/eta_s": self._eta(clock),
+            "perf/env_steps": float(self.env_steps),
+        }
+
+    def _report(self, it: int, stats: dict, stop: list, writer, display) -> tuple[dict, int | None]:
+        """The iteration's statistics merged over the ranks, to TensorBoard and the live view; (them, the stop
+        signal any rank received, else None)."""
+        stop_signal = None
+        if self.dist.enabled:
+            gathered = self.dist.all_gather((stats, stop[0]))
+            stats = merge_rank_stats([s for s, _ in gathered])
+            signums = [flag for _, flag in gathered if flag]
+            if signums:
+                stop_signal = stop_signal_of(interrupt_for(signums))
+        if writer is not None:
+            for key, value in stats.items():
+                if math.isfinite(value):
+                    writer.add_scalar(key, value, it)
+        stats.update(iteration=self.iteration, target_iterations=self.target_iterations)
+        if display is not None:
+            display.show(stats, final=self.iteration == self.target_iterations)
+        return stats, stop_signal
+
     def learn(self, num_iterations: int | None = None) -> TrainResult:
         """Train until ``num_iterations`` iterations are completed in total (default: the config's, or the
         resumed checkpoint's target). Ctrl-C or SIGTERM writes a checkpoint and returns with
@@ -339,8 +363,8 @@ class Runner:
         if num_iterations is not None:
             self.target_iterations = num_iterations
         start = self.iteration
-        env, algo, steps, dist = self.env, self.algo, self.ppo_cfg.steps_per_env, self.dist
-        dist.broadcast_module_(algo.policy)  # a no-op after a resume (every rank loaded the same checkpoint)
+        env, dist = self.env, self.dist
+        dist.broadcast_module_(self.algo.policy)  # a no-op after a resume (every rank loaded the same checkpoint)
         total_envs = sum(dist.all_gather(env.num_envs))
         writer = None
         if dist.is_main:
@@ -358,51 +382,9 @@ class Runner:
             ):
                 obs = env.reset()
                 for it in range(start, self.target_iterations):
-                    t0 = time.perf_counter()
-                    phase, bc = self.phase(it), self.bc_coef(it)
-                    if phase != "distill" and self.phase(it - 1) == "distill":
-                        algo.policy.start_std_(self.distill_cfg.ppo_init_std)  # PPO from the student, narrow
-                    if phase == "ppo" and self.phase(it - 1) != "ppo":  # only a teacher run has phases before PPO
-                        algo.set_learning_rate(self.distill_cfg.ppo_learning_rate)  # the actor's first steps, small
-                    obs = self._rollout(obs, it, phase, bc, episode)
-                    if self.device.type == "cuda":
-                        torch.cuda.synchronize(self.device)  # once per iteration, for honest timings
-                    t1 = time.perf_counter()
-                    with defer_sigint():  # an interrupt here saves after the update and its count
-                        if phase == "distill":
-                            losses = self.distiller.update(it, dist)
-                        else:
-                            weights = self.distiller.stage_weights if self.distiller is not None else None
-                            losses = algo.update(it, value_only=phase == "critic", bc_coef=bc, bc_stage_weights=weights)
-                        self._after_update(it, phase, losses)
-                        self.iteration = it + 1
-                        self.env_steps += steps * total_envs
-                    t2 = time.perf_counter()
-                    self._time(clock, it, phase, t1 - t0, t2 - t1)
-                    stats = {
-                        **episode.read(),
-                        **counters.read(),
-                        **losses,
-                        "perf/steps_per_s": steps * env.num_envs / max(t2 - t0, 1e-9),
-                        "perf/collection_s": t1 - t0,
-                        "perf/learn_s": t2 - t1,
-                        "perf/eta_s": self._eta(clock),
-                        "perf/env_steps": float(self.env_steps),
-                    }
-                    if dist.enabled:
-                        gathered = dist.all_gather((stats, stop[0]))
-                        stats = merge_rank_stats([s for s, _ in gathered])
-                        signums = [flag for _, flag in gathered if flag]
-                        interrupted = bool(signums)
-                        if interrupted:
-                            stop_signal = stop_signal_of(interrupt_for(signums))
-                    if writer is not None:
-                        for key, value in stats.items():
-                            if math.isfinite(value):
-                                writer.add_scalar(key, value, it)
-                    stats.update(iteration=self.iteration, target_iterations=self.target_iterations)
-                    if display is not None:
-                        display.show(stats, final=self.iteration == self.target_iterations)
+                    obs, stats = self._iterate(it, obs, episode, counters, clock, total_envs)
+                    stats, stop_signal = self._report(it, stats, stop, writer, display)
+                    interrupted = stop_signal is not None
                     if (
                         interrupted
                         or self.iteration % self.cfg.save_interval == 0
@@ -418,13 +400,9 @@ class Runner:
             if writer is not None:
                 writer.close()
         if interrupted:
-            self.console.print(
-                f"interrupted at iteration {self.iteration}; checkpoint {last_saved}; "
-                f"resume with: nonprehensile train --resume {self.run_dir}",
-                highlight=False,
-                soft_wrap=True,
-            )
-        if last_saved is None:  # nothing to do (already at the target)
-            last_saved = self.save()
+            self.console.print(f"interrupted at iteration {self.iteration}; checkpoint {last_saved}; resume "
+                               f"with: nonprehensile train --resume {self.run_dir}", highlight=False,
+                               soft_wrap=True)  # fmt: skip
+        last_saved = last_saved or self.save()  # nothing to do (already at the target): a checkpoint all the same
         return TrainResult(run_dir=self.run_dir, checkpoint=last_saved, iteration=self.iteration,
                            interrupted=interrupted, stats=stats, stop_signal=stop_signal)  # fmt: skip
