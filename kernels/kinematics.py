@@ -264,3 +264,52 @@ def plan_catches(
     start = q_home
     start[0] = wp.atan2(hit[1], hit[0])
     q_goal_out[i] = solve_pose(chain, hit, normal, start, start, iterations, limit_fraction, damping, max_step)
+
+
+@wp.kernel(enable_backward=False)
+def track_tray(
+    # In:
+    chain: Chain,
+    q: wp.array(dtype=vec7),
+    tray_ref: wp.array(dtype=wp.vec3),
+    normal: wp.array(dtype=wp.vec3),
+    v_ref: wp.array(dtype=wp.vec3),
+    position_gain: float,
+    tilt_gain: float,
+    damping: float,
+    top: vec7,
+    posture: int,
+    posture_to: vec7,
+    posture_gain: float,
+    # Out:
+    action_out: wp.array(dtype=vec7),
+):
+    """Row i: the scripted expert's tracking law. The tray frame's twist towards ``tray_ref[i]`` with the
+    feed-forward ``v_ref[i]`` (gain ``position_gain``) and its normal towards ``normal[i]`` (``tilt_gain``), through
+    the damped pseudo-inverse of the 5-row tray Jacobian, Jᵀ(JJᵀ + λI)⁻¹, as joint velocities over the law's top
+    speeds. With ``posture``, plus the null-space pull (I − J⁺J)·``posture_gain``·(``posture_to`` − q), every joint
+    scaled down together where one would exceed 1; without, each clamped to [−1, 1]. In PyTorch this was 36
+    operations a call, three calls a step."""
+    i = wp.tid()
+    qi = q[i]
+    jac, err = tray_jacobian(chain, qi, normal[i], tray_ref[i])
+    v = v_ref[i]
+    twist = vec5(position_gain * err[0] + v[0], position_gain * err[1] + v[1], position_gain * err[2] + v[2],
+                 tilt_gain * err[3], tilt_gain * err[4])  # fmt: skip
+    a = jac * wp.transpose(jac)
+    for k in range(5):
+        a[k, k] = a[k, k] + damping
+    qd = wp.transpose(jac) * _solve_spd5(a, twist)
+    out = vec7()
+    if posture == 0:
+        for j in range(NUM_JOINTS):
+            out[j] = wp.clamp(qd[j] / top[j], -1.0, 1.0)
+        action_out[i] = out
+        return
+    pull = posture_gain * (posture_to - qi)
+    qd = qd + pull - wp.transpose(jac) * _solve_spd5(a, jac * pull)
+    biggest = float(1.0)  # noqa: UP018 (Warp: a loop may change only a variable made by a constructor)
+    for j in range(NUM_JOINTS):
+        out[j] = qd[j] / top[j]
+        biggest = wp.max(biggest, wp.abs(out[j]))
+    action_out[i] = out / biggest

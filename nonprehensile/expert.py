@@ -39,7 +39,7 @@ import warp as wp
 
 from nonprehensile.config import ConfigError
 from nonprehensile.kinematics import ArmKinematics
-from nonprehensile.layout import NUM_JOINTS, Stage
+from nonprehensile.layout import Stage
 
 FLIGHT_STEPS = 400
 """Control steps of the known flight searched for the intercept (1.6 s)."""
@@ -167,6 +167,7 @@ class Expert:
         self.radius = env.cfg.task.ball_radius
         self.home_tray = self.arm.forward(self.home[None])[2][0]
         self._home_q = tuple(float(x) for x in self.home.cpu())  # once, at the start: kernel arguments
+        self._top = tuple(float(x) for x in self.top.cpu())
         self._catch_aim = tuple(float(x) for x in (self.home_tray.cpu() + torch.tensor([0.0, 0.0, self.radius])))
         """Where the catch plan aims the ball's centre: on the tray at home."""
         t = wp.to_torch
@@ -184,6 +185,7 @@ class Expert:
         hover point)."""
         ref = env.release
         self.windup_q = np.asarray(ref.windup_q, dtype=np.float32)
+        self._windup_q = tuple(float(x) for x in self.windup_q)
         self.windup = torch.tensor(self.windup_q, device=dev)
         self.push_action = torch.tensor(ref.push_action, device=dev, dtype=torch.float32)
         self.push_steps = int(ref.push_steps)
@@ -292,7 +294,7 @@ class Expert:
         windup_tray = self.windup_tray.expand_as(tray)
         ball_ref = windup_tray + torch.tensor([0.0, 0.0, self.radius], device=self.device)
         hold_normal = self._tilt(ball_ref, torch.zeros_like(tray), v.ball_pos, v.ball_vel)
-        hold = self._track(q, windup_tray, hold_normal, torch.zeros_like(tray), posture_to=self.windup,
+        hold = self._track(q, windup_tray, hold_normal, torch.zeros_like(tray), posture_to=self._windup_q,
                            posture_gain=cfg.carry_posture_gain)  # fmt: skip
         carry = torch.where(((self.phase == SETTLE) | (self.phase == PUSH))[:, None], hold, carry)
 
@@ -394,28 +396,14 @@ class Expert:
         return self._track(q, tray_ref, normal, v_ref)
 
     def _track(self, q: torch.Tensor, tray_ref: torch.Tensor, normal: torch.Tensor, v_ref: torch.Tensor,
-               gain: float | None = None, posture: bool = True, posture_to: torch.Tensor | None = None,
+               gain: float | None = None, posture: bool = True, posture_to: tuple[float, ...] | None = None,
                posture_gain: float | None = None) -> torch.Tensor:  # fmt: skip
         """The action that moves the tray frame towards ``tray_ref`` (N, 3), with the feed-forward velocity ``v_ref``
-        (N, 3), and its normal towards ``normal`` (N, 3):
-        joint velocities by a damped pseudo-inverse of the 5-row tray Jacobian plus a null-space pull to the home
-        pose, divided by the law's top joint speed and scaled down together where one would exceed 1."""
+        (N, 3), and its normal towards ``normal`` (N, 3): joint velocities by a damped pseudo-inverse of the 5-row
+        tray Jacobian plus a null-space pull to the home pose (or ``posture_to``), divided by the law's top joint
+        speed and scaled down together where one would exceed 1 (``ArmKinematics.track``: one launch)."""
         cfg = self.cfg
-        jp, jr, pos, rot = self.arm.jacobian(q)
-        frame = rot[:, :, :2].transpose(1, 2)
-        omega = (gain or cfg.tilt_gain) * torch.cross(rot[:, :, 2], normal, dim=-1)
-        twist = torch.cat(
-            ((gain or cfg.position_gain) * (tray_ref - pos) + v_ref, (frame @ omega[:, :, None])[:, :, 0]), dim=1
-        )
-        jac = torch.cat((jp, frame @ jr), dim=1)
-        eye5 = torch.eye(5, device=self.device)
-        pinv = jac.transpose(1, 2) @ torch.linalg.inv(jac @ jac.transpose(1, 2) + cfg.damping * eye5)
-        qd = (pinv @ twist[:, :, None])[:, :, 0]
-        action = qd / self.top
-        if not posture:
-            return action.clamp(-1.0, 1.0)
-        null = torch.eye(NUM_JOINTS, device=self.device) - pinv @ jac
-        pull = (posture_gain or cfg.posture_gain) * ((self.home if posture_to is None else posture_to) - q)
-        qd = qd + (null @ pull[:, :, None])[:, :, 0]
-        action = qd / self.top
-        return action / action.abs().amax(dim=1, keepdim=True).clamp(min=1.0)
+        return self.arm.track(q, tray_ref, normal, v_ref, position_gain=gain or cfg.position_gain,
+                              tilt_gain=gain or cfg.tilt_gain, damping=cfg.damping, top=self._top,
+                              posture_to=(posture_to or self._home_q) if posture else None,
+                              posture_gain=posture_gain or cfg.posture_gain)  # fmt: skip

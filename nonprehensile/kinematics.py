@@ -171,6 +171,26 @@ class ArmKinematics:
                 IK_MAX_STEP], outputs=[wp.from_torch(out, dtype=kinematics_k.vec7)],
                 **self._launch_args())  # fmt: skip
 
+    def track(
+        self, q: torch.Tensor, tray_ref: torch.Tensor, normal: torch.Tensor, v_ref: torch.Tensor, *,
+        position_gain: float, tilt_gain: float, damping: float, top: tuple[float, ...],
+        posture_to: tuple[float, ...] | None, posture_gain: float = 0.0,
+    ) -> torch.Tensor:  # fmt: skip
+        """The scripted expert's tracking law (``kernels/kinematics.py:track_tray``) as actions (N, 7): the tray
+        frame towards ``tray_ref`` (N, 3) with the feed-forward ``v_ref`` (N, 3), its normal towards ``normal`` (N,
+        3), joint velocities over the top speeds ``top`` (7, host); with ``posture_to`` (7, host) a null-space pull
+        there, scaled together, else clamped each."""
+        n = q.shape[0]
+        action = torch.empty(n, NUM_JOINTS, device=self.device, dtype=torch.float32)
+        if n:
+            pull_to = posture_to if posture_to is not None else (0.0,) * NUM_JOINTS
+            wp.launch(kinematics_k.track_tray, dim=n, inputs=[
+                self.chain, self._wp(q, kinematics_k.vec7), self._wp(tray_ref, wp.vec3), self._wp(normal, wp.vec3),
+                self._wp(v_ref, wp.vec3), position_gain, tilt_gain, damping, kinematics_k.vec7(*top),
+                int(posture_to is not None), kinematics_k.vec7(*pull_to), posture_gain],
+                outputs=[wp.from_torch(action, dtype=kinematics_k.vec7)], **self._launch_args())  # fmt: skip
+        return action
+
     def _all_rows(self, n: int) -> wp.array:
         return wp.from_torch(torch.ones(n, dtype=torch.bool, device=self.device), dtype=wp.bool)
 

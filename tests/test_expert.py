@@ -81,6 +81,39 @@ def test_masked_plans_change_only_their_rows_in_one_launch(device):
     torch.testing.assert_close(goal[rows], arm.solve_tray_pose(hit, normal, start), rtol=0, atol=1e-4)
 
 
+@pytest.mark.parametrize("posture", [True, False])
+def test_the_tracking_law_in_one_launch_is_the_pytorch_law(device, posture):
+    arm = ArmKinematics(IIWA7, device=device)
+    rng = np.random.default_rng(3)
+    n = 32
+    f32 = {"dtype": torch.float32, "device": device}
+    q = torch.tensor(np.asarray(IIWA7.home) + rng.uniform(-0.4, 0.4, (n, 7)), **f32)
+    tray_ref = arm.forward(q)[2] + torch.tensor(rng.uniform(-0.05, 0.05, (n, 3)), **f32)
+    normal = torch.tensor(rng.normal((0, 0, 5), 1.0, (n, 3)), **f32)
+    normal = normal / normal.norm(dim=1, keepdim=True)
+    v_ref = torch.tensor(rng.uniform(-0.5, 0.5, (n, 3)), **f32)
+    top = torch.tensor(rng.uniform(1.0, 2.0, 7), **f32)
+    home = torch.tensor(IIWA7.home, **f32)
+    gp, gt, damping, gpost = 8.0, 6.0, 1e-3, 0.5
+    action = arm.track(q, tray_ref, normal, v_ref, position_gain=gp, tilt_gain=gt, damping=damping,
+                       top=tuple(top.tolist()), posture_to=tuple(home.tolist()) if posture else None,
+                       posture_gain=gpost)  # fmt: skip
+    # the law as the expert computed it in PyTorch
+    jp, jr, pos, rot = arm.jacobian(q)
+    frame = rot[:, :, :2].transpose(1, 2)
+    omega = gt * torch.cross(rot[:, :, 2], normal, dim=-1)
+    twist = torch.cat((gp * (tray_ref - pos) + v_ref, (frame @ omega[:, :, None])[:, :, 0]), dim=1)
+    jac = torch.cat((jp, frame @ jr), dim=1)
+    pinv = jac.transpose(1, 2) @ torch.linalg.inv(jac @ jac.transpose(1, 2) + damping * torch.eye(5, **f32))
+    qd = (pinv @ twist[:, :, None])[:, :, 0]
+    if posture:
+        qd = qd + ((torch.eye(7, **f32) - pinv @ jac) @ (gpost * (home - q))[:, :, None])[:, :, 0]
+        want = (qd / top) / (qd / top).abs().amax(dim=1, keepdim=True).clamp(min=1.0)
+    else:
+        want = (qd / top).clamp(-1.0, 1.0)
+    torch.testing.assert_close(action, want, rtol=1e-4, atol=1e-4)
+
+
 def test_batched_ik_reaches_tray_poses():
     arm = ArmKinematics(IIWA7, dtype=torch.float64)
     points = torch.tensor([[0.55, 0.0, 0.9], [0.6, 0.1, 0.85], [0.45, -0.15, 1.0]], dtype=torch.float64)
