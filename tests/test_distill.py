@@ -296,7 +296,7 @@ def test_the_behaviour_cloning_term_can_anchor_on_the_student_without_the_teache
     assert moved and result.stats["loss/behaviour_cloning"] > 0.0
     obs = runner.env.reset()
     with torch.no_grad():
-        torch.testing.assert_close(runner._bc_label(obs), runner.anchor(obs))
+        torch.testing.assert_close(runner.bc_label(obs), runner.anchor(obs))
     again = make(tmp_path / "again", monkeypatch, cfg)
     again.load(result.checkpoint)  # the anchor travels in the checkpoint: a resume pulls towards the same student
     for p, q in zip(again.anchor.parameters(), student, strict=True):

@@ -30,11 +30,11 @@ class Trainer(Protocol):
 
     def bc_coef(self, iteration: int) -> float: ...
 
-    def _bc_label(self, obs: torch.Tensor) -> torch.Tensor: ...
+    def bc_label(self, obs: torch.Tensor) -> torch.Tensor: ...
 
-    def _critic_obs(self) -> torch.Tensor | None: ...
+    def critic_obs(self) -> torch.Tensor | None: ...
 
-    def _end_warmup_on_fit(self, it: int, losses: dict) -> None: ...
+    def end_warmup_on_fit(self, it: int, losses: dict) -> None: ...
 
 
 class Phase:
@@ -87,19 +87,19 @@ class Distill(Phase):
 class _Rollouts(Phase):
     """PPO's rollout: the policy acts and every step is recorded with its returns; while the behaviour-cloning
     weight is above 0, each observation is labelled too (the teacher's label or the frozen student's,
-    ``Runner._bc_label``; labelling in the warm-up as well keeps a scripted teacher's state in step)."""
+    ``Runner.bc_label``; labelling in the warm-up as well keeps a scripted teacher's state in step)."""
 
     def rollout(self, obs: torch.Tensor, it: int, episode: EpisodeStats) -> torch.Tensor:
         r, algo = self.runner, self.runner.algo
         bc = r.bc_coef(it)
         for step in range(r.ppo_cfg.steps_per_env):
             if bc > 0.0:  # the label of the observation the policy acts on
-                algo.storage.teacher_actions[step].copy_(r._bc_label(obs))
-            actions = algo.act(obs, r._critic_obs())
+                algo.storage.teacher_actions[step].copy_(r.bc_label(obs))
+            actions = algo.act(obs, r.critic_obs())
             obs, reward, done, time_out, info = r.env.step(actions)
             algo.record(reward, done, time_out, info.get("final_critic_obs" if algo.privileged else "final_obs"))
             episode.step(algo.storage.rewards[step], done, info)
-        algo.compute_returns(obs, r._critic_obs())
+        algo.compute_returns(obs, r.critic_obs())
         return obs
 
     def _update(self, it: int, value_only: bool) -> dict[str, float]:
@@ -119,7 +119,7 @@ class CriticWarmup(_Rollouts):
 
     def update(self, it: int) -> dict[str, float]:
         losses = self._update(it, value_only=True)
-        self.runner._end_warmup_on_fit(it, losses)
+        self.runner.end_warmup_on_fit(it, losses)
         return losses
 
 

@@ -134,7 +134,7 @@ class Runner:
         timeout = self.env_config.termination.time_out_steps if self.env_config is not None else 0
         return math.ceil(timeout / self.ppo_cfg.steps_per_env)
 
-    def _end_warmup_on_fit(self, it: int, losses: dict) -> None:
+    def end_warmup_on_fit(self, it: int, losses: dict) -> None:
         """A warm-up iteration whose fit reaches ``distill.critic_warmup_ev`` past the horizon ends the warm-up (the
         explained variance averaged over the ranks: every rank switches at once)."""
         cfg = self.distill_cfg
@@ -267,7 +267,7 @@ class Runner:
         if restore_rng:
             set_rng_state(ckpt["rng"])
 
-    def _bc_label(self, obs: torch.Tensor) -> torch.Tensor:
+    def bc_label(self, obs: torch.Tensor) -> torch.Tensor:
         """The behaviour-cloning term's label of ``obs``: the teacher's, or the frozen student's
         (``distill.bc_target``), taken at the term's first step (a resume restores it)."""
         if self.distill_cfg.bc_target == "teacher":
@@ -281,7 +281,7 @@ class Runner:
         actor = copy.deepcopy(self.algo.policy.actor).eval()
         return actor.requires_grad_(False)
 
-    def _critic_obs(self) -> torch.Tensor | None:
+    def critic_obs(self) -> torch.Tensor | None:
         """The env's critic observation of the state ``obs`` shows, where the critic reads it."""
         return self.env.critic_obs if self.algo.privileged else None
 
