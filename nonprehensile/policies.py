@@ -247,15 +247,14 @@ class StudentEnsemble(torch.nn.Module):
     are a function of the observation alone, which the paper's network clones more closely than the expert's, whose
     catch and push depend on what the student cannot observe."""
 
-    def __init__(self, actors: list[torch.nn.Module], sha256: list[str] | None = None):
+    def __init__(self, actors: list[torch.nn.Module]):
         super().__init__()
         self.actors = torch.nn.ModuleList(actors)
-        self.sha256 = list(sha256 or [])
-        """The checkpoint files' hashes, in the run's record: a resume refuses a teacher whose files changed."""
 
     @classmethod
     def from_files(cls, paths: list[str | Path], device) -> StudentEnsemble:
-        return cls([load_policy(p, device) for p in paths], [file_sha256(p) for p in paths])
+        """The students' actors (their files' hashes are the ``Teacher``'s, taken when it was resolved)."""
+        return cls([load_policy(p, device) for p in paths])
 
     @torch.inference_mode()
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
