@@ -274,10 +274,10 @@ class Runner:
             return self.distiller.label(obs)
         if self.anchor is None:
             self.anchor = self._frozen_actor()
-            self.anchor.load_state_dict(self.algo.policy.actor.state_dict())
         return self.anchor(obs)
 
     def _frozen_actor(self) -> torch.nn.Module:
+        """A copy of the actor as it is now, its weights frozen."""
         actor = copy.deepcopy(self.algo.policy.actor).eval()
         return actor.requires_grad_(False)
 
