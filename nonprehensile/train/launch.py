@@ -454,7 +454,7 @@ def _run_folder(ckpt_path: Path | None, run_name: str | None, log_root: Path) ->
     """(the run folder, whether this run makes it). Resuming a run's own checkpoint continues in its folder;
     otherwise a new folder that must not exist yet."""
     if ckpt_path is not None and run_name is None and ckpt_path.parent.name == "checkpoints":
-        run_dir = ckpt_path.parent.parent
+        run_dir = _run_folder_of(ckpt_path)
         check_folder_writable(run_dir, "--resume")
         return run_dir, False
     run_dir = log_root / (run_name or datetime.now().strftime("%Y-%m-%d_%H-%M-%S"))
