@@ -32,7 +32,7 @@ def record(out: str, steps: int = 400, worlds: int = 16) -> None:
     for k in range(steps):
         a = 0.3 * np.sin(0.05 * k + phase) + 0.2 * rng.normal(size=(worlds, 7))
         obs, reward, done, _, info = env.step(torch.as_tensor(a, dtype=torch.float32))
-        for key, value in (("obs", obs), ("reward", reward), ("done", done), ("stage", env.stage_t),
+        for key, value in (("obs", obs), ("reward", reward), ("done", done), ("stage", env.views.stage),
                            ("terms", info["reward_terms"])):  # fmt: skip
             rec[key].append(value.clone().numpy())
     counters = {f"c_{k}": v.numpy() for k, v in env.episode_counters().items()}

@@ -16,7 +16,6 @@ import warp as wp
 
 from nonprehensile.layout import NUM_JOINTS
 
-from .observations import advance_noise_counter
 from .world import WorldLayout
 
 mat73 = wp.types.matrix(shape=(7, 3), dtype=wp.float32)
@@ -206,14 +205,3 @@ def prepare_actions(
     action[worldid, j] = wp.clamp(a, -1.0, 1.0)
     if j == 0:
         episode_step[worldid] = episode_step[worldid] + 1
-
-
-def launch_prepare_actions(
-    actions_in: wp.array, noise_std: float, seed: int, noise_counter: wp.array, action: wp.array,
-    episode_step: wp.array, prev_action: wp.array,
-) -> None:  # fmt: skip
-    """``prepare_actions`` on every (world, joint), then the action noise's counter moves on (where noise is on)."""
-    wp.launch(prepare_actions, dim=action.shape, inputs=[actions_in, noise_std, seed, noise_counter],
-              outputs=[action, episode_step, prev_action])  # fmt: skip
-    if noise_std > 0.0:
-        wp.launch(advance_noise_counter, dim=1, inputs=[noise_counter])

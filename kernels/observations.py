@@ -35,17 +35,15 @@ import warp as wp
 from nonprehensile.config import ObservationConfig
 from nonprehensile.layout import CRITIC_OBS, CRITIC_OBS_DIM, CRITIC_OBS_SCALE, OBS, OBS_DIM, OBS_SCALE
 
-from .randomize import ResetDraws
 from .stages import (
     NUM_STAGES,
     STAGE_HOVER,
     STAGE_HOVER_AT_TARGET,
     STAGE_MOVE_TO_TARGET,
     STAGE_THROW_BACK,
-    StageState,
 )
 from .task_math import TaskParams
-from .world import JOINTS, WorldKinematics
+from .world import JOINTS
 
 O_PREV_ACTION = wp.constant(OBS["prev_action"].start)
 O_JOINT_POS = wp.constant(OBS["joint_pos"].start)
@@ -258,51 +256,3 @@ def advance_noise_counter(
 ):
     """One thread: move a noise stream (observations or actions) on by one step."""
     counter[0] = counter[0] + 1
-
-
-# --- the launchers -----------------------------------------------------------------------------------------
-
-
-def launch_observations(
-    params: TaskParams,
-    last_action: wp.array,
-    kin: WorldKinematics,
-    q_limit: wp.array,
-    draws: ResetDraws,
-    state: StageState,
-    obs: wp.array,
-    noise_std: wp.array | None = None,
-    noise_counter: wp.array | None = None,
-) -> None:
-    """``compute_observations`` into ``obs`` (N, 52), then, where ``noise_std`` is given, the observation noise
-    and the advance of its counter. Of ``draws``: target and v_req."""
-    n = obs.shape[0]
-    wp.launch(
-        compute_observations,
-        dim=n,
-        inputs=[params, last_action, kin.arm_q, kin.arm_qd, q_limit, *kin.task_inputs(), draws.target, draws.v_req,
-                state.hover_point, state.stage],
-        outputs=[obs],
-    )  # fmt: skip
-    if noise_std is not None:
-        wp.launch(add_observation_noise, dim=n, inputs=[params, noise_std, state.stage, noise_counter],
-                  outputs=[obs])  # fmt: skip
-        wp.launch(advance_noise_counter, dim=1, inputs=[noise_counter])
-
-
-def launch_critic_observations(
-    params: TaskParams,
-    obs: wp.array,
-    kin: WorldKinematics,
-    state: StageState,
-    episode_step: wp.array,
-    critic_obs: wp.array,
-) -> None:
-    """``compute_critic_observations`` into ``critic_obs`` (N, 67) from the policy's ``obs`` (N, 52), written first."""
-    wp.launch(
-        compute_critic_observations,
-        dim=critic_obs.shape[0],
-        inputs=[params, obs, *kin.task_inputs(), state.stage, state.hold_steps, state.frontier, state.frontier_steps,
-                episode_step],
-        outputs=[critic_obs],
-    )  # fmt: skip

@@ -17,10 +17,10 @@ import warp as wp
 
 from nonprehensile.layout import NUM_JOINTS
 
-from .randomize import ResetDraws, ResetParams, draw_target
-from .stages import STAGE_HOVER_AT_TARGET, StageEvents, StageState
+from .randomize import ResetParams, draw_target
+from .stages import STAGE_HOVER_AT_TARGET
 from .task_math import tray_normal
-from .terminations import NUM_END_COUNTS, EpisodeEnds
+from .terminations import NUM_END_COUNTS
 from .world import WorldLayout, set_ball_state
 
 if TYPE_CHECKING:
@@ -189,7 +189,7 @@ def place_mid_task_starts(
         target_out[worldid] = draw_target(reset_params, rng, p)
 
 
-# --- the episode counters and the launchers ----------------------------------------------------------------
+# --- the episode counters and what the resets write (the launchers: kernels/task.py) ----------------------------------
 
 
 @dataclass
@@ -231,33 +231,6 @@ class EpisodeCounters:
                    solver_peak=ints(2))  # fmt: skip
 
 
-def launch_count_episode_ends(
-    ends: EpisodeEnds, state: StageState, events: StageEvents, counters: EpisodeCounters
-) -> None:
-    wp.launch(
-        count_episode_ends,
-        dim=ends.done.shape[0],
-        inputs=[
-            ends.done,
-            state.completed_mask,
-            events.throw_result,
-            events.throw_landing,
-            events.throw_distance,
-            events.throw_short,
-            counters.reached.shape[0],
-        ],
-        outputs=[
-            counters.reached,
-            counters.throw_distance_sum,
-            counters.throw_count,
-            counters.last_threw,
-            counters.last_throw_landing,
-            counters.last_throw_distance,
-            counters.last_throw_short,
-        ],
-    )
-
-
 @dataclass
 class NominalBall:
     """The ball's MuJoCo constants before the mass draw (the reset scales them with it)."""
@@ -286,36 +259,3 @@ class ResetScene(Protocol):
     ball_mass: wp.array
     gravity: wp.array
     """(N,) vec3."""
-
-
-def launch_apply_world_resets(
-    flags: wp.array, draws: ResetDraws, ball: NominalBall, scene: ResetScene, prev_action: wp.array,
-    episode_step: wp.array, world_mask: wp.array,
-) -> None:  # fmt: skip
-    """``apply_world_resets`` for the worlds whose flag is set: the drawn state into the scene's Newton state and
-    per-world buffers and into MuJoCo Warp's model."""
-    d, s, mjw = draws, scene.state_0, scene.solver.mjw_model
-    wp.launch(
-        apply_world_resets,
-        dim=flags.shape[0],
-        inputs=[flags, d.joint_q0, d.launch_point, d.ball_vel, d.restitution, d.friction, d.ball_mass_scale,
-                d.gravity, ball.mass, ball.inertia, ball.invweight, scene.layout, ball.mjc_body],
-        outputs=[s.joint_q, s.joint_qd, scene.joint_target, scene.action, prev_action, episode_step,
-                 scene.restitution, scene.friction, scene.ball_mass, scene.gravity, world_mask, mjw.opt.gravity,
-                 mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
-    )  # fmt: skip
-
-
-def launch_place_mid_task_starts(
-    flags: wp.array, share: float, seed: int, reset_count: wp.array, params: ResetParams, start_choices: wp.array,
-    scene: ResetScene, ball_radius: float, start_stage: wp.array, draws: ResetDraws,
-) -> None:  # fmt: skip
-    """``place_mid_task_starts`` after forward kinematics of the reset pose; ``reset_count`` and ``params``: the
-    reset sampler's (``throws.ResetSampler``), whose draws of this reset it repeats."""
-    s = scene.state_0
-    wp.launch(
-        place_mid_task_starts,
-        dim=flags.shape[0],
-        inputs=[flags, share, seed, reset_count, start_choices, scene.layout, s.body_q, ball_radius, params],
-        outputs=[start_stage, s.joint_q, s.joint_qd, draws.target],
-    )  # fmt: skip

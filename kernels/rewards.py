@@ -72,11 +72,10 @@ import warp as wp
 from nonprehensile.config import ConfigError, RewardConfig
 from nonprehensile.layout import NUM_STAGES
 
-from .randomize import ResetDraws
-from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET, StageEvents, StageState
+from .stages import STAGE_HOVER, STAGE_HOVER_AT_TARGET
 from .task_math import TaskParams, tray_normal
-from .terminations import CAUSE_NON_FINITE, CAUSE_STAGE_TIMEOUT, EpisodeEnds
-from .world import JOINTS, NUM_JOINTS, WorldKinematics
+from .terminations import CAUSE_NON_FINITE, CAUSE_STAGE_TIMEOUT
+from .world import JOINTS, NUM_JOINTS
 
 # The stage × term weight table, the only place reward weights are typed (paper Table V, as amended by
 # docs/results.md, "Progress must pay"). Rows are the terms in the kernel's order (the columns of reward_terms_out); the
@@ -436,7 +435,7 @@ def update_joint_history(
         qdd_prev_out[worldid, j] = qdd[worldid, j]
 
 
-# --- per-world buffers and the launchers -------------------------------------------------------------------
+# --- per-world buffers (the launchers: kernels/task.py) ---------------------------------------------------------------
 
 
 @dataclass
@@ -467,49 +466,3 @@ class RewardBuffers:
         n, j = num_worlds, NUM_JOINTS
         return cls(reward_terms=f32(n, NUM_TERMS), reward=f32(n), phi=f32(n), phi_next=f32(n), qd_prev=f32(n, j),
                    qdd_prev=f32(n, j), qdd=f32(n, j))  # fmt: skip
-
-
-def launch_compute_rewards(
-    params: TaskParams,
-    weights: wp.array,
-    kin: WorldKinematics,
-    q_limit: wp.array,
-    qd_limit: wp.array,
-    action: wp.array,
-    prev_action: wp.array,
-    draws: ResetDraws,
-    state: StageState,
-    events: StageEvents,
-    ends: EpisodeEnds,
-    buf: RewardBuffers,
-) -> None:
-    """``compute_rewards`` on every world; of ``draws``: target and v_req."""
-    wp.launch(
-        compute_rewards,
-        dim=buf.reward.shape[0],
-        inputs=[params, weights, kin.arm_q, kin.arm_qd, buf.qd_prev, buf.qdd_prev, q_limit, qd_limit, action,
-                prev_action, *kin.task_inputs(), draws.target, draws.v_req, state.stage, state.hold_steps,
-                state.frontier, events.stage_prev, events.completed, events.first_completion, events.reverted,
-                ends.terminated, ends.success, ends.cause, buf.phi],
-        outputs=[buf.reward_terms, buf.reward, buf.phi_next, buf.qdd],
-    )  # fmt: skip
-
-
-def launch_update_potentials(
-    params: TaskParams, weights: wp.array, reset: wp.array, kin: WorldKinematics, draws: ResetDraws,
-    state: StageState, buf: RewardBuffers,
-) -> None:  # fmt: skip
-    """``update_potentials``: Φ(s) of the next step, recomputed for the worlds just reset."""
-    wp.launch(
-        update_potentials,
-        dim=buf.phi.shape[0],
-        inputs=[params, weights, reset, buf.phi_next, *kin.task_inputs(), draws.target, draws.v_req, state.stage,
-                state.hold_steps],
-        outputs=[buf.phi],
-    )  # fmt: skip
-
-
-def launch_update_joint_history(kin: WorldKinematics, reset: wp.array, buf: RewardBuffers) -> None:
-    """``update_joint_history``, one thread per (world, joint)."""
-    wp.launch(update_joint_history, dim=buf.qd_prev.shape, inputs=[kin.arm_qd, buf.qdd, reset],
-              outputs=[buf.qd_prev, buf.qdd_prev])  # fmt: skip

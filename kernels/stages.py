@@ -63,7 +63,6 @@ import warp as wp
 
 from nonprehensile.layout import Stage, ThrowResult
 
-from .randomize import ResetDraws
 from .task_math import (
     TaskParams,
     ball_in_contact,
@@ -74,7 +73,6 @@ from .task_math import (
     tray_normal,
     world_gravity,
 )
-from .world import WorldKinematics
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
@@ -272,7 +270,7 @@ def reset_stages(
     throw_short_out[worldid] = 0.0
 
 
-# --- per-world state and the launchers ---------------------------------------------------------------------
+# --- per-world state (the launchers: kernels/task.py) -----------------------------------------------------------------
 
 
 def _ints(n: int, device, value: int = 0) -> wp.array:
@@ -322,35 +320,3 @@ class StageEvents:
                    throw_landing=wp.zeros(num_worlds, dtype=wp.vec3, device=device),
                    throw_distance=wp.zeros(num_worlds, dtype=wp.float32, device=device),
                    throw_short=wp.zeros(num_worlds, dtype=wp.float32, device=device))  # fmt: skip
-
-
-def launch_update_stages(
-    params: TaskParams,
-    kin: WorldKinematics,
-    draws: ResetDraws,
-    gravity: wp.array,
-    state: StageState,
-    events: StageEvents,
-) -> None:
-    """``update_stages`` on every world; of ``draws`` the per-world task (target, launch_point, v_req)."""
-    wp.launch(
-        update_stages,
-        dim=state.stage.shape[0],
-        inputs=[params, *kin.task_inputs(), draws.target, draws.launch_point, draws.v_req, gravity, state.stage,
-                state.hold_steps, state.hover_point, state.completed_mask, state.frontier, state.frontier_steps],
-        outputs=[events.stage_prev, events.completed, events.first_completion, events.reverted,
-                 events.throw_result, events.throw_landing, events.throw_distance, events.throw_short],
-    )  # fmt: skip
-
-
-def launch_reset_stages(
-    flags: wp.array, ball_pos: wp.array, start_stage: wp.array, state: StageState, events: StageEvents
-) -> None:
-    """``reset_stages`` for the worlds whose flag is set."""
-    wp.launch(
-        reset_stages,
-        dim=state.stage.shape[0],
-        inputs=[flags, ball_pos, start_stage],
-        outputs=[state.stage, state.hold_steps, state.hover_point, state.completed_mask, state.frontier,
-                 state.frontier_steps, events.throw_landing, events.throw_distance, events.throw_short],
-    )  # fmt: skip

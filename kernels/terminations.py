@@ -50,9 +50,9 @@ from enum import IntEnum
 
 import warp as wp
 
-from .stages import STAGE_CATCH, STAGE_STABILIZE, THROW_FAILED, THROW_SUCCESS, StageEvents, StageState
+from .stages import STAGE_CATCH, STAGE_STABILIZE, THROW_FAILED, THROW_SUCCESS
 from .task_math import TaskParams, ball_height, ball_radial, tray_normal
-from .world import JOINTS, WorldKinematics
+from .world import JOINTS
 
 # No wp.Tape runs through these kernels (only control, rewards and observations are taped, in the tests),
 # so their adjoints are not compiled.
@@ -193,7 +193,7 @@ def evaluate_terminations(
         wp.atomic_add(end_count_out, END_COUNT_TIME_OUT, 1)
 
 
-# --- per-world state and the launcher ----------------------------------------------------------------------
+# --- per-world state (the launcher: kernels/task.py) ------------------------------------------------------------------
 
 
 @dataclass
@@ -213,24 +213,3 @@ class EpisodeEnds:
             return wp.zeros(num_worlds, dtype=wp.int32, device=device)
 
         return cls(cause=ints(), terminated=ints(), time_out=ints(), success=ints(), done=ints())
-
-
-def launch_evaluate_terminations(
-    params: TaskParams,
-    kin: WorldKinematics,
-    q_limit: wp.array,
-    qd_limit: wp.array,
-    state: StageState,
-    events: StageEvents,
-    episode_step: wp.array,
-    ends: EpisodeEnds,
-    end_count: wp.array,
-) -> None:
-    """``evaluate_terminations`` on every world; ``end_count`` (NUM_END_COUNTS,) accumulates."""
-    wp.launch(
-        evaluate_terminations,
-        dim=ends.done.shape[0],
-        inputs=[params, kin.arm_q, kin.arm_qd, q_limit, qd_limit, *kin.task_inputs(), state.stage,
-                events.stage_prev, events.throw_result, state.frontier, state.frontier_steps, episode_step],
-        outputs=[ends.cause, ends.terminated, ends.time_out, ends.success, ends.done, end_count],
-    )  # fmt: skip

@@ -97,13 +97,13 @@ class DeploySimActor:
         ball_vel_true = v.ball_vel.cpu().numpy().astype(np.float64)
         qd_true = v.arm_qd.cpu().numpy().astype(np.float64)
         tray_vel_true = v.tray_vel.cpu().numpy().astype(np.float64)
-        sim_stage = env.stage_t.cpu().numpy()
-        step = env.episode_step_t.cpu().numpy()
+        sim_stage = env.views.stage.cpu().numpy()
+        step = env.views.episode_step.cpu().numpy()
         fresh = np.flatnonzero(step == 0)
         if fresh.size:
-            target = env.target_t.cpu().numpy().astype(np.float64)
-            launch = env.launch_point_t.cpu().numpy().astype(np.float64)
-            v_req = env.v_req_t.cpu().numpy().astype(np.float64)
+            target = env.views.target.cpu().numpy().astype(np.float64)
+            launch = env.views.launch_point.cpu().numpy().astype(np.float64)
+            v_req = env.views.v_req.cpu().numpy().astype(np.float64)
         t0 = time.perf_counter()
         s = self.sensing
         for w in fresh:

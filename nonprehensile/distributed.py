@@ -62,8 +62,8 @@ class Distributed:
     @classmethod
     def from_environment(cls) -> Distributed:
         """The rank torchrun gave this process (RANK, LOCAL_RANK, WORLD_SIZE); one rank without them."""
-        env = os.environ
-        return cls(int(env.get("RANK", 0)), int(env.get("LOCAL_RANK", 0)), int(env.get("WORLD_SIZE", 1)))
+        environ = os.environ
+        return cls(int(environ.get("RANK", 0)), int(environ.get("LOCAL_RANK", 0)), int(environ.get("WORLD_SIZE", 1)))
 
     @property
     def enabled(self) -> bool:
@@ -215,10 +215,10 @@ def torchrun_command(nproc: int, command_args: Sequence[str]) -> list[str]:
 def launch_environment(base: dict[str, str] | None = None) -> dict[str, str]:
     """The launched processes' environment: this one with NVLink multicast off (and one OpenMP thread per
     process unless set, which torchrun would otherwise set with a warning)."""
-    env = dict(os.environ if base is None else base)
-    env.setdefault("OMP_NUM_THREADS", "1")
-    env.update(MULTICAST_OFF)
-    return env
+    environ = dict(os.environ if base is None else base)
+    environ.setdefault("OMP_NUM_THREADS", "1")
+    environ.update(MULTICAST_OFF)
+    return environ
 
 
 def _cuda_device_count() -> int:

@@ -18,6 +18,8 @@ per-world physics parameters, MuJoCo buffers), observations. On CUDA it is one c
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import newton
 import numpy as np
 import torch
@@ -25,186 +27,170 @@ import warp as wp
 
 from nonprehensile import throwback, throws
 from nonprehensile.config import ConfigError, EnvConfig
-from nonprehensile.kernels import control as control_k
-from nonprehensile.kernels import observations as obs_k
-from nonprehensile.kernels import randomize as randomize_k
 from nonprehensile.kernels import reset as reset_k
 from nonprehensile.kernels import rewards as reward_k
-from nonprehensile.kernels import stages as stage_k
-from nonprehensile.kernels import task_math
+from nonprehensile.kernels import task as task_k
 from nonprehensile.kernels import terminations as term_k
 from nonprehensile.kernels import world as world_k
-from nonprehensile.layout import ACTION_DIM, CRITIC_OBS_DIM, NUM_STAGES, OBS_DIM, STAGE_LABELS
+from nonprehensile.kernels.task import TaskData
+from nonprehensile.layout import ACTION_DIM, STAGE_LABELS
 from nonprehensile.scene import Scene
 
 
+@dataclass(frozen=True)
+class TaskViews:
+    """The task's buffers as torch views of ``TaskData`` (zero-copy, on the env's device, one row per world): what
+    tools read of the task between steps. Current after ``reset`` and every ``step``; worlds that end in a step are
+    reset inside it, so ``stage_prev``, ``completed``, ``throw_result`` and the ends (``cause``, ``success``,
+    ``done``, ``time_out``) describe the ending step while ``stage``, ``hover_point``, the draws and
+    ``episode_step`` describe the new episode, and ``last_*`` the episode that ended last in each world."""
+
+    obs: torch.Tensor
+    """(N, 52), the policy's observation (``layout.OBS``)."""
+    critic_obs: torch.Tensor
+    """(N, 67), the critic's (``layout.CRITIC_OBS``)."""
+    actions_in: torch.Tensor
+    """(N, 7), the actions ``step`` was given."""
+    reward: torch.Tensor
+    reward_terms: torch.Tensor
+    """(N, NUM_TERMS), each term's raw value (``Env.term_names``)."""
+    done: torch.Tensor
+    """(N,) int32 flags; so are ``time_out`` and ``success``."""
+    time_out: torch.Tensor
+    success: torch.Tensor
+    cause: torch.Tensor
+    """(N,) int32, the end's cause (``kernels.terminations.Termination``; 0 while the episode goes on)."""
+    stage: torch.Tensor
+    """(N,) int32, the stage (``layout.Stage``)."""
+    hover_point: torch.Tensor
+    """(N, 3), the point H's hold keeps the ball over."""
+    stage_prev: torch.Tensor
+    completed: torch.Tensor
+    """(N,) int32, the stage completed this step (-1: none)."""
+    throw_result: torch.Tensor
+    episode_step: torch.Tensor
+    target: torch.Tensor
+    """(N, 3), the episode's draws: the carry's target, where the ball was thrown from, its launch velocity, the
+    throw-back velocity asked for, gravity."""
+    launch_point: torch.Tensor
+    launch_velocity: torch.Tensor
+    v_req: torch.Tensor
+    gravity: torch.Tensor
+    last_threw: torch.Tensor
+    last_throw_landing: torch.Tensor
+    last_throw_distance: torch.Tensor
+    last_throw_short: torch.Tensor
+
+    @classmethod
+    def of(cls, d: TaskData) -> TaskViews:
+        t, s, e, c, dr = wp.to_torch, d.stages, d.events, d.counters, d.draws
+        return cls(
+            obs=t(d.obs), critic_obs=t(d.critic_obs), actions_in=t(d.actions_in), reward=t(d.rewards.reward),
+            reward_terms=t(d.rewards.reward_terms), done=t(d.ends.done), time_out=t(d.ends.time_out),
+            success=t(d.ends.success), cause=t(d.ends.cause), stage=t(s.stage), hover_point=t(s.hover_point),
+            stage_prev=t(e.stage_prev), completed=t(e.completed), throw_result=t(e.throw_result),
+            episode_step=t(d.episode_step), target=t(dr.target), launch_point=t(dr.launch_point),
+            launch_velocity=t(dr.ball_vel), v_req=t(dr.v_req), gravity=t(dr.gravity), last_threw=t(c.last_threw),
+            last_throw_landing=t(c.last_throw_landing), last_throw_distance=t(c.last_throw_distance),
+            last_throw_short=t(c.last_throw_short),
+        )  # fmt: skip
+
+
 class Env:
-    """N worlds of the task (the module docstring has the contract). What tools read between steps, all on the
-    device, one row per world:
+    """N worlds of the task (the module docstring has the contract). What tools read (``SURFACE``): the step's
+    contract, ``views`` (``TaskViews``: the task's buffers as torch views), ``scene`` (the simulated world: its
+    ``views`` and ``kin`` after the step, ``kernels/world.py``), ``release`` (the robot's release reference,
+    ``throwback.ReleaseReference``), ``cfg`` and the labels. The task's model and data (``model``, ``data``:
+    ``kernels/task.py``) are the env's own; tests/test_structure.py holds that no tool reads them."""
 
-        scene.kin    WorldKinematics (kernels/world.py): arm, tray and ball after the step
-        scene.views  the same as torch views, with the action, joint targets and torques
-        draws        ResetDraws (kernels/randomize.py): the episode's draws (launch point, target, v_req, physics)
-        stages       StageState (kernels/stages.py): stage, hold count, hover point, completed stages
-        events       StageEvents: this step's completion, reversion and throw result
-        ends         EpisodeEnds (kernels/terminations.py): cause, terminated, time-out, success, done
-        rewards      RewardBuffers (kernels/rewards.py): this step's terms and reward, Φ
-        counters     EpisodeCounters (kernels/reset.py): cumulative ends, stages reached, throws
-
-    and as torch views: ``stage_t``, ``cause_t``, ``success_t``, ``target_t``, ``launch_point_t``, ``v_req_t``,
-    ``episode_step_t``, and of the episode that ended last in each world ``last_threw_t``, ``last_throw_landing_t``,
-    ``last_throw_distance_t``, ``last_throw_short_t``; ``critic_obs`` (N, 67) is the critic's observation of the
-    state ``obs`` shows (``layout.CRITIC_OBS``), current after ``reset`` and every ``step``. ``release`` is the
-    robot's release reference (``throwback.ReleaseReference``). Worlds that end in a step are reset inside it:
-    ``events`` and ``ends`` still describe the ending step, ``stages`` and ``scene.kin`` the new episode."""
+    SURFACE = ("num_envs", "device", "seed", "cfg", "control_dt", "episode_length_s", "scene", "views", "release",
+               "critic_obs", "graph", "solver_pools", "reset", "step", "capture", "episode_counters", "stage_labels",
+               "term_names", "info_vector_names", "end_count_labels")  # fmt: skip
+    term_names = reward_k.TERM_NAMES
+    info_vector_names = {"reward_terms": tuple(f"reward/{name}" for name in reward_k.TERM_NAMES)}
+    end_count_labels = term_k.END_COUNT_LABELS
+    stage_labels = STAGE_LABELS
 
     def __init__(self, num_envs: int, device: str | None = None, seed: int = 0, config: EnvConfig | None = None):
         self.cfg = cfg = config or EnvConfig()
         cfg.validate()
-        self.scene = Scene(num_envs, device=device, sim=cfg.sim, control=cfg.control, contact=cfg.contact)
+        self.scene = sc = Scene(num_envs, device=device, sim=cfg.sim, control=cfg.control, contact=cfg.contact)
         for name in ("ball_radius", "tray_radius"):
-            if not np.isclose(getattr(cfg.task, name), getattr(self.scene, name)):
+            if not np.isclose(getattr(cfg.task, name), getattr(sc, name)):
                 raise ConfigError(
-                    f"env.task.{name}: {getattr(cfg.task, name)} differs from the robot model's "
-                    f"{getattr(self.scene, name)}"
+                    f"env.task.{name}: {getattr(cfg.task, name)} differs from the robot model's {getattr(sc, name)}"
                 )
-        self.num_envs = n = self.scene.num_worlds
-        self.wp_device = self.scene.device
+        self.num_envs = n = sc.num_worlds
+        self.wp_device = sc.device
         self.device = torch.device(str(self.wp_device))
         self.seed = int(seed)
-        self.control_dt = cfg.sim.control_dt
-        self.episode_length_s = cfg.termination.time_out_steps * self.control_dt
-        self.term_names = reward_k.TERM_NAMES
-        self.info_vector_names = {"reward_terms": tuple(f"reward/{name}" for name in reward_k.TERM_NAMES)}
-        self.end_count_labels = term_k.END_COUNT_LABELS
         self.graph = None
         if self.wp_device.is_cuda:
             # PyTorch works on Warp's stream: the policy, the env's buffers and the captured step stay in order
             # without a sync, and the capture is not on the legacy default stream (which cannot be captured).
             torch.cuda.set_stream(wp.stream_to_torch(self.wp_device.stream))
         with wp.ScopedDevice(self.wp_device):
-            self._allocate(n)
+            self.release = throwback.release_reference(sc.robot.name)
+            self.sampler = throws.ResetSampler(sc.robot, n, seed=self.seed, contact=cfg.contact,
+                                               randomization=cfg.randomization, throw=cfg.throw,
+                                               device=self.wp_device)  # fmt: skip
+            q_lim, qd_lim, _ = sc.robot.limits()
+            self.model = task_k.TaskModel.build(cfg, q_lim, qd_lim, self.release.point, _nominal_ball(sc),
+                                                self.sampler.params, self.seed, self.wp_device)  # fmt: skip
+            self.data = task_k.TaskData.allocate(n, sc.action, self.sampler.reset_count, self.wp_device)
+        self.views = TaskViews.of(self.data)
 
-    # --- buffers ------------------------------------------------------------------------------------
+    @property
+    def control_dt(self) -> float:
+        return self.cfg.sim.control_dt
 
-    def _allocate(self, n: int) -> None:
-        cfg, sc = self.cfg, self.scene
-        i32 = wp.int32
+    @property
+    def episode_length_s(self) -> float:
+        return self.cfg.termination.time_out_steps * self.control_dt
 
-        def zeros_i(size=n):
-            return wp.zeros(size, dtype=i32)
+    @property
+    def critic_obs(self) -> torch.Tensor:
+        """(N, 67), the critic's observation of the state ``obs`` shows (``layout.CRITIC_OBS``)."""
+        return self.views.critic_obs
 
-        self.release = throwback.release_reference(sc.robot.name)
-        self.params = task_math.make_task_params(
-            cfg.task, cfg.termination, cfg.reward, cfg.observation, control_dt=self.control_dt,
-            release_point=self.release.point,
-        )  # fmt: skip
-        self.weights = reward_k.make_reward_weights(cfg.reward, self.wp_device)
-        q_lim, qd_lim, _ = sc.robot.limits()
-        self.q_limit = wp.array(q_lim, dtype=wp.float32)
-        self.qd_limit = wp.array(qd_lim, dtype=wp.float32)
-
-        # reset draws (kernels/randomize.py through throws.ResetSampler)
-        self.sampler = throws.ResetSampler(sc.robot, n, seed=self.seed, contact=cfg.contact,
-                                           randomization=cfg.randomization, throw=cfg.throw,
-                                           device=self.wp_device)  # fmt: skip
-        self.draws = randomize_k.ResetDraws.allocate(n, self.wp_device)
-        self.world_mask = wp.zeros(n + 1, dtype=wp.bool)
-        self.start_stage = zeros_i()
-        self.start_choices = wp.array(np.asarray(cfg.mid_task_stages, np.int32), dtype=wp.int32)
-
-        # task state (kernels/stages.py, terminations.py, rewards.py, reset.py)
-        self.actions_in = wp.zeros((n, ACTION_DIM), dtype=wp.float32)
-        self.prev_action = wp.zeros((n, ACTION_DIM), dtype=wp.float32)
-        self.episode_step = zeros_i()
-        self.stages = stage_k.StageState.allocate(n)
-        self.events = stage_k.StageEvents.allocate(n)
-        self.ends = term_k.EpisodeEnds.allocate(n)
-        self.rewards = reward_k.RewardBuffers.allocate(n)
-        self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
-        self.critic_obs_wp = wp.zeros((n, CRITIC_OBS_DIM), dtype=wp.float32)
-        self.noise_counter = zeros_i(1)
-        self.action_noise_counter = zeros_i(1)
-        self.obs_noise_std = wp.array(obs_k.noise_std_per_value(cfg.observation, q_lim), dtype=wp.float32)
-        self.obs_noise_on = bool(np.any(self.obs_noise_std.numpy() > 0.0))
-        self.counters = reset_k.EpisodeCounters.allocate(n, NUM_STAGES)
-        mjd = sc.solver.mjw_data
-        self.solver_pools = (int(mjd.naconmax), int(mjd.njmax))
+    @property
+    def solver_pools(self) -> tuple[int, int]:
         """(contacts of all worlds, constraint rows per world) that MuJoCo Warp has room for."""
-
-        # the ball's nominal MuJoCo constants (the reset scales them with the drawn mass)
-        mjw = sc.solver.mjw_model
-        self.ball0 = reset_k.NominalBall(
-            mass=float(sc.model.body_mass.numpy()[sc.ball_body]),
-            inertia=wp.vec3(*mjw.body_inertia.numpy()[0, sc.mjc_ball_body]),
-            invweight=wp.vec2(*mjw.body_invweight0.numpy()[0, sc.mjc_ball_body]),
-            mjc_body=sc.mjc_ball_body,
-        )
-
-        t = wp.to_torch
-        self._obs_t = t(self.obs)
-        self.critic_obs = t(self.critic_obs_wp)
-        self._reward_t = t(self.rewards.reward)
-        self._done_t = t(self.ends.done)
-        self._time_out_t = t(self.ends.time_out)
-        self._actions_in_t = t(self.actions_in)
-        self._reward_terms_t = t(self.rewards.reward_terms)
-        self.stage_t = t(self.stages.stage)
-        self.cause_t = t(self.ends.cause)
-        self.success_t = t(self.ends.success)
-        self.last_threw_t = t(self.counters.last_threw)
-        self.last_throw_landing_t = t(self.counters.last_throw_landing)
-        self.last_throw_distance_t = t(self.counters.last_throw_distance)
-        self.last_throw_short_t = t(self.counters.last_throw_short)
-        self.target_t = t(self.draws.target)
-        self.launch_point_t = t(self.draws.launch_point)
-        self.v_req_t = t(self.draws.v_req)
-        self.episode_step_t = t(self.episode_step)
+        mjd = self.scene.solver.mjw_data
+        return int(mjd.naconmax), int(mjd.njmax)
 
     # --- the step -----------------------------------------------------------------------------------
 
     def _reset_worlds(self, flags: wp.array) -> None:
         """Draw, write and settle the worlds whose flag is set (launches only)."""
-        sc = self.scene
-        self.sampler.launch(flags, self.draws)
-        reset_k.launch_apply_world_resets(flags, self.draws, self.ball0, sc, self.prev_action, self.episode_step,
-                                          self.world_mask)  # fmt: skip
+        sc, m, d = self.scene, self.model, self.data
+        self.sampler.launch(flags, d.draws)
+        task_k.launch_apply_world_resets(m, d, sc, flags)
         newton.eval_fk(sc.model, sc.state_0.joint_q, sc.state_0.joint_qd, sc.state_0)
-        reset_k.launch_place_mid_task_starts(flags, self.cfg.mid_task_share, self.seed, self.sampler.reset_count,
-                                             self.sampler.params, self.start_choices, sc, self.cfg.task.ball_radius,
-                                             self.start_stage, self.draws)  # fmt: skip
-        sc.solver.reset(sc.state_0, self.world_mask, flags=newton.StateFlags.NONE)
+        task_k.launch_place_mid_task_starts(m, d, sc, flags)
+        sc.solver.reset(sc.state_0, d.world_mask, flags=newton.StateFlags.NONE)
         sc.read_state()
-        stage_k.launch_reset_stages(flags, sc.kin.ball_pos, self.start_stage, self.stages, self.events)
+        task_k.launch_reset_stages(d, sc.kin, flags)
 
-    def _observe(self, reset_flags: wp.array) -> None:
-        kin = self.scene.kin
-        reward_k.launch_update_joint_history(kin, reset_flags, self.rewards)
-        reward_k.launch_update_potentials(self.params, self.weights, reset_flags, kin, self.draws, self.stages,
-                                          self.rewards)  # fmt: skip
-        noise = (self.obs_noise_std, self.noise_counter) if self.obs_noise_on else (None, None)
-        obs_k.launch_observations(self.params, self.scene.action, kin, self.q_limit, self.draws, self.stages,
-                                  self.obs, *noise)  # fmt: skip
-        obs_k.launch_critic_observations(self.params, self.obs, kin, self.stages, self.episode_step,
-                                         self.critic_obs_wp)  # fmt: skip
+    def _observe(self, flags: wp.array) -> None:
+        m, d, kin = self.model, self.data, self.scene.kin
+        task_k.launch_update_joint_history(d, kin, flags)
+        task_k.launch_update_potentials(m, d, kin, flags)
+        task_k.launch_observations(m, d, kin)
+        task_k.launch_critic_observations(m, d, kin)
 
     def _simulate(self) -> None:
         """The one place the launch order of a control step is written (the kernels' docstrings refer here)."""
-        sc, kin, c = self.scene, self.scene.kin, self.counters
-        control_k.launch_prepare_actions(self.actions_in, self.cfg.action_noise_std, self.seed + 7919,
-                                         self.action_noise_counter, sc.action, self.episode_step,
-                                         self.prev_action)  # fmt: skip
+        sc, m, d = self.scene, self.model, self.data
+        task_k.launch_prepare_actions(m, d)
         sc.simulate()
-        world_k.launch_track_solver_pools(sc.solver.mjw_data, c.solver_peak)
-        stage_k.launch_update_stages(self.params, kin, self.draws, sc.gravity, self.stages, self.events)
-        term_k.launch_evaluate_terminations(self.params, kin, self.q_limit, self.qd_limit, self.stages, self.events,
-                                            self.episode_step, self.ends, c.end_count)  # fmt: skip
-        reward_k.launch_compute_rewards(self.params, self.weights, kin, self.q_limit, self.qd_limit, sc.action,
-                                        self.prev_action, self.draws, self.stages, self.events, self.ends,
-                                        self.rewards)  # fmt: skip
-        reset_k.launch_count_episode_ends(self.ends, self.stages, self.events, c)
-        self._reset_worlds(self.ends.done)
-        self._observe(self.ends.done)
+        world_k.launch_track_solver_pools(sc.solver.mjw_data, d.counters.solver_peak)
+        task_k.launch_update_stages(m, d, sc.kin)
+        task_k.launch_evaluate_terminations(m, d, sc.kin)
+        task_k.launch_compute_rewards(m, d, sc.kin)
+        task_k.launch_count_episode_ends(d)
+        self._reset_worlds(d.ends.done)
+        self._observe(d.ends.done)
 
     # --- public API ---------------------------------------------------------------------------------
 
@@ -213,10 +199,9 @@ class Env:
         # capture first: the warm-up step that loads every module before the capture is then undone here
         self.capture()
         with wp.ScopedDevice(self.wp_device):
-            ones = wp.ones(self.num_envs, dtype=wp.int32)
-            self._reset_worlds(ones)
-            self._observe(ones)
-        return self._obs_t
+            self._reset_worlds(self.data.all_worlds)
+            self._observe(self.data.all_worlds)
+        return self.views.obs
 
     def capture(self) -> None:
         """Record ``step`` as one graph: a CUDA graph on the GPU, Warp's CPU graph on the CPU (which replays the
@@ -234,14 +219,15 @@ class Env:
     def step(self, actions: torch.Tensor):
         if actions.shape != (self.num_envs, ACTION_DIM):
             raise ValueError(f"actions must have shape ({self.num_envs}, {ACTION_DIM}), got {tuple(actions.shape)}")
-        self._actions_in_t.copy_(actions)
+        v = self.views
+        v.actions_in.copy_(actions)
         with wp.ScopedDevice(self.wp_device):
             if self.graph is not None:
                 wp.capture_launch(self.graph)
             else:
                 self._simulate()
-        info = {"reward_terms": self._reward_terms_t.mean(dim=0)}
-        return self._obs_t, self._reward_t, self._done_t.bool(), self._time_out_t.bool(), info
+        info = {"reward_terms": v.reward_terms.mean(dim=0)}
+        return v.obs, v.reward, v.done.bool(), v.time_out.bool(), info
 
     def episode_counters(self) -> dict[str, torch.Tensor]:
         """Cumulative device counters since construction: episode ends by cause (``end_count``, labels in
@@ -249,7 +235,7 @@ class Env:
         balls' distance towards the thrower and their count, and the peak use of MuJoCo Warp's pools
         (``solver_peak``: the most contacts of all worlds at once, the most constraint rows of a world; their room is
         ``solver_pools``)."""
-        t, c = wp.to_torch, self.counters
+        t, c = wp.to_torch, self.data.counters
         return {
             "end_count": t(c.end_count),
             "reached": t(c.reached),
@@ -258,9 +244,16 @@ class Env:
             "solver_peak": t(c.solver_peak),
         }
 
-    @property
-    def stage_labels(self) -> tuple[str, ...]:
-        return STAGE_LABELS
+
+def _nominal_ball(sc: Scene) -> reset_k.NominalBall:
+    """The ball's nominal MuJoCo constants (the reset scales them with the drawn mass)."""
+    mjw = sc.solver.mjw_model
+    return reset_k.NominalBall(
+        mass=float(sc.model.body_mass.numpy()[sc.ball_body]),
+        inertia=wp.vec3(*mjw.body_inertia.numpy()[0, sc.mjc_ball_body]),
+        invweight=wp.vec2(*mjw.body_invweight0.numpy()[0, sc.mjc_ball_body]),
+        mjc_body=sc.mjc_ball_body,
+    )
 
 
 def check_capturable(device) -> None:

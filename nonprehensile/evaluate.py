@@ -47,7 +47,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import warp as wp
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
@@ -152,16 +151,15 @@ class EpisodeTracker:
     The env resets finished worlds inside ``step``; this reads what survives the reset:
     ``cause`` and ``success`` (written by the termination kernel, not touched by the reset), the step's
     ``stage_prev`` and ``completed`` (the highest stage reached = max over the episode's steps of the stage
-    after the update), and the throw back of the episode that ended (``env.last_threw_t`` and the landing,
+    after the update), and the throw back of the episode that ended (``env.views.last_threw`` and the landing,
     distance and shortfall beside it)."""
 
     def __init__(self, env):
         self.env = env
         n, dev = env.num_envs, env.device
-        t = wp.to_torch
-        self._stage_prev = t(env.events.stage_prev)
-        self._completed = t(env.events.completed)
-        self._throw_result = t(env.events.throw_result)
+        self._stage_prev = env.views.stage_prev
+        self._completed = env.views.completed
+        self._throw_result = env.views.throw_result
         self.max_reached = torch.zeros(n, dtype=torch.int64, device=dev)
         self.length = torch.zeros(n, dtype=torch.int64, device=dev)
 
@@ -181,13 +179,13 @@ class EpisodeTracker:
         threw = done & (self._throw_result != 0)
         out = {
             "reached": self.max_reached.clone(),
-            "cause": env.cause_t.long(),
-            "success": env.success_t != 0,
+            "cause": env.views.cause.long(),
+            "success": env.views.success != 0,
             "time_out": time_out.clone(),
             "threw": threw,
-            "throw_landing": torch.where(threw[:, None], env.last_throw_landing_t, 0.0).float(),
-            "throw_distance": torch.where(threw, env.last_throw_distance_t, 0.0).float(),
-            "throw_short": torch.where(threw, env.last_throw_short_t, 0.0).float(),
+            "throw_landing": torch.where(threw[:, None], env.views.last_throw_landing, 0.0).float(),
+            "throw_distance": torch.where(threw, env.views.last_throw_distance, 0.0).float(),
+            "throw_short": torch.where(threw, env.views.last_throw_short, 0.0).float(),
             "length": self.length.clone(),
         }
         self.max_reached = torch.where(done, 0, self.max_reached)

@@ -35,7 +35,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import warp as wp
 
 from nonprehensile.config import ConfigError
 from nonprehensile.kinematics import ArmKinematics
@@ -170,13 +169,12 @@ class Expert:
         self._top = tuple(float(x) for x in self.top.cpu())
         self._catch_aim = tuple(float(x) for x in (self.home_tray.cpu() + torch.tensor([0.0, 0.0, self.radius])))
         """Where the catch plan aims the ball's centre: on the tray at home."""
-        t = wp.to_torch
         self._launch, self._ball_vel0, self._gravity = (
-            t(env.draws.launch_point),
-            t(env.draws.ball_vel),
-            t(env.draws.gravity),
+            env.views.launch_point,
+            env.views.launch_velocity,
+            env.views.gravity,
         )
-        self._hover = t(env.stages.hover_point)
+        self._hover = env.views.hover_point
         self.q_goal = self.home.repeat(n, 1)
         self.touched = torch.zeros(n, dtype=torch.bool, device=dev)
         """The ball has touched the tray in this episode (the servo holds it from then on)."""
@@ -216,8 +214,8 @@ class Expert:
     @torch.no_grad()
     def __call__(self, obs: torch.Tensor | None = None) -> torch.Tensor:
         env, v = self.env, self.env.scene.views
-        self.replan(env.episode_step_t == 0)  # no host test of whether an episode begins: one launch a step
-        stage = env.stage_t.long()
+        self.replan(env.views.episode_step == 0)  # no host test of whether an episode begins: one launch a step
+        stage = env.views.stage.long()
         q = v.arm_q
         catch = ((self.q_goal - q) / self.step_rad).clamp(-1.0, 1.0)
 
@@ -374,7 +372,7 @@ class Expert:
     def _servo(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         env, v, cfg = self.env, self.env.scene.views, self.cfg
         pb, vb = v.ball_pos, v.ball_vel
-        target = env.target_t
+        target = env.views.target
         # the reference of each stage (S: the ball itself, damping only)
         to_target = target - pb
         dist = to_target.norm(dim=1, keepdim=True)

@@ -35,9 +35,9 @@ def plan(env, below: float, retreat: float, lead: float, face: float = 0.0, worl
     """(q_goal (W, 7), q_early (W, 7), switch step (W,)) for ``worlds`` (default: all) from their current draws:
     the pose to be in at the intercept, the pose to wait in before it, and the episode's control step at which to
     go from the second to the first."""
-    d, sc, dt = env.draws, env.scene, env.control_dt
+    v, sc, dt = env.views, env.scene, env.control_dt
     worlds = np.arange(env.num_envs) if worlds is None else np.asarray(worlds, dtype=np.int64)
-    p0, v0, g = d.launch_point.numpy(), d.ball_vel.numpy(), d.gravity.numpy()
+    p0, v0, g = (x.cpu().numpy() for x in (v.launch_point, v.launch_velocity, v.gravity))
     radius = env.cfg.task.ball_radius
     home = throws.tray_pose(sc.robot, sc.robot.home)[0]
     t = np.arange(1, FLIGHT_STEPS) * dt
@@ -76,7 +76,7 @@ class Tracker:
         self.data = mujoco.MjData(self.model)
         self.body = self.model.body(throws.TRAY_BODY).id
         self.top = env.cfg.control.top_joint_speed(env.control_dt)
-        self.g = env.draws.gravity.numpy().astype(np.float64)
+        self.g = env.views.gravity.cpu().numpy().astype(np.float64)
         """(N, 3) each world's gravity; the owner refreshes a world's row when it draws a new episode."""
         self.radius = env.cfg.task.ball_radius
         self.gain, self.tilt_gain, self.max_tilt = gain, tilt_gain, max_tilt
@@ -141,11 +141,11 @@ class ScriptedCatcher:
         self.q_goal[worlds], self.q_early[worlds], self.switch[worlds] = q_goal, q_early, switch
         self.touched[worlds] = False
         if self.tracker is not None:
-            self.tracker.g[worlds] = self.env.draws.gravity.numpy()[worlds]
+            self.tracker.g[worlds] = self.env.views.gravity.cpu().numpy()[worlds]
 
     def __call__(self, obs: torch.Tensor | None = None) -> torch.Tensor:
         env, views = self.env, self.env.scene.views
-        step = env.episode_step_t.cpu().numpy()
+        step = env.views.episode_step.cpu().numpy()
         fresh = np.flatnonzero(step == 0)
         if fresh.size:
             self.replan(fresh)
@@ -155,7 +155,7 @@ class ScriptedCatcher:
         if self.tracker is not None:
             tray_pos, tray_vel = views.tray_pos.cpu().numpy(), views.tray_vel.cpu().numpy()
             ball_pos, ball_vel = views.ball_pos.cpu().numpy(), views.ball_vel.cpu().numpy()
-            first = (env.stage_t.cpu().numpy() >= Stage.STABILIZE) & ~self.touched
+            first = (env.views.stage.cpu().numpy() >= Stage.STABILIZE) & ~self.touched
             self.hold_z[first] = tray_pos[first, 2]
             self.touched |= first
             for w in np.flatnonzero(self.touched):

@@ -154,8 +154,8 @@ class FrameGrabber:
         self.nb = nb
         self.nq = env.scene.coords_per_world
         self.terms = len(env.term_names)
-        self._reward_terms = wp.to_torch(env.rewards.reward_terms)
-        self._reward = wp.to_torch(env.rewards.reward)
+        self._reward_terms = env.views.reward_terms
+        self._reward = env.views.reward
 
     def grab(self, step: int, done: torch.Tensor | None) -> Frame:
         env, w = self.env, self.worlds
@@ -168,13 +168,13 @@ class FrameGrabber:
             joint_q[w],
             v.ball_pos[w],
             v.tray_pos[w],
-            env.stage_t[w, None].float(),
+            env.views.stage[w, None].float(),
             self._reward[w, None],
             self._reward_terms[w],
             new[:, None],
-            env.target_t[w],
-            env.launch_point_t[w],
-            env.v_req_t[w],
+            env.views.target[w],
+            env.views.launch_point[w],
+            env.views.v_req[w],
         ]
         a = torch.cat(parts, dim=1).cpu().numpy().astype(np.float64)
         nw, nbq = len(w), self.nb * 7

@@ -9,12 +9,14 @@ import numpy as np
 import warp as wp
 
 from nonprehensile import task_np
-from nonprehensile.config import ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
-from nonprehensile.kernels import observations, rewards, stages, terminations
-from nonprehensile.kernels.randomize import ResetDraws
-from nonprehensile.kernels.task_math import make_task_params
+from nonprehensile.config import EnvConfig, ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
+from nonprehensile.kernels import rewards, terminations
+from nonprehensile.kernels import task as task_k
+from nonprehensile.kernels.randomize import ResetDraws, ResetParams
+from nonprehensile.kernels.reset import NominalBall
+from nonprehensile.kernels.task import TaskData, TaskModel
 from nonprehensile.kernels.world import WorldKinematics
-from nonprehensile.layout import OBS_DIM, Stage
+from nonprehensile.layout import Stage
 from nonprehensile.robots import IIWA7
 from nonprehensile.throwback import release_reference
 
@@ -250,15 +252,16 @@ def kinematics(d: dict[str, wp.array]) -> WorldKinematics:
 
 
 def draws(d: dict[str, wp.array]) -> ResetDraws:
-    """The per-world task of ``World.device()`` as the reset draws the launchers take (the rest of them zero)."""
+    """The per-world task and gravity of ``World.device()`` as the reset draws the launchers take (the rest zero)."""
     blank = ResetDraws.allocate(d["target"].shape[0], d["target"].device)
-    return replace(blank, target=d["target"], launch_point=d["launch_point"], v_req=d["v_req"])
+    return replace(blank, target=d["target"], launch_point=d["launch_point"], v_req=d["v_req"], gravity=d["gravity"])
 
 
 class Task:
-    """The env's task buffers for n worlds (the same structs: StageState, StageEvents, EpisodeEnds,
-    RewardBuffers) and one method per launch, in the env's order, through the kernels' own launchers. A
-    buffer reads by its name: ``task.stage`` is ``task.stages.stage``."""
+    """The env's task model and data for n worlds (``kernels/task.py``: the same ``TaskModel``, ``TaskData`` and
+    launchers the env runs) and one method per launch, in the env's order; a ``World``'s arrays go into the data
+    before each launch. A buffer reads by its name: ``task.stage`` is ``task.data.stages.stage``, ``task.params``
+    ``task.model.params``."""
 
     def __init__(
         self,
@@ -270,26 +273,22 @@ class Task:
         release_point=RELEASE_POINT,
     ):
         self.n = n
-        self.params = make_task_params(task, term, reward, obs, release_point=release_point)
-        self.weights = rewards.make_reward_weights(reward)
-        self.q_limit = wp.array(Q_LIMIT, dtype=wp.float32)
-        self.qd_limit = wp.array(QD_LIMIT, dtype=wp.float32)
-        self.stages = stages.StageState.allocate(n)
-        self.events = stages.StageEvents.allocate(n)
-        self.ends = terminations.EpisodeEnds.allocate(n)
-        self.rewards = rewards.RewardBuffers.allocate(n)
-        self.end_count = wp.zeros(terminations.NUM_END_COUNTS, dtype=wp.int32)
-        self.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32)
-        self.noise_counter = wp.zeros(1, dtype=wp.int32)
-        std = observations.noise_std_per_value(obs or ObservationConfig(), Q_LIMIT)
-        self.noise_std = wp.array(std, dtype=wp.float32)
+        cfg = EnvConfig(task=task or TaskConfig(), termination=term or TerminationConfig(),
+                        reward=reward or RewardConfig(), observation=obs or ObservationConfig())  # fmt: skip
+        ball = NominalBall(mass=1.0, inertia=wp.vec3(), invweight=wp.vec2(), mjc_body=0)  # the resets are not run here
+        self.model = TaskModel.build(cfg, Q_LIMIT, QD_LIMIT, release_point, ball, ResetParams(), seed=0)
+        self.data = TaskData.allocate(n, wp.zeros((n, 7), dtype=wp.float32), wp.zeros(n, dtype=wp.int32))
 
     def __getattr__(self, name: str):
-        for part in ("stages", "events", "ends", "rewards"):
-            buffers = self.__dict__.get(part)
-            if buffers is not None and hasattr(buffers, name):
-                return getattr(buffers, name)
+        model, data = self.__dict__.get("model"), self.__dict__.get("data")
+        for part in (model, data, *(getattr(data, p) for p in ("stages", "events", "ends", "rewards", "counters"))):
+            if part is not None and hasattr(part, name):
+                return getattr(part, name)
         raise AttributeError(name)
+
+    @property
+    def noise_counter(self) -> wp.array:
+        return self.data.obs_noise_counter
 
     def set_stage(self, stage, hold=None, hover_point=None, completed_mask=None, frontier=None, frontier_steps=0):
         """The stage machine's state; the frontier defaults to the stage, reached ``frontier_steps`` ago."""
@@ -297,7 +296,7 @@ class Task:
         def ints(value):
             return np.broadcast_to(np.asarray(value, dtype=np.int32), (self.n,)).copy()
 
-        st = self.stages
+        st = self.data.stages
         st.stage.assign(ints(stage))
         st.frontier.assign(ints(stage if frontier is None else frontier))
         st.frontier_steps.assign(ints(frontier_steps))
@@ -309,33 +308,40 @@ class Task:
         if completed_mask is not None:
             st.completed_mask.assign(ints(completed_mask))
 
+    def _place(self, d: dict[str, wp.array]) -> WorldKinematics:
+        """The world's per-world task inputs into the data (a new TaskData: read ``self.data`` after this call); its
+        arm, tray and ball as the launchers' kinematics."""
+        self.data = replace(self.data, action=d["action"], prev_action=d["prev_action"],
+                            episode_step=d["episode_step"], draws=draws(d))  # fmt: skip
+        return kinematics(d)
+
+    @staticmethod
+    def _flags(reset: np.ndarray) -> wp.array:
+        return wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32)
+
     def update_stages(self, d: dict[str, wp.array]):
-        stages.launch_update_stages(self.params, kinematics(d), draws(d), d["gravity"], self.stages, self.events)
+        kin = self._place(d)
+        task_k.launch_update_stages(self.model, self.data, kin)
 
     def reset_stages(self, reset: np.ndarray, d: dict[str, wp.array], start_stage=0):
-        start = np.broadcast_to(np.asarray(start_stage, dtype=np.int32), (self.n,)).copy()
-        stages.launch_reset_stages(wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32), d["ball_pos"],
-                                   wp.array(start, dtype=wp.int32), self.stages, self.events)  # fmt: skip
+        self.data.start_stage.assign(np.broadcast_to(np.asarray(start_stage, dtype=np.int32), (self.n,)).copy())
+        kin = self._place(d)
+        task_k.launch_reset_stages(self.data, kin, self._flags(reset))
 
     def evaluate_terminations(self, d: dict[str, wp.array]):
-        terminations.launch_evaluate_terminations(self.params, kinematics(d), self.q_limit, self.qd_limit,
-                                                  self.stages, self.events, d["episode_step"], self.ends,
-                                                  self.end_count)  # fmt: skip
+        kin = self._place(d)
+        task_k.launch_evaluate_terminations(self.model, self.data, kin)
 
     def compute_rewards(self, d: dict[str, wp.array]):
-        self.rewards.qd_prev.assign(d["qd_prev"])
-        self.rewards.qdd_prev.assign(d["qdd_prev"])
-        rewards.launch_compute_rewards(self.params, self.weights, kinematics(d), self.q_limit, self.qd_limit,
-                                       d["action"], d["prev_action"], draws(d), self.stages, self.events, self.ends,
-                                       self.rewards)  # fmt: skip
+        self.data.rewards.qd_prev.assign(d["qd_prev"])
+        self.data.rewards.qdd_prev.assign(d["qdd_prev"])
+        kin = self._place(d)
+        task_k.launch_compute_rewards(self.model, self.data, kin)
 
     def update_potentials(self, reset: np.ndarray, d: dict[str, wp.array]):
-        rewards.launch_update_potentials(self.params, self.weights,
-                                         wp.array(np.asarray(reset, dtype=np.int32), dtype=wp.int32), kinematics(d),
-                                         draws(d), self.stages, self.rewards)  # fmt: skip
+        kin = self._place(d)
+        task_k.launch_update_potentials(self.model, self.data, kin, self._flags(reset))
 
     def compute_observations(self, d: dict[str, wp.array]):
-        noisy = bool(np.any(self.noise_std.numpy() > 0.0))
-        observations.launch_observations(self.params, d["action"], kinematics(d), self.q_limit, draws(d),
-                                         self.stages, self.obs, self.noise_std if noisy else None,
-                                         self.noise_counter)  # fmt: skip
+        kin = self._place(d)
+        task_k.launch_observations(self.model, self.data, kin)

@@ -258,7 +258,7 @@ def test_runner_observation_and_stage_equal_the_simulators_with_ideal_inputs(sim
     vel_parts = np.r_[np.arange(OBS_DIM)[OBS["joint_vel"]], np.arange(OBS_DIM)[OBS["tray_vel"]]]
     exact_parts = np.setdiff1d(np.arange(OBS_DIM), vel_parts)
     for k in range(steps):
-        step = env.episode_step_t.numpy()
+        step = env.views.episode_step.numpy()
         q = v.arm_q.numpy().astype(np.float64)
         qd = v.arm_qd.numpy().astype(np.float64)
         bp, bv = v.ball_pos.numpy().astype(np.float64), v.ball_vel.numpy().astype(np.float64)
@@ -269,8 +269,8 @@ def test_runner_observation_and_stage_equal_the_simulators_with_ideal_inputs(sim
             r, e = ideal[w], estimating[w]
             if step[w] == 0:
                 resets += k > 0
-                task = dict(target=env.target_t.numpy()[w], launch_point=env.launch_point_t.numpy()[w],
-                            v_req=env.v_req_t.numpy()[w])  # fmt: skip
+                task = dict(target=env.views.target.numpy()[w], launch_point=env.views.launch_point.numpy()[w],
+                            v_req=env.views.v_req.numpy()[w])  # fmt: skip
                 for runner in (r, e):
                     runner.reset(q[w], 0.0, **task)
             t = step[w] * DT
@@ -279,7 +279,7 @@ def test_runner_observation_and_stage_equal_the_simulators_with_ideal_inputs(sim
             np.testing.assert_allclose(o_ideal, sim_obs[w], atol=2e-5, err_msg=f"step {k} world {w}")
             np.testing.assert_allclose(o_est[exact_parts], sim_obs[w][exact_parts], atol=2e-5)
             assert np.abs(o_est[vel_parts] - sim_obs[w][vel_parts]).max() < 0.15  # FD + low-pass lag
-            assert r.stage == env.stage_t.numpy()[w] == e.stage
+            assert r.stage == env.views.stage.numpy()[w] == e.stage
             left_catch += r.stage != Stage.CATCH
             targets[w] = r.command(actions[w])
             e.command(actions[w])
@@ -291,11 +291,11 @@ def test_runner_observation_and_stage_equal_the_simulators_with_ideal_inputs(sim
 
 
 def test_throw_back_velocity_is_the_simulators(sim):
-    gravity = sim.draws.gravity.numpy()
+    gravity = sim.data.draws.gravity.numpy()
     for w in range(sim.num_envs):
-        v_req, capped = deploy.throw_back_velocity(sim.launch_point_t.numpy()[w], robot=IIWA7, gravity=gravity[w])
-        np.testing.assert_allclose(v_req, sim.v_req_t.numpy()[w], rtol=1e-4, atol=1e-4)
-        assert capped == bool(sim.draws.v_req_capped.numpy()[w])
+        v_req, capped = deploy.throw_back_velocity(sim.views.launch_point.numpy()[w], robot=IIWA7, gravity=gravity[w])
+        np.testing.assert_allclose(v_req, sim.views.v_req.numpy()[w], rtol=1e-4, atol=1e-4)
+        assert capped == bool(sim.data.draws.v_req_capped.numpy()[w])
 
 
 def test_q_target_is_the_control_law_clamped_to_98_percent_of_the_limits(policy):

@@ -61,7 +61,7 @@ def test_time_out_resets_the_world_and_is_counted_apart(env):
         if time_out.any():
             saw_time_out = True
             # the world was reset inside the step: its new episode has just begun
-            assert torch.all(env.episode_step_t[time_out] == 0)
+            assert torch.all(env.views.episode_step[time_out] == 0)
             assert torch.all(obs[time_out][:, OBS["stage_onehot"]].argmax(dim=1) == Stage.CATCH)
     assert saw_time_out or env.episode_counters()["end_count"][labels.index("ball_missed")] > before[7]
     delta = env.episode_counters()["end_count"] - before
@@ -78,7 +78,7 @@ def test_non_finite_world_is_reset_counted_and_the_run_goes_on(env):
     obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM, device=env.device))
     assert bool(done[2])
     assert int(env.episode_counters()["end_count"][labels.index("non_finite")]) == before + 1
-    assert int(env.cause_t[2]) == Termination.NON_FINITE
+    assert int(env.views.cause[2]) == Termination.NON_FINITE
     assert torch.isfinite(obs).all() and torch.isfinite(reward).all()
     obs, reward, done, _, _ = env.step(torch.zeros(N, ACTION_DIM, device=env.device))
     assert torch.isfinite(obs).all() and not bool(done[2])
@@ -158,7 +158,7 @@ def test_mid_task_starts_put_the_ball_on_the_tray_in_the_drawn_stage():
     cfg = EnvConfig(mid_task_share=1.0, mid_task_stages=(int(Stage.THROW_BACK),))
     env = make_env(3, seed=5, config=cfg)
     obs = env.reset()
-    assert torch.all(env.stage_t == Stage.THROW_BACK)
+    assert torch.all(env.views.stage == Stage.THROW_BACK)
     assert torch.all(obs[:, OBS["stage_onehot"]].argmax(dim=1) == Stage.THROW_BACK)
     v = env.scene.views
     normal_gap = (v.ball_pos - v.tray_pos)[:, 2] - 0.04  # the initial tray is level
@@ -167,7 +167,7 @@ def test_mid_task_starts_put_the_ball_on_the_tray_in_the_drawn_stage():
     # a plain env throws every time
     plain = make_env(3, seed=5)
     plain.reset()
-    assert torch.all(plain.stage_t == Stage.CATCH)
+    assert torch.all(plain.views.stage == Stage.CATCH)
     assert torch.all(plain.scene.views.ball_pos[:, 0] > 2.0)
 
 
@@ -181,11 +181,11 @@ def test_mid_task_targets_are_away_from_where_the_ball_starts():
     cfg = EnvConfig(mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE), int(Stage.MOVE_TO_TARGET)))
     env = make_env(64, seed=9, config=cfg)
     env.reset()
-    gap = (env.target_t - env.scene.views.ball_pos).norm(dim=1)
+    gap = (env.views.target - env.scene.views.ball_pos).norm(dim=1)
     assert float(gap.min()) >= far - 1e-5
     ht = make_env(4, seed=9, config=EnvConfig(mid_task_share=1.0, mid_task_stages=(int(Stage.HOVER_AT_TARGET),)))
     ht.reset()
-    assert float((ht.target_t - ht.scene.views.ball_pos).norm(dim=1).max()) < 1e-5
+    assert float((ht.views.target - ht.scene.views.ball_pos).norm(dim=1).max()) < 1e-5
 
 
 def test_observation_noise_reaches_the_env_observations():
@@ -288,8 +288,8 @@ def test_the_critic_observation_is_the_policys_plus_the_clocks_and_the_true_ball
     c = env.critic_obs.numpy()
     assert c.shape == (12, CRITIC_OBS_DIM)
     np.testing.assert_array_equal(c[:, :OBS_DIM], obs.numpy())
-    p = env.params
-    st = env.stages
+    p = env.model.params
+    st = env.data.stages
     stage, hold = st.stage.numpy(), st.hold_steps.numpy()
     frontier, since = st.frontier.numpy(), st.frontier_steps.numpy()
     assert {int(Stage.HOVER), int(Stage.HOVER_AT_TARGET)} & set(stage.tolist())  # holds are under way
@@ -299,8 +299,8 @@ def test_the_critic_observation_is_the_policys_plus_the_clocks_and_the_true_ball
     np.testing.assert_allclose(c[:, CRITIC_OBS["hold_progress"]][:, 0], want_hold, atol=1e-6)
     budget = np.array([p.stage_budget[int(f)] for f in frontier])
     np.testing.assert_allclose(c[:, CRITIC_OBS["stage_time_left"]][:, 0], np.clip(1 - since / budget, 0, 1), atol=1e-6)
-    np.testing.assert_allclose(c[:, CRITIC_OBS["episode_time"]][:, 0], env.episode_step_t.numpy() / p.time_out_steps,
-                               atol=1e-6)  # fmt: skip
+    episode_time = env.views.episode_step.numpy() / p.time_out_steps
+    np.testing.assert_allclose(c[:, CRITIC_OBS["episode_time"]][:, 0], episode_time, atol=1e-6)
     np.testing.assert_array_equal(c[:, CRITIC_OBS["frontier_onehot"]].argmax(1), frontier)
     v = env.scene.views
     x, y, z, w = v.tray_quat.numpy().T.astype(np.float64)

@@ -6,18 +6,17 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
-import warp as wp
 from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
 from test_viz import short_config
 
 from nonprehensile import evaluate, inputs
 from nonprehensile.config import ConfigError, training_config
 from nonprehensile.env import make_env
-from nonprehensile.kernels.stages import StageEvents
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
 
@@ -38,27 +37,25 @@ def test_wilson_interval_hand_values():
 
 
 class FakeEnv:
-    """The buffers EpisodeTracker reads, set by hand for each step."""
+    """The views EpisodeTracker reads (``Env.views``), set by hand for each step."""
 
     def __init__(self, n: int):
         self.num_envs, self.device = n, torch.device("cpu")
-        self.events = StageEvents.allocate(n, "cpu")
-        self.cause_t = torch.zeros(n, dtype=torch.int32)
-        self.success_t = torch.zeros(n, dtype=torch.int32)
-        self.last_throw_landing_t = torch.zeros(n, 3)
-        self.last_throw_distance_t = torch.zeros(n)
-        self.last_throw_short_t = torch.zeros(n)
+        z = torch.zeros
+        self.views = SimpleNamespace(stage_prev=z(n, dtype=torch.int32), completed=z(n, dtype=torch.int32),
+                                     throw_result=z(n, dtype=torch.int32), cause=z(n, dtype=torch.int32),
+                                     success=z(n, dtype=torch.int32), last_throw_landing=z(n, 3),
+                                     last_throw_distance=z(n), last_throw_short=z(n))  # fmt: skip
 
     def set(self, stage_prev, completed, throw_result=(0, 0, 0), cause=(0, 0, 0), success=(0, 0, 0), throws=()):
-        wp.to_torch(self.events.stage_prev)[:] = torch.tensor(stage_prev)
-        wp.to_torch(self.events.completed)[:] = torch.tensor(completed)
-        wp.to_torch(self.events.throw_result)[:] = torch.tensor(throw_result)
-        self.cause_t[:] = torch.tensor(cause)
-        self.success_t[:] = torch.tensor(success)
+        v = self.views
+        for name, value in (("stage_prev", stage_prev), ("completed", completed), ("throw_result", throw_result),
+                            ("cause", cause), ("success", success)):  # fmt: skip
+            getattr(v, name)[:] = torch.tensor(value)
         for w, distance in throws:  # the counters keep each ended episode's throw; the live events are reset
-            self.last_throw_distance_t[w] = distance
-            self.last_throw_short_t[w] = 2.5 - distance
-            self.last_throw_landing_t[w] = torch.tensor([distance, 0.0, 0.0])
+            v.last_throw_distance[w] = distance
+            v.last_throw_short[w] = 2.5 - distance
+            v.last_throw_landing[w] = torch.tensor([distance, 0.0, 0.0])
 
 
 def test_tracker_keeps_what_the_in_step_reset_clears():

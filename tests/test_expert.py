@@ -211,7 +211,7 @@ def test_a_student_that_leans_into_the_push_off_its_path_is_told_to_hold():
     push = expert.push_action.expand(4, -1)
     env.step(action + 0.5 * (push - action))  # the last action (observed) leans half-way into the push
     short = expert.windup - 0.1 * expert.push_span / expert.push_span.abs().max()
-    stage = env.stage_t.long()
+    stage = env.views.stage.long()
 
     def push_share(q: torch.Tensor) -> float:
         """World 0's label at joint positions q: its share of the way from the hold to the push."""
@@ -255,7 +255,7 @@ def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
     expert = Expert(env)
     obs = env.reset()
     for _ in range(100):
-        if bool((env.stage_t == Stage.HOVER).all()):
+        if bool((env.views.stage == Stage.HOVER).all()):
             break
         obs = env.step(expert(obs))[0]
     else:

@@ -156,7 +156,7 @@ def test_gradient_through_the_observation_kernels_matches_finite_differences():
     w = random_world(n, rng)
     t = Task(n, obs=ObservationConfig(noise_scale=1.0, noise_seed=9))
     t.set_stage(Stage.THROW_BACK)  # every part shown
-    t.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32, requires_grad=True)
+    t.data.obs = wp.zeros((n, OBS_DIM), dtype=wp.float32, requires_grad=True)
     weight = wp.array(rng.normal(size=(n, OBS_DIM)).astype(np.float32), dtype=wp.float32)
 
     def loss_of(d):

@@ -2,6 +2,7 @@
 which kernels compile a backward pass."""
 
 import ast
+import dataclasses
 import functools
 import importlib
 import pkgutil
@@ -190,3 +191,72 @@ def test_the_runner_walks_the_phases_without_branching_on_them():
     assert not branches, f"runner.py compares a phase by name at lines {branches}"
     learn = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "learn")
     assert learn.end_lineno - learn.lineno + 1 < 60
+
+
+def _env_reads(tree: ast.AST) -> set[tuple[int, str]]:
+    """(line, attribute) of every ``env.X`` and ``<…>.env.X`` read: the names tools give an Env (or the VecEnv that
+    wraps one, whose surface is the same contract)."""
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            v = node.value
+            if (isinstance(v, ast.Name) and v.id == "env") or (isinstance(v, ast.Attribute) and v.attr == "env"):
+                found.add((node.lineno, node.attr))
+    return found
+
+
+def test_no_tool_reads_the_env_past_its_documented_surface():
+    # the task's model and data (kernels/task.py) are the env's own; tools read Env.SURFACE (views, scene, ...)
+    from nonprehensile.env import Env
+
+    allowed = set(Env.SURFACE) | {"env"}  # env.env: a VecEnv's wrapped env
+    examples = {f"examples/{p.name}": p for p in (REPO / "examples").glob("*.py")}
+    tools = {m: p for m, p in MODULES.items() if m != "nonprehensile.env" and not m.startswith("nonprehensile.kernels")}
+    bad, seen = [], 0
+    for name, path in {**tools, **examples}.items():
+        for line, attr in _env_reads(ast.parse(path.read_text())):
+            seen += 1
+            if attr not in allowed:
+                bad.append(f"{name}:{line}: env.{attr}")
+    assert seen > 100 and not bad, bad
+
+
+def test_the_env_holds_a_dozen_attributes_and_its_surface_exists():
+    from nonprehensile.env import Env, TaskViews
+
+    tree = ast.parse(MODULES["nonprehensile.env"].read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Env")
+    held = {t.attr for n in ast.walk(cls) if isinstance(n, ast.Assign | ast.AnnAssign)
+            for t in (n.targets if isinstance(n, ast.Assign) else [n.target])
+            if isinstance(t, ast.Attribute) and isinstance(t.value, ast.Name) and t.value.id == "self"}  # fmt: skip
+    assert len(held) <= 12, sorted(held)
+    missing = [a for a in Env.SURFACE if not hasattr(Env, a) and a not in held]
+    assert not missing, missing
+    assert {"obs", "stage", "target", "hover_point"} <= {f.name for f in dataclasses.fields(TaskViews)}
+
+
+TASK_LAUNCHER_TYPES = {"TaskModel", "TaskData", "WorldKinematics"}
+"""What a task launcher takes; besides, a reset's launchers take which worlds (``flags: wp.array``) and the scene
+they write (``ResetScene``, an output)."""
+
+
+def test_every_task_launcher_takes_the_model_the_data_and_the_kinematics():
+    tree = ast.parse(MODULES["nonprehensile.kernels.task"].read_text())
+    launchers = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name.startswith("launch_")]
+    bad = []
+    for f in launchers:
+        for a in f.args.args:
+            kind = ast.unparse(a.annotation)
+            ok = kind in TASK_LAUNCHER_TYPES or (a.arg, kind) in {("flags", "wp.array"), ("scene", "ResetScene")}
+            if not ok:
+                bad.append(f"{f.name}({a.arg}: {kind})")
+    assert len(launchers) >= 12 and not bad, bad
+    # and no task launcher is left in the kernel modules themselves
+    kernel_modules = [m for m in MODULES if m.startswith("nonprehensile.kernels.") and not m.endswith(".task")]
+    others = [f"{m}.{n.name}" for m in kernel_modules
+              for n in ast.parse(MODULES[m].read_text()).body
+              if isinstance(n, ast.FunctionDef) and n.name.startswith("launch_")]  # fmt: skip
+    assert set(others) <= {
+        "nonprehensile.kernels.contact.launch_read_world_state",
+        "nonprehensile.kernels.world.launch_track_solver_pools",
+    }, others  # the scene's own

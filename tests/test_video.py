@@ -194,14 +194,15 @@ def test_scripted_policy_catches_and_replans_each_throw():
     with torch.inference_mode():
         for _ in range(300):
             obs, *_ = env.step(policy(obs))
-            reached |= env.stage_t.cpu().numpy() >= Stage.STABILIZE
+            reached |= env.views.stage.cpu().numpy() >= Stage.STABILIZE
             if reached.all():
                 break
     assert reached.all()
     first_goal = policy.q_goal.copy()
     # what a reset inside the step leaves in world 1: episode step 0 and a new throw (here: a steeper one)
-    env.episode_step_t[1] = 0
-    env.draws.ball_vel.assign(env.draws.ball_vel.numpy() * np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.15]], np.float32))
+    env.views.episode_step[1] = 0
+    launch_velocity = env.data.draws.ball_vel
+    launch_velocity.assign(launch_velocity.numpy() * np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.15]], np.float32))
     policy(obs)
     assert np.allclose(policy.q_goal[0], first_goal[0])  # world 0 is mid-episode: its plan stays
     assert not np.allclose(policy.q_goal[1], first_goal[1], atol=1e-3)  # world 1 has a new flight: a new plan
