@@ -78,7 +78,7 @@ def bench(
     physics step, + impact and impedance laws, the full env step, PPO iterations (rollout + update) at each
     --train-envs, with --teacher-envs the rollout of train --teacher for each --teacher, with --profile the env
     step's kernels; --deploy times the deployment runner's cycle on one CPU core instead."""
-    from nonprehensile import bench as bench_mod
+    from nonprehensile.tools import bench as bench_mod
 
     if deploy:
         t = bench_mod.time_deploy_cycle()
@@ -159,8 +159,7 @@ def train(
     --set may change and are printed; another robot is refused). One train writes to a run folder at a time. Under
     torchrun (`torchrun --nproc-per-node K -m nonprehensile.cli train ...`) each process trains on its own GPU and
     worlds with gradients averaged; rank 0 logs and writes."""
-    from nonprehensile import distributed
-    from nonprehensile.train import launch
+    from nonprehensile.train import distributed, launch
 
     options = launch.TrainOptions(
         envs=envs,
@@ -259,8 +258,8 @@ def play(
     """Run a policy (its deterministic mean action, or a scripted one) and show selected worlds: robot, tray,
     ball and its trail, launch point, target, release point, the stage and every reward term, in Rerun and/or as a
     USD stage, or as a video file rendered offscreen (the stage as a caption)."""
-    from nonprehensile import play as play_mod
-    from nonprehensile import video as video_mod
+    from nonprehensile.tools import play as play_mod
+    from nonprehensile.tools import video as video_mod
 
     try:
         indices = [int(s) for s in worlds.split(",") if s.strip()]
@@ -313,9 +312,9 @@ def eval_(
     """Deterministic episodes of a policy: the share of throws reaching each stage and the full sequence with 95%
     Wilson intervals, episode ends by cause, and how close the thrown-back ball comes to its launch point.
     With --deploy-sim: the same for the deployment runner fed only what a robot and a tracker give."""
-    from nonprehensile import deploy_sim as deploy_sim_mod
-    from nonprehensile import evaluate
     from nonprehensile.config import SensingConfig
+    from nonprehensile.tools import deploy_sim as deploy_sim_mod
+    from nonprehensile.tools import evaluate
 
     if deploy_sim:
         if checkpoint and "," in checkpoint:
@@ -341,7 +340,7 @@ def export(
 ) -> None:
     """Export the deterministic policy (Softsign mean action) with its observation layout, action scaling, control
     rate, robot and joint limits as metadata."""
-    from nonprehensile import export as export_mod
+    from nonprehensile.tools import export as export_mod
 
     path = export_mod.export(checkpoint=checkpoint, fmt=fmt, out=out)
     typer.echo(f"wrote {path}")

@@ -17,12 +17,12 @@ import time
 import torch
 
 from nonprehensile.config import NetworkSpec, PPOConfig, training_config
-from nonprehensile.env import make_env
-from nonprehensile.evaluate import env_config, run_episodes, summarize
-from nonprehensile.expert import Expert
 from nonprehensile.layout import STAGE_LABELS, Stage
-from nonprehensile.ppo import ActorCritic
+from nonprehensile.policies.expert import Expert
+from nonprehensile.policies.network import ActorCritic
 from nonprehensile.startup import configure_cpu_threads
+from nonprehensile.task.env import make_env
+from nonprehensile.tools.evaluate import env_config, run_episodes, summarize
 
 
 def main() -> None:

@@ -226,7 +226,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = args.policy
         if path is None:  # torch and onnx make it; a robot PC given an exported policy needs neither
-            from nonprehensile.export import export_untrained_policy
+            from nonprehensile.tools.export import export_untrained_policy
 
             path = export_untrained_policy(Path(tmp) / "untrained.onnx")
         r = dry_run(path, args.seconds)

@@ -14,7 +14,7 @@ import argparse
 import numpy as np
 import warp as wp
 
-from nonprehensile.scene import Scene
+from nonprehensile.sim.scene import Scene
 
 G = 9.81
 T_PRE = 0.006

@@ -17,11 +17,11 @@ import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile, record_function
 
-from nonprehensile import expert as expert_module
-from nonprehensile import kinematics
 from nonprehensile.config import EnvConfig
-from nonprehensile.env import make_env
-from nonprehensile.evaluate import env_config
+from nonprehensile.policies import expert as expert_module
+from nonprehensile.sim import kinematics
+from nonprehensile.task.env import make_env
+from nonprehensile.tools.evaluate import env_config
 
 
 def _label_methods(cls) -> None:

@@ -1,4 +1,4 @@
-"""Compute a robot's throw-back release reference (``assets/<robot>_release.json``, ``nonprehensile.throwback``).
+"""Compute a robot's throw-back release reference (``assets/<robot>_release.json``, ``nonprehensile.sim.throwback``).
 
 The throw-back asks for the ball to be thrown towards the thrower as far as the arm can (docs/paper_map.md, IV-C).
 Under the paper's impedance law the joints top out at Ks·k_a·Δt/Kd (1.03 rad/s, 0.51 for joints 6–7), and a ball on
@@ -30,11 +30,11 @@ import numpy as np
 import torch
 import warp as wp
 
-from nonprehensile import throws
 from nonprehensile.config import ContactConfig, RandomizationConfig, SimConfig, TaskConfig, ThrowConfig
-from nonprehensile.robots import get_robot
-from nonprehensile.scene import Scene
-from nonprehensile.throwback import floor_landing, max_speed_along, min_speed_velocity, release_joint_speeds
+from nonprehensile.sim import throws
+from nonprehensile.sim.robots import get_robot
+from nonprehensile.sim.scene import Scene
+from nonprehensile.sim.throwback import floor_landing, max_speed_along, min_speed_velocity, release_joint_speeds
 
 MAX_PUSH = 150
 CARRY_SPEED = np.array([0.8, 0.8, 0.8, 0.8, 0.8, 0.4, 0.4])

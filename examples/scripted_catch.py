@@ -2,7 +2,7 @@
 
     python examples/scripted_catch.py --worlds 64 --device cpu
 
-The planner is ``nonprehensile.scripted.ScriptedCatcher`` (the policy ``nonprehensile play --policy scripted``
+The planner is ``nonprehensile.policies.scripted.ScriptedCatcher`` (the policy ``nonprehensile play --policy scripted``
 runs; its docstring tells how it plans): it intercepts each throw's known flight by inverse kinematics, level or
 turned towards the ball by ``--face``, from ``--below`` m under the ball, optionally waiting ``--retreat`` m up the
 flight line and leaving ``--lead`` s early (a "soft" catch), and with ``--track`` follows the ball in closed loop
@@ -22,11 +22,11 @@ import numpy as np
 import warp as wp
 
 from nonprehensile.config import EnvConfig
-from nonprehensile.env import make_env
-from nonprehensile.evaluate import EpisodeTracker
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS, Stage
-from nonprehensile.scripted import ScriptedCatcher
+from nonprehensile.policies.scripted import ScriptedCatcher
+from nonprehensile.task.env import make_env
+from nonprehensile.tools.evaluate import EpisodeTracker
 
 
 def main() -> None:

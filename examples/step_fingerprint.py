@@ -22,7 +22,7 @@ def record(out: str, steps: int = 400, worlds: int = 16) -> None:
     import torch
 
     from nonprehensile.config import training_config
-    from nonprehensile.env import make_env
+    from nonprehensile.task.env import make_env
 
     env = make_env(worlds, "cpu", 3, training_config("iiwa7", mid_task_share=0.6))
     env.reset()

@@ -1,11 +1,11 @@
 """The chain's kinematics, one thread per row: the scripted expert's plans (inverse kinematics of the tray frame) and
 its every-step forward kinematics.
 
-The expert (``nonprehensile.expert``) plans a catch pose when an episode begins and a levelled carry path when TB
-begins: damped least squares iterated 60 times, and 32 waypoints × 30 iterations. In PyTorch each iteration is
+The expert (``nonprehensile.policies.expert``) plans a catch pose when an episode begins and a levelled carry path
+when TB begins: damped least squares iterated 60 times, and 32 waypoints × 30 iterations. In PyTorch each iteration is
 about 150 small tensor operations, so a carry plan was 142,000 of them: on an H100 a distillation of 4096 worlds
 stepped 190 × slower than PPO, launch-bound (docs/performance.md). Here each plan is one launch that iterates in
-registers. The chain is ``nonprehensile.kinematics.ArmKinematics``'s (read from the MJCF; every joint turns about
+registers. The chain is ``nonprehensile.sim.kinematics.ArmKinematics``'s (read from the MJCF; every joint turns about
 its local +z), whose torch ``forward``/``jacobian`` the tests compare with MuJoCo's and these kernels with.
 """
 

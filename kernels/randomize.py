@@ -5,7 +5,7 @@ One thread per world; only worlds whose ``reset_mask`` is non-zero draw. Each dr
 (seed, world, how many times that world has been reset), so a world's k-th episode is the same whatever
 the other worlds do, and a run with the same seed repeats. The counter lives on the device, so the
 launch can sit inside a captured graph. Host twins of the deterministic parts are in
-``nonprehensile/throws.py``.
+``nonprehensile/sim/throws.py``.
 """
 
 from __future__ import annotations

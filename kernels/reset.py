@@ -243,8 +243,8 @@ class NominalBall:
 
 
 class ResetScene(Protocol):
-    """What the resets write of the scene (``nonprehensile.scene.Scene``, which imports these kernels and so is named
-    here by its shape): Newton's current state, MuJoCo Warp's model and the per-world buffers."""
+    """What the resets write of the scene (``nonprehensile.sim.scene.Scene``, which imports these kernels and so is
+    named here by its shape): Newton's current state, MuJoCo Warp's model and the per-world buffers."""
 
     layout: WorldLayout
     state_0: newton.State

@@ -2,7 +2,7 @@
 
 One thread per world. Each control step, after the physics, launches ``update_stages``, then the terminations and
 rewards that read its events, and for the worlds that ended ``reset_stages`` after their new draws; the order is
-written once, in ``Env._simulate`` (nonprehensile/env.py), a list of launches.
+written once, in ``Env._simulate`` (nonprehensile/task/env.py), a list of launches.
 
 All buffers come from the caller and are written in place; nothing reads back to the host, so the
 sequence can sit inside a captured CUDA graph. One TaskParams (make_task_params) serves every kernel.
@@ -15,7 +15,7 @@ sequence can sit inside a captured CUDA graph. One TaskParams (make_task_params)
     ball_pos, ball_vel (N,) vec3
     target (N,) vec3       MT/HT target point, m
     launch_point (N,) vec3 where the ball was thrown from (the thrower: the throw-back's direction), m
-    v_req (N,) vec3        the throw-back velocity asked for, m/s (nonprehensile/throwback.py)
+    v_req (N,) vec3        the throw-back velocity asked for, m/s (nonprehensile/sim/throwback.py)
     gravity (1,), (N,) or (N+1,) vec3  per-world gravity, m/s² (Newton's model.gravity fits)
 in/out (the stage machine's state, zeroed for a world by ``reset_stages``):
     stage (N,) int32          current stage, STAGE_*

@@ -1,4 +1,4 @@
-"""PPO's update written plainly, as the algorithm reads (and as ``ppo.py`` ran it before its update moved onto the
+"""PPO's update written plainly, as the algorithm reads (and as ``train/ppo.py`` ran it before its update moved onto the
 device): one Adam over every parameter, the learning rate a Python float adapted after a host read of each
 minibatch's KL, a non-finite minibatch skipped by a host-side ``continue``. ``test_ppo.py`` holds ``PPO.update``
 (no host sync, device-side rate, fused Adam, CUDA graphs on a GPU) to the same losses and parameters."""
@@ -10,7 +10,7 @@ import math
 import torch
 from torch import nn
 
-from nonprehensile.ppo import PPO, entropy_coefficient, gaussian_kl, imitation_loss
+from nonprehensile.train.ppo import PPO, entropy_coefficient, gaussian_kl, imitation_loss
 
 
 class ReferenceUpdate:

@@ -8,7 +8,6 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import warp as wp
 
-from nonprehensile import task_np
 from nonprehensile.config import EnvConfig, ObservationConfig, RewardConfig, TaskConfig, TerminationConfig
 from nonprehensile.kernels import rewards, terminations
 from nonprehensile.kernels import task as task_k
@@ -17,8 +16,9 @@ from nonprehensile.kernels.reset import NominalBall
 from nonprehensile.kernels.task import TaskData, TaskModel
 from nonprehensile.kernels.world import WorldKinematics
 from nonprehensile.layout import Stage
-from nonprehensile.robots import IIWA7
-from nonprehensile.throwback import release_reference
+from nonprehensile.sim.robots import IIWA7
+from nonprehensile.sim.throwback import release_reference
+from nonprehensile.task import task_np
 
 Q_LIMIT, QD_LIMIT, _ = IIWA7.limits()
 RELEASE_POINT = np.asarray(release_reference("iiwa7").point)

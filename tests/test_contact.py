@@ -6,7 +6,7 @@ Every case is one world of the same scene, stepped together with the arm holding
 import numpy as np
 import pytest
 
-from nonprehensile.scene import Scene
+from nonprehensile.sim.scene import Scene
 
 G = 9.81
 COR_CASES = [(e, v) for e in (0.2, 0.3, 0.4) for v in (1.0, 2.5, 4.0, 6.0)]

@@ -8,7 +8,7 @@ import warp as wp
 
 from nonprehensile.config import ControlConfig
 from nonprehensile.kernels import control as ck
-from nonprehensile.scene import Scene
+from nonprehensile.sim.scene import Scene
 
 
 @pytest.fixture(scope="module")

@@ -17,11 +17,12 @@ import torch
 from rich.console import Console
 from task_twin import Task, World, quat_from_axis_angle, quat_rotate
 
-from nonprehensile import deploy, deploy_sim
+from nonprehensile import deploy
 from nonprehensile.config import ConfigError, TaskConfig, TerminationConfig
-from nonprehensile.export import ONNX_OPSET, export_untrained_policy
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, STAGE_LABELS, Stage, ThrowResult
-from nonprehensile.robots import IIWA7
+from nonprehensile.sim.robots import IIWA7
+from nonprehensile.tools import deploy_sim
+from nonprehensile.tools.export import ONNX_OPSET, export_untrained_policy
 
 REPO = Path(__file__).resolve().parents[1]
 DT = 0.004
@@ -235,7 +236,7 @@ def test_stage_tracker_matches_the_stage_kernel_on_random_sequences():
 @pytest.fixture(scope="module")
 def sim():
     from nonprehensile.config import EnvConfig
-    from nonprehensile.env import make_env
+    from nonprehensile.task.env import make_env
 
     cfg = EnvConfig(termination=replace(TerminationConfig(), time_out_steps=400))
     return make_env(4, device="cpu", seed=1, config=cfg)
@@ -364,7 +365,7 @@ def test_policy_files_are_checked(tmp_path, policy):
 def test_deploy_sim_evaluation_reports_both_runs(tmp_path):
     """From a training checkpoint (exported to ONNX on the fly), 2 worlds, short episodes."""
     from nonprehensile.config import EnvConfig, NetworkSpec
-    from nonprehensile.ppo import ActorCritic
+    from nonprehensile.policies.network import ActorCritic
     from nonprehensile.train import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_atomic
 
     spec = NetworkSpec()

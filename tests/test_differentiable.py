@@ -7,7 +7,7 @@ import warp as wp
 
 from nonprehensile.config import SimConfig
 from nonprehensile.kernels import control as ck
-from nonprehensile.scene import Scene
+from nonprehensile.sim.scene import Scene
 
 
 @wp.kernel

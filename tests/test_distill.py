@@ -14,10 +14,10 @@ from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (a fi
 from nonprehensile.config import ConfigError, DistillConfig, PPOConfig, RunnerConfig
 from nonprehensile.layout import OBS, Stage
 from nonprehensile.policies import EXPERT
-from nonprehensile.ppo import PPO
 from nonprehensile.train import CheckpointError, Runner, read_checkpoint
 from nonprehensile.train import runner as runner_module
 from nonprehensile.train.distill import bc_coefficient
+from nonprehensile.train.ppo import PPO
 
 
 class ToyTeacher:

@@ -21,12 +21,12 @@ from rich.console import Console
 from test_runner import SMALL, ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse fixture)
 from typer.testing import CliRunner
 
-from nonprehensile import distributed, train
+from nonprehensile import train
 from nonprehensile.cli import app
-from nonprehensile.distributed import Distributed
-from nonprehensile.metrics import merge_rank_stats
-from nonprehensile.train import launch
+from nonprehensile.train import distributed, launch
 from nonprehensile.train import runner as train_runner
+from nonprehensile.train.distributed import Distributed
+from nonprehensile.train.metrics import merge_rank_stats
 
 ENVS, ITERATIONS, SEED = 8, 2, 3
 

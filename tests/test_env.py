@@ -1,4 +1,4 @@
-"""The environment contract (nonprehensile/env.py) on Warp's CPU device."""
+"""The environment contract (nonprehensile/task/env.py) on Warp's CPU device."""
 
 import re
 from dataclasses import replace
@@ -20,11 +20,11 @@ from nonprehensile.config import (
     apply_overrides,
     training_config,
 )
-from nonprehensile.env import make_env
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, Stage
-from nonprehensile.scene import Scene
-from nonprehensile.vec_env import VecEnv
+from nonprehensile.sim.scene import Scene
+from nonprehensile.task.env import make_env
+from nonprehensile.task.vec_env import VecEnv
 
 N = 6
 
@@ -207,7 +207,7 @@ def test_observation_noise_reaches_the_env_observations():
 
 def test_training_config_turns_the_noise_on_and_eval_keeps_it_off():
     from nonprehensile.config import TRAINING_ACTION_NOISE, training_config
-    from nonprehensile.evaluate import env_config
+    from nonprehensile.tools.evaluate import env_config
 
     train = training_config("iiwa7", mid_task_share=0.3, gamma=0.99)
     assert train.observation.noise_scale == 1.0 and train.action_noise_std == TRAINING_ACTION_NOISE > 0.0

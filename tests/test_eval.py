@@ -14,11 +14,12 @@ import torch
 from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
 from test_viz import short_config
 
-from nonprehensile import evaluate, inputs
+from nonprehensile import inputs
 from nonprehensile.config import ConfigError, training_config
-from nonprehensile.env import make_env
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
+from nonprehensile.task.env import make_env
+from nonprehensile.tools import evaluate
 
 
 @pytest.fixture(scope="module")
@@ -253,9 +254,9 @@ def _no_env(*args, **kwargs):
 
 @pytest.mark.skipif(sys.platform != "linux", reason="/proc is Linux's")
 def test_eval_refuses_unwritable_outputs_and_absurd_sizes_before_any_work(checkpoint, monkeypatch):
-    import nonprehensile.env
+    import nonprehensile.task.env
 
-    monkeypatch.setattr(nonprehensile.env, "make_env", _no_env)
+    monkeypatch.setattr(nonprehensile.task.env, "make_env", _no_env)
     ck = ("eval", "--checkpoint", str(checkpoint), "--device", "cpu")
     assert_one_line_error(invoke(*ck, "--json", "/proc/x.json"), "--json /proc/x.json", "cannot write there")
     assert_one_line_error(invoke(*ck, "--episodes", "999999999999"), "--episodes 999,999,999,999", "memory")
@@ -267,9 +268,9 @@ def test_eval_results_are_never_lost(checkpoint, tmp_path, monkeypatch):
     where."""
     import shutil
 
-    import nonprehensile.env
+    import nonprehensile.task.env
 
-    real = nonprehensile.env.make_env
+    real = nonprehensile.task.env.make_env
     folder = tmp_path / "gone"
     folder.mkdir()
 
@@ -277,7 +278,7 @@ def test_eval_results_are_never_lost(checkpoint, tmp_path, monkeypatch):
         shutil.rmtree(folder)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(nonprehensile.env, "make_env", make_env_then_lose_the_folder)
+    monkeypatch.setattr(nonprehensile.task.env, "make_env", make_env_then_lose_the_folder)
     monkeypatch.setattr(evaluate, "env_config", lambda trained, *_: short_config(30))
     result = invoke("eval", "--checkpoint", str(checkpoint), "--episodes", "2", "--envs", "2", "--device", "cpu",
                     "--json", str(folder / "e.json"))  # fmt: skip

@@ -1,6 +1,6 @@
-"""The scripted expert (nonprehensile/expert.py) and its batched kinematics (nonprehensile/kinematics.py): the chain
-against MuJoCo, the inverse kinematics, and the expert's episodes: it catches, and from TB starts it throws the ball
-back with success (the feasibility of the throw-back, kept in CI)."""
+"""The scripted expert (nonprehensile/policies/expert.py) and its batched kinematics (nonprehensile/sim/kinematics.py):
+the chain against MuJoCo, the inverse kinematics, and the expert's episodes: it catches, and from TB starts it throws
+the ball back with success (the feasibility of the throw-back, kept in CI)."""
 
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from nonprehensile import throws
 from nonprehensile.config import training_config
-from nonprehensile.env import make_env
-from nonprehensile.evaluate import EVAL_SEED_OFFSET, env_config, run_episodes, summarize
-from nonprehensile.expert import CARRY, CARRY_WAYPOINTS, SETTLE, Expert
-from nonprehensile.kinematics import ArmKinematics
 from nonprehensile.layout import Stage
-from nonprehensile.robots import IIWA7, IIWA14
+from nonprehensile.policies.expert import CARRY, CARRY_WAYPOINTS, SETTLE, Expert
+from nonprehensile.sim import throws
+from nonprehensile.sim.kinematics import ArmKinematics
+from nonprehensile.sim.robots import IIWA7, IIWA14
+from nonprehensile.task.env import make_env
+from nonprehensile.tools.evaluate import EVAL_SEED_OFFSET, env_config, run_episodes, summarize
 
 
 @pytest.mark.parametrize("robot", [IIWA7, IIWA14], ids=lambda r: r.name)
@@ -267,8 +267,8 @@ def test_the_hold_label_in_h_is_a_function_of_what_the_student_sees():
 
 def test_bench_times_the_teacher_rollout(device):
     """``bench --teacher-envs``: the expert's rollout is timed apart from the env step (its share, not 0 or 1)."""
-    from nonprehensile.bench import time_teacher_steps
-    from nonprehensile.scene import warp_device
+    from nonprehensile.sim.scene import warp_device
+    from nonprehensile.tools.bench import time_teacher_steps
 
     row = time_teacher_steps(8, warp_device(device), "iiwa7", steps=5, warmup=2)
     assert row["worlds"] == 8 and row["steps_per_s"] > 0.0

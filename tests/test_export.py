@@ -18,7 +18,7 @@ from nonprehensile import train
 from nonprehensile.cli import app
 from nonprehensile.config import PPOConfig, RunnerConfig
 from nonprehensile.layout import CRITIC_OBS_DIM, LAYOUT_VERSION, OBS_DIM, OBS_PARTS, Stage
-from nonprehensile.robots import IIWA7
+from nonprehensile.sim.robots import IIWA7
 
 
 def make_checkpoint(path: Path, robot: str = "iiwa7") -> Path:
@@ -187,7 +187,7 @@ class Built(Exception):
 
 
 def test_eval_play_and_deploy_sim_build_the_env_the_checkpoint_trained_in(trained_12, monkeypatch):
-    import nonprehensile.env
+    import nonprehensile.task.env
 
     built = []
 
@@ -195,7 +195,7 @@ def test_eval_play_and_deploy_sim_build_the_env_the_checkpoint_trained_in(traine
         built.append(cfg)
         raise Built
 
-    monkeypatch.setattr(nonprehensile.env, "make_env", make_env)
+    monkeypatch.setattr(nonprehensile.task.env, "make_env", make_env)
     ck = str(trained_12)
     commands = (
         ("eval", "--checkpoint", ck),
@@ -239,8 +239,8 @@ def test_config_survives_the_checkpoint_round_trip(tmp_path):
 def test_a_checkpoint_without_an_env_record_gets_what_train_ran_then():
     """The committed CPU checkpoint (format 1 before the env_config record): training_config for its robot and
     share; eval and play make that an evaluation."""
-    from nonprehensile import evaluate
     from nonprehensile.config import training_config
+    from nonprehensile.tools import evaluate
 
     path = Path(__file__).resolve().parents[1] / "docs" / "checkpoints" / "cpu9_share70_model_004761.pt"
     ckpt = train.read_checkpoint(path)

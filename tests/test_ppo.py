@@ -14,7 +14,8 @@ from test_runner import ToyReachEnv, one_torch_thread  # noqa: F401 (an autouse 
 
 from nonprehensile.config import ConfigError, NetworkSpec, PPOConfig
 from nonprehensile.layout import ACTION_DIM, CRITIC_OBS, CRITIC_OBS_DIM, NUM_STAGES, OBS, OBS_DIM
-from nonprehensile.ppo import PPO, ActorCritic, compute_gae, entropy_coefficient
+from nonprehensile.policies.network import ActorCritic
+from nonprehensile.train.ppo import PPO, compute_gae, entropy_coefficient
 
 
 def test_gae_hand_computed_with_time_out():
@@ -94,7 +95,7 @@ def test_log_std_stays_within_bounds():
 
 def test_gaussian_log_prob_matches_torch_distributions():
     mean, std, x = torch.randn(5, ACTION_DIM), torch.rand(ACTION_DIM) + 0.1, torch.randn(5, ACTION_DIM)
-    from nonprehensile.ppo import gaussian_log_prob
+    from nonprehensile.policies.network import gaussian_log_prob
 
     want = torch.distributions.Normal(mean, std).log_prob(x).sum(-1)
     torch.testing.assert_close(gaussian_log_prob(x, mean, std), want)

@@ -26,7 +26,7 @@ from nonprehensile.config import PPOConfig, RewardConfig, SimConfig, TaskConfig,
 from nonprehensile.kernels import rewards
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import Stage
-from nonprehensile.throwback import release_reference, required_velocity
+from nonprehensile.sim.throwback import release_reference, required_velocity
 
 C, S, H, MT, HT, TB = list(Stage)
 GAMMA = PPOConfig().gamma

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import warp as wp
 
-from nonprehensile import throwback, throws
 from nonprehensile.config import ConfigError, ContactConfig, RandomizationConfig, ThrowConfig
 from nonprehensile.kernels import randomize
-from nonprehensile.robots import IIWA7
-from nonprehensile.throwback import release_reference, required_velocity
+from nonprehensile.sim import throwback, throws
+from nonprehensile.sim.robots import IIWA7
+from nonprehensile.sim.throwback import release_reference, required_velocity
 
 N = 256
 

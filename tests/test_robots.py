@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from nonprehensile.robots import IIWA7, IIWA14, ROBOTS, get_robot
+from nonprehensile.sim.robots import IIWA7, IIWA14, ROBOTS, get_robot
 
 # datasheet tables (shared/robots/iiwa7.md, iiwa14.md)
 DEG = math.pi / 180

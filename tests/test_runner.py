@@ -1,5 +1,5 @@
 """Runner: checkpoints (save → load, resume, refusals), Ctrl-C, the per-iteration statistics. ``ToyReachEnv``, a
-tiny torch env that follows the contract of ``nonprehensile.env``, is shared with test_ppo and test_train_cli."""
+tiny torch env that follows the contract of ``nonprehensile.task.env``, is shared with test_ppo and test_train_cli."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import torch
 
 from nonprehensile.config import PPOConfig, RunnerConfig
 from nonprehensile.layout import ACTION_DIM, CRITIC_OBS, CRITIC_OBS_DIM, NUM_STAGES, OBS, OBS_DIM, STAGE_LABELS
+from nonprehensile.task.vec_env import VecEnv
 from nonprehensile.train import (
     CheckpointError,
     EpisodeStats,
@@ -24,7 +25,6 @@ from nonprehensile.train import (
     load_policy,
     read_checkpoint,
 )
-from nonprehensile.vec_env import VecEnv
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from nonprehensile.scene import Scene
+from nonprehensile.sim.scene import Scene
 
 
 def test_views_match_the_current_state_after_every_step():

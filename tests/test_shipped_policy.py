@@ -12,9 +12,10 @@ import torch
 from rich.console import Console
 from test_export import invoke
 
-from nonprehensile import evaluate, inputs
+from nonprehensile import inputs
 from nonprehensile.layout import LAYOUT_VERSION, OBS_DIM
 from nonprehensile.policies import file_sha256, load_policy, read_checkpoint
+from nonprehensile.tools import evaluate
 
 SHIPPED = inputs.shipped_policy()
 pytestmark = pytest.mark.skipif(SHIPPED is None, reason="no policy ships with this install")

@@ -7,8 +7,8 @@ from task_twin import RELEASE_POINT, TRAY_POS, Task, World, quat_from_axis_angle
 from nonprehensile.config import TaskConfig
 from nonprehensile.kernels import stages
 from nonprehensile.layout import Stage, ThrowResult
-from nonprehensile.task_np import judge_throw
-from nonprehensile.throwback import floor_landing, min_speed_velocity, thrown_distance
+from nonprehensile.sim.throwback import floor_landing, min_speed_velocity, thrown_distance
+from nonprehensile.task.task_np import judge_throw
 
 C, S, H, MT, HT, TB = list(Stage)
 R_BALL = 0.04

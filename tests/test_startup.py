@@ -16,8 +16,9 @@ import warp as wp
 from rich.console import Console
 from test_export import assert_one_line_error, invoke
 
-from nonprehensile import memory, startup
+from nonprehensile import startup
 from nonprehensile.cli import _checkpoint_help
+from nonprehensile.sim import memory
 from nonprehensile.train import signals
 
 

@@ -107,13 +107,13 @@ def test_deploy_imports_nothing_that_imports_warp_or_torch_and_stands_below_eval
     for m in deploy:
         heavy = {r: THIRD_PARTY[r] & {"warp", "torch", "newton"} for r in _reaches(m)}
         assert not any(heavy.values()), {r: h for r, h in heavy.items() if h}
-        assert _level(m) < min(_level("nonprehensile.evaluate"), _level("nonprehensile.train.runner"))
+        assert _level(m) < min(_level("nonprehensile.tools.evaluate"), _level("nonprehensile.train.runner"))
 
 
 def test_the_tools_that_run_a_policy_take_it_from_the_policies_room_not_from_training():
     # eval, play, export and deploy-sim read checkpoints through nonprehensile.policies; train/ writes them
-    for m in ("nonprehensile.evaluate", "nonprehensile.play", "nonprehensile.export", "nonprehensile.deploy_sim",
-              "nonprehensile.policies"):  # fmt: skip
+    for m in ("nonprehensile.tools.evaluate", "nonprehensile.tools.play", "nonprehensile.tools.export",
+              "nonprehensile.tools.deploy_sim", "nonprehensile.policies"):  # fmt: skip
         training = {r for r in _reaches(m) if r.startswith("nonprehensile.train")}
         assert not training, (m, training)
 
@@ -207,11 +207,11 @@ def _env_reads(tree: ast.AST) -> set[tuple[int, str]]:
 
 def test_no_tool_reads_the_env_past_its_documented_surface():
     # the task's model and data (kernels/task.py) are the env's own; tools read Env.SURFACE (views, scene, ...)
-    from nonprehensile.env import Env
+    from nonprehensile.task.env import Env
 
     allowed = set(Env.SURFACE) | {"env"}  # env.env: a VecEnv's wrapped env
     examples = {f"examples/{p.name}": p for p in (REPO / "examples").glob("*.py")}
-    tools = {m: p for m, p in MODULES.items() if m != "nonprehensile.env" and not m.startswith("nonprehensile.kernels")}
+    tools = {m: p for m, p in MODULES.items() if m != "nonprehensile.task.env" and ".kernels" not in m}
     bad, seen = [], 0
     for name, path in {**tools, **examples}.items():
         for line, attr in _env_reads(ast.parse(path.read_text())):
@@ -222,9 +222,9 @@ def test_no_tool_reads_the_env_past_its_documented_surface():
 
 
 def test_the_env_holds_a_dozen_attributes_and_its_surface_exists():
-    from nonprehensile.env import Env, TaskViews
+    from nonprehensile.task.env import Env, TaskViews
 
-    tree = ast.parse(MODULES["nonprehensile.env"].read_text())
+    tree = ast.parse(MODULES["nonprehensile.task.env"].read_text())
     cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Env")
     held = {t.attr for n in ast.walk(cls) if isinstance(n, ast.Assign | ast.AnnAssign)
             for t in (n.targets if isinstance(n, ast.Assign) else [n.target])
@@ -260,3 +260,28 @@ def test_every_task_launcher_takes_the_model_the_data_and_the_kinematics():
         "nonprehensile.kernels.contact.launch_read_world_state",
         "nonprehensile.kernels.world.launch_track_solver_pools",
     }, others  # the scene's own
+
+
+ROOMS = ("config", "kernels", "sim", "task", "policies", "train", "tools", "deploy")
+"""The folders of nonprehensile, by concern (README, "Layout"); ``kernels`` installs as ``nonprehensile.kernels``."""
+
+
+def _room(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 and parts[1] in ROOMS else module
+
+
+def test_the_rooms_stack_without_a_back_arrow_and_few_modules_stand_loose():
+    rooms: dict[str, set[str]] = {}
+    for m, deps in GRAPH.items():
+        rooms.setdefault(_room(m), set()).update(_room(d) for d in deps if _room(d) != _room(m))
+
+    @functools.cache
+    def floor(room: str, path: tuple[str, ...] = ()) -> int:
+        assert room not in path, "rooms import each other: " + " -> ".join((*path[path.index(room) :], room))
+        return 1 + max((floor(d, (*path, room)) for d in rooms.get(room, ())), default=0)
+
+    assert max(floor(r) for r in rooms) <= 9
+    assert floor("tools") > floor("train") > floor("policies") > floor("sim") > floor("kernels")
+    loose = sorted(p.name for p in (REPO / "nonprehensile").glob("*.py"))
+    assert len(loose) <= 8, loose

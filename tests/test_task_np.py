@@ -1,4 +1,4 @@
-"""The host reference of the task (nonprehensile/task_np.py and the throw-back's geometry in throwback.py) on its
+"""The host reference of the task (nonprehensile/task/task_np.py and the throw-back's geometry in throwback.py) on its
 own: the landing point against a fine simulation, one world against a batch, and that the deployment side imports
 neither Warp nor torch. The kernels are
 compared against it in test_observations.py, test_stages.py and test_deploy.py."""
@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from nonprehensile import task_np
 from nonprehensile.layout import OBS, Stage
-from nonprehensile.throwback import floor_landing, thrown_distance
+from nonprehensile.sim.throwback import floor_landing, thrown_distance
+from nonprehensile.task import task_np
 
 
 def test_floor_landing_matches_a_fine_simulation():
@@ -84,7 +84,7 @@ def test_hover_stage_without_a_hover_point_is_refused():
 
 def test_the_robot_side_imports_neither_warp_nor_torch():
     code = (
-        "import sys, nonprehensile.deploy, nonprehensile.task_np; "
+        "import sys, nonprehensile.deploy, nonprehensile.task.task_np; "
         "print(sorted(m for m in ('warp', 'torch', 'newton') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

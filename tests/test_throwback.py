@@ -1,13 +1,13 @@
-"""The throw-back (nonprehensile/throwback.py, docs/paper_map.md IV-C): the release reference of each robot against
+"""The throw-back (nonprehensile/sim/throwback.py, docs/paper_map.md IV-C): the release reference of each robot against
 its MJCF, v_req as the reset kernel draws it, and the tray-speed programme that SPEC section 3 asked for."""
 
 import numpy as np
 import pytest
 import warp as wp
 
-from nonprehensile import throwback, throws
 from nonprehensile.config import ContactConfig, RandomizationConfig, ThrowConfig
-from nonprehensile.robots import IIWA7, IIWA14, ROBOTS
+from nonprehensile.sim import throwback, throws
+from nonprehensile.sim.robots import IIWA7, IIWA14, ROBOTS
 
 G = np.array([0.0, 0.0, -9.81])
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from nonprehensile import throwback, throws
 from nonprehensile.config import ThrowConfig
-from nonprehensile.robots import IIWA7, IIWA14
+from nonprehensile.sim import throwback, throws
+from nonprehensile.sim.robots import IIWA7, IIWA14
 
 G = np.array([0.0, 0.0, -9.81])
 BALL_RADIUS = 0.04  # the MJCF: the tray frame sits this far below the centre of a ball lying on it

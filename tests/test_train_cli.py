@@ -187,7 +187,7 @@ def test_train_refuses_corrupt_and_foreign_checkpoints(tmp_path, toy_env):
 
 
 def test_train_with_the_real_env(tmp_path):
-    pytest.importorskip("nonprehensile.env", reason="nonprehensile.env is not written yet")
+    pytest.importorskip("nonprehensile.task.env", reason="nonprehensile.task.env is not written yet")
     result = invoke(
         "--envs", "8", "--iterations", "2", "--device", "cpu", "--log-dir", str(tmp_path), "--run-name", "e"
     )

@@ -17,12 +17,12 @@ from rich.console import Console
 from test_export import assert_one_line_error, invoke
 from test_viz import short_config
 
-from nonprehensile import evaluate, video, viz
-from nonprehensile import play as play_mod
-from nonprehensile.env import make_env
 from nonprehensile.layout import Stage
-from nonprehensile.robots import get_robot
-from nonprehensile.scripted import ScriptedCatcher
+from nonprehensile.policies.scripted import ScriptedCatcher
+from nonprehensile.sim.robots import get_robot
+from nonprehensile.task.env import make_env
+from nonprehensile.tools import evaluate, video, viz
+from nonprehensile.tools import play as play_mod
 
 W, H = 160, 120
 STEPS = 40

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoint, make_checkpoint
 
-from nonprehensile import inputs, viz
-from nonprehensile import play as play_mod
+from nonprehensile import inputs
 from nonprehensile.config import EnvConfig, TerminationConfig
+from nonprehensile.tools import play as play_mod
+from nonprehensile.tools import viz
 
 TIME_OUT = 40
 
@@ -127,12 +128,12 @@ def test_play_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
 
 @pytest.mark.skipif(sys.platform != "linux", reason="/proc is Linux's")
 def test_play_refuses_unwritable_outputs_and_absurd_sizes_before_any_work(checkpoint, monkeypatch):
-    import nonprehensile.env
+    import nonprehensile.task.env
 
     def no_env(*args, **kwargs):
         raise AssertionError("an env was built before the bad input was found")
 
-    monkeypatch.setattr(nonprehensile.env, "make_env", no_env)
+    monkeypatch.setattr(nonprehensile.task.env, "make_env", no_env)
     ck = ("play", "--checkpoint", str(checkpoint), "--device", "cpu")
     for flag, path in (("--video", "/proc/x.mp4"), ("--rrd", "/proc/x.rrd"), ("--usd", "/proc/x.usd")):
         assert_one_line_error(invoke(*ck, flag, path), f"{flag} {path}", "cannot write there")
@@ -146,12 +147,12 @@ def test_play_refuses_unwritable_outputs_and_absurd_sizes_before_any_work(checkp
 
 
 def test_play_video_without_an_offscreen_backend_is_one_line_before_any_work(checkpoint, tmp_path, monkeypatch):
-    import nonprehensile.env
+    import nonprehensile.task.env
 
     def no_env(*args, **kwargs):
         raise AssertionError("an env was built before the bad input was found")
 
-    monkeypatch.setattr(nonprehensile.env, "make_env", no_env)
+    monkeypatch.setattr(nonprehensile.task.env, "make_env", no_env)
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     video = ("play", "--checkpoint", str(checkpoint), "--device", "cpu", "--video", str(tmp_path / "v.mp4"))

@@ -1,4 +1,4 @@
-"""Every section of the env together (``nonprehensile.env.Env``), and the env training runs."""
+"""Every section of the env together (``nonprehensile.task.env.Env``), and the env training runs."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
 
 @dataclass(frozen=True, kw_only=True)
 class EnvConfig:
-    """Every section of one env (``nonprehensile.env.Env``), and the noise and curriculum of training."""
+    """Every section of one env (``nonprehensile.task.env.Env``), and the noise and curriculum of training."""
 
     sim: SimConfig = field(default_factory=SimConfig)
     control: ControlConfig = field(default_factory=ControlConfig)

@@ -1,4 +1,4 @@
-"""PPO, the distillation, the network and the training loop (nonprehensile/ppo.py, nonprehensile/train/)."""
+"""PPO, the distillation, the network and the training loop (nonprehensile/train/ppo.py, nonprehensile/train/)."""
 
 from __future__ import annotations
 
@@ -214,8 +214,8 @@ class DistillConfig(Checked):
 
 
 TEACHERS = ("expert",)
-"""The scripted teachers ``train --teacher`` takes: the expert of all six stages (``nonprehensile.expert``); anything
-else it takes as student checkpoints (``policies.StudentEnsemble``)."""
+"""The scripted teachers ``train --teacher`` takes: the expert of all six stages (``nonprehensile.policies.expert``);
+anything else it takes as student checkpoints (``policies.StudentEnsemble``)."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,5 +1,5 @@
 """What the robot cell measures and how the deployment runner estimates from it (nonprehensile/deploy/,
-nonprehensile/deploy_sim.py)."""
+nonprehensile/tools/deploy_sim.py)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Randomization and throws (``env.randomization``, ``env.throw``; kernels/randomize.py, nonprehensile/throws.py)."""
+"""Randomization and throws (``env.randomization``, ``env.throw``; kernels/randomize.py, sim/throws.py)."""
 
 from __future__ import annotations
 

@@ -27,7 +27,7 @@ Estimation, per cycle (host, NumPy + MuJoCo):
 
 Modules: ``policy`` (the ONNX file), ``estimation`` (joint velocities, arm kinematics, ball filter), ``runner``
 (``PolicyRunner``, ``throw_back_velocity``, ``time_runner_cycle``); the stage machine and the observation are
-``nonprehensile.task_np``, shared with the simulator's tests. ``nonprehensile.deploy_sim`` closes the loop
+``nonprehensile.task.task_np``, shared with the simulator's tests. ``nonprehensile.tools.deploy_sim`` closes the loop
 against the simulator (``eval --deploy-sim``).
 
 Frames: robot base frame (= the simulator's world frame), SI units, quaternions (x, y, z, w) as in the
@@ -39,7 +39,7 @@ from nonprehensile.config import DEFAULT_GRAVITY, SensingConfig
 from nonprehensile.deploy.estimation import ArmModel, BallFilter, JointVelocityEstimator, TrayHistory, TrayState
 from nonprehensile.deploy.policy import DeployError, OnnxPolicy
 from nonprehensile.deploy.runner import Estimates, PolicyRunner, RunnerStep, throw_back_velocity, time_runner_cycle
-from nonprehensile.task_np import StageTracker, build_observation
+from nonprehensile.task.task_np import StageTracker, build_observation
 
 __all__ = [
     "DEFAULT_GRAVITY",

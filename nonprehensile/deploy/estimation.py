@@ -13,7 +13,7 @@ import numpy as np
 
 from nonprehensile.config import DEFAULT_GRAVITY, SensingConfig, TaskConfig
 from nonprehensile.layout import NUM_JOINTS
-from nonprehensile.robots import RobotSpec
+from nonprehensile.sim.robots import RobotSpec
 
 TRAY_BODY = "tray"
 """MJCF body whose frame is the tray frame (centre of the top face, +z its normal); as throws.TRAY_BODY."""

@@ -10,7 +10,7 @@ import numpy as np
 
 from nonprehensile.config import EnvConfig, NonprehensileError, config_from_dict
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
-from nonprehensile.robots import RobotSpec, get_robot
+from nonprehensile.sim.robots import RobotSpec, get_robot
 
 
 class DeployError(NonprehensileError):
@@ -18,7 +18,7 @@ class DeployError(NonprehensileError):
 
 
 class OnnxPolicy:
-    """An exported policy (nonprehensile/export.py) in onnxruntime: ``policy(obs (B, 52)) -> action (B, 7)``.
+    """An exported policy (nonprehensile/tools/export.py) in onnxruntime: ``policy(obs (B, 52)) -> action (B, 7)``.
 
     One intra-op and one inter-op thread, sequential execution: a control loop must not fan out over cores it
     shares with the FRI client. The metadata (robot, action scale, control step, limits) is read from the

@@ -16,9 +16,9 @@ from nonprehensile.config import DEFAULT_GRAVITY, ControlConfig, SensingConfig, 
 from nonprehensile.deploy.estimation import ArmModel, BallFilter, JointVelocityEstimator, TrayHistory, TrayState
 from nonprehensile.deploy.policy import OnnxPolicy
 from nonprehensile.layout import ACTION_DIM, NUM_JOINTS, OBS_DIM
-from nonprehensile.robots import RobotSpec, get_robot
-from nonprehensile.task_np import StageTracker, build_observation
-from nonprehensile.throwback import release_reference, required_velocity
+from nonprehensile.sim.robots import RobotSpec, get_robot
+from nonprehensile.sim.throwback import release_reference, required_velocity
+from nonprehensile.task.task_np import StageTracker, build_observation
 
 # --- the throw-back velocity -------------------------------------------------------------------------------------
 

@@ -5,8 +5,8 @@ Modules: ``runner`` (the loop), ``checkpoint`` (format, atomic writes, compatibi
 state), ``logger`` (episode statistics, counters, the live view), ``signals`` (Ctrl-C and SIGTERM save; exit codes
 130 and 143), ``lock`` (one writer per run folder), ``launch`` (flags, run folder, ranks: ``train``).
 
-The env a run trains on keeps the contract of ``nonprehensile.vec_env.VecEnv`` (``nonprehensile.env.make_env(num_envs,
-device, seed, config)``; the tests' ``ToyReachEnv``).
+The env a run trains on keeps the contract of ``nonprehensile.task.vec_env.VecEnv``
+(``nonprehensile.task.env.make_env(num_envs, device, seed, config)``; the tests' ``ToyReachEnv``).
 
 A run lives in ``<log_root>/<run-name>/``: ``config.json`` (everything the run was started with, and each resume's
 changes), ``train.lock`` while a ``train`` writes there, the

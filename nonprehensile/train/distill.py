@@ -24,14 +24,20 @@ import torch
 
 from nonprehensile.config import DistillConfig
 from nonprehensile.layout import ACTION_DIM, OBS_DIM
-from nonprehensile.ppo import imitation_loss
+from nonprehensile.train.ppo import imitation_loss
 
 PHASES = ("distill", "critic", "ppo")
 """What an iteration of ``train --teacher`` does, in order (``Runner.phase``); logged as ``train/phase``, the index."""
 
 
 class Distiller:
-    """The teacher, the labelled buffer and the student's optimizer of one run (one rank)."""
+    """The teacher, the labelled buffer and the student's optimizer of one run (one rank), with PPO's verbs: ``act``
+    (the executed action; every observation labelled and stored), ``record`` and ``compute_returns`` (nothing to
+    keep: the student learns from the labels alone), ``update`` (the round's fit) and ``state_dict``. ``iteration``,
+    set by its phase before each rollout, decides the teacher's share β."""
+
+    privileged = False
+    """The student reads the policy's observations alone (PPO's flag of the same name: the critic's input)."""
 
     def __init__(self, cfg: DistillConfig, teacher, actor: torch.nn.Module, num_envs: int, device: torch.device):
         self.cfg, self.teacher, self.actor = cfg, teacher, actor
@@ -47,6 +53,8 @@ class Distiller:
         self.loss = float("nan")
         """The imitation loss of the last fit (NaN before the first round ends)."""
         self._fit_s: float | None = None
+        self.iteration = 0
+        """The iteration the next ``act`` belongs to (``train/phases.py:Distill`` sets it)."""
         equal = len(set(cfg.stage_weights)) == 1
         self.stage_weights = None if equal else torch.tensor(cfg.stage_weights, device=self.device)
         """Per-stage sample weights of the imitation loss, in the distillation and in PPO's behaviour-cloning term;
@@ -68,18 +76,27 @@ class Distiller:
         return self.teacher(obs).clamp(-1.0, 1.0)
 
     @torch.inference_mode()
-    def act(self, obs: torch.Tensor, iteration: int) -> torch.Tensor:
-        """One distillation step's actions: the teacher's with probability β per world, else the student's mean; the
-        observation and the teacher's label go into the buffer."""
+    def act(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None) -> torch.Tensor:
+        """One distillation step's actions: the teacher's with probability β (of ``iteration``) per world, else the
+        student's mean; the observation and the teacher's label go into the buffer. ``critic_obs``: unused (PPO's
+        signature)."""
         label = self.label(obs)
         student = self.actor(obs)
-        beta = self.beta(iteration)
+        beta = self.beta(self.iteration)
         take = torch.rand(obs.shape[0], 1, device=self.device) < beta
         self._actions.copy_(torch.where(take, label, student))
         self.teacher_share += take.float().mean()
         self._acted += 1
         self._store(obs, label)
         return self._actions
+
+    def record(self, reward: torch.Tensor, done: torch.Tensor, time_out: torch.Tensor, final_obs=None) -> torch.Tensor:
+        """The env's answer to the last ``act``: nothing of it is kept. Returns ``reward`` (as ``PPO.record`` returns
+        what it stored), for the episode statistics."""
+        return reward
+
+    def compute_returns(self, last_obs: torch.Tensor, last_critic_obs: torch.Tensor | None = None) -> None:
+        """No returns: the student regresses on the teacher's labels."""
 
     def _store(self, obs: torch.Tensor, label: torch.Tensor) -> None:
         n, size = obs.shape[0], self.cfg.buffer_size

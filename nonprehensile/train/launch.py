@@ -31,7 +31,6 @@ from nonprehensile.config import (
     parse_overrides,
     training_config,
 )
-from nonprehensile.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
 from nonprehensile.inputs import (
     CPU_DISTILL_ENVS,
     TRAIN_GPU_ENVS,
@@ -44,7 +43,6 @@ from nonprehensile.inputs import (
     resolve_device,
 )
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
-from nonprehensile.memory import OutOfMemoryError, check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.policies import (
     EXPERT,
     CheckpointError,
@@ -56,8 +54,10 @@ from nonprehensile.policies import (
     trained_env_config,
     trained_ppo_config,
 )
+from nonprehensile.sim.memory import OutOfMemoryError, check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.startup import announce_compile
 from nonprehensile.train.checkpoint import portable, seed_everything, write_json_atomic
+from nonprehensile.train.distributed import RANK_SEED_STRIDE, Distributed, QuietExit
 from nonprehensile.train.lock import RunFolderBusyError, RunLock
 from nonprehensile.train.runner import Runner, TrainResult
 from nonprehensile.train.signals import sigterm_interrupts
@@ -71,7 +71,7 @@ def create_env(num_envs: int, device: str, seed: int, cfg: EnvConfig):
     """The task env of ``cfg`` (the plan's: ``training_config`` with the run's robot, curriculum and γ and its
     ``--set env.…`` overrides, or a resumed checkpoint's), after saying so where its kernels compile first (rank 0);
     tests replace this function."""
-    from nonprehensile.env import make_env
+    from nonprehensile.task.env import make_env
 
     if Distributed.from_environment().is_main:
         announce_compile(device)
@@ -334,7 +334,7 @@ def check_train(options: TrainOptions) -> None:
 
 def _check_flags(options: TrainOptions, dist: Distributed) -> None:
     """The checks that need neither the file system nor Warp."""
-    from nonprehensile.robots import get_robot
+    from nonprehensile.sim.robots import get_robot
 
     for flag, value in (("--envs", options.envs), ("--iterations", options.iterations),
                         ("--save-interval", options.save_interval)):  # fmt: skip

@@ -11,8 +11,8 @@ from rich.live import Live
 from rich.table import Table
 
 from nonprehensile.layout import STAGE_LABELS
-from nonprehensile.metrics import EPISODES_FINISHED, is_count, is_episode_share
 from nonprehensile.train.distill import PHASES
+from nonprehensile.train.metrics import EPISODES_FINISHED, is_count, is_episode_share
 
 
 class EpisodeStats:

@@ -1,5 +1,6 @@
 """What one iteration of each training phase does, with one set of verbs: ``enter`` (the first iteration after
-another phase), ``rollout`` (``ppo.steps_per_env`` env steps), ``update`` and ``time``. ``Distill`` is DAgger (the
+another phase), ``rollout`` (``ppo.steps_per_env`` env steps, one loop for every phase: its algorithm, ``PPO`` or the
+``Distiller``, acts and records with the same verbs), ``update`` and ``time``. ``Distill`` is DAgger (the
 student and the teacher act, every step labelled, the student fit at each round's end), ``CriticWarmup`` PPO's
 critic alone with the actor held, ``Learn`` PPO (with the behaviour-cloning term after a distillation). The runner
 walks ``Runner.phase``'s schedule and calls these verbs: it holds no branch on which phase it is in."""
@@ -12,10 +13,10 @@ import torch
 
 if TYPE_CHECKING:
     from nonprehensile.config import DistillConfig, PPOConfig
-    from nonprehensile.distributed import Distributed
-    from nonprehensile.ppo import PPO
     from nonprehensile.train.distill import Distiller
+    from nonprehensile.train.distributed import Distributed
     from nonprehensile.train.logger import EpisodeStats, IterationClock
+    from nonprehensile.train.ppo import PPO
 
 
 class Trainer(Protocol):
@@ -39,18 +40,39 @@ class Trainer(Protocol):
 
 class Phase:
     """One phase of a run; ``name`` is one of ``distill.PHASES`` (what ``Runner.phase`` returns, and the log's
-    ``train/phase``)."""
+    ``train/phase``). Its ``algorithm`` acts, records and updates with PPO's verbs (``PPO`` or ``Distiller``), so one
+    rollout serves every phase."""
 
     name = ""
 
     def __init__(self, runner: Trainer):
         self.runner = runner
 
+    @property
+    def algorithm(self) -> PPO | Distiller:
+        return self.runner.algo
+
     def enter(self, previous: Phase) -> None:
         """The first iteration of this phase after ``previous`` (also at a resume that lands on the switch)."""
 
+    def begin(self, it: int) -> None:
+        """Before iteration ``it``'s rollout."""
+
+    def label(self, step: int, obs: torch.Tensor) -> None:
+        """Before the policy acts on ``obs`` at rollout step ``step``."""
+
     def rollout(self, obs: torch.Tensor, it: int, episode: EpisodeStats) -> torch.Tensor:
-        raise NotImplementedError
+        """``ppo.steps_per_env`` env steps: the algorithm acts, the env steps, the algorithm records; then its
+        returns."""
+        r, algo = self.runner, self.algorithm
+        final = "final_critic_obs" if algo.privileged else "final_obs"
+        self.begin(it)
+        for step in range(r.ppo_cfg.steps_per_env):
+            self.label(step, obs)
+            obs, reward, done, time_out, info = r.env.step(algo.act(obs, r.critic_obs()))
+            episode.step(algo.record(reward, done, time_out, info.get(final)), done, info)
+        algo.compute_returns(obs, r.critic_obs())
+        return obs
 
     def update(self, it: int) -> dict[str, float]:
         raise NotImplementedError
@@ -66,12 +88,12 @@ class Distill(Phase):
 
     name = "distill"
 
-    def rollout(self, obs: torch.Tensor, it: int, episode: EpisodeStats) -> torch.Tensor:
-        r = self.runner
-        for _ in range(r.ppo_cfg.steps_per_env):
-            obs, reward, done, _, info = r.env.step(r.distiller.act(obs, it))
-            episode.step(reward, done, info)
-        return obs
+    @property
+    def algorithm(self) -> Distiller:
+        return self.runner.distiller
+
+    def begin(self, it: int) -> None:
+        self.runner.distiller.iteration = it  # β of this round
 
     def update(self, it: int) -> dict[str, float]:
         return self.runner.distiller.update(it, self.runner.dist)
@@ -85,22 +107,18 @@ class Distill(Phase):
 
 
 class _Rollouts(Phase):
-    """PPO's rollout: the policy acts and every step is recorded with its returns; while the behaviour-cloning
-    weight is above 0, each observation is labelled too (the teacher's label or the frozen student's,
-    ``Runner.bc_label``; labelling in the warm-up as well keeps a scripted teacher's state in step)."""
+    """PPO's rollout: while the behaviour-cloning weight is above 0, each observation is labelled before the policy
+    acts on it (the teacher's label or the frozen student's, ``Runner.bc_label``; labelling in the warm-up as well
+    keeps a scripted teacher's state in step)."""
 
-    def rollout(self, obs: torch.Tensor, it: int, episode: EpisodeStats) -> torch.Tensor:
-        r, algo = self.runner, self.runner.algo
-        bc = r.bc_coef(it)
-        for step in range(r.ppo_cfg.steps_per_env):
-            if bc > 0.0:  # the label of the observation the policy acts on
-                algo.storage.teacher_actions[step].copy_(r.bc_label(obs))
-            actions = algo.act(obs, r.critic_obs())
-            obs, reward, done, time_out, info = r.env.step(actions)
-            algo.record(reward, done, time_out, info.get("final_critic_obs" if algo.privileged else "final_obs"))
-            episode.step(algo.storage.rewards[step], done, info)
-        algo.compute_returns(obs, r.critic_obs())
-        return obs
+    _bc = 0.0
+
+    def begin(self, it: int) -> None:
+        self._bc = self.runner.bc_coef(it)
+
+    def label(self, step: int, obs: torch.Tensor) -> None:
+        if self._bc > 0.0:
+            self.runner.algo.storage.teacher_actions[step].copy_(self.runner.bc_label(obs))
 
     def _update(self, it: int, value_only: bool) -> dict[str, float]:
         r = self.runner

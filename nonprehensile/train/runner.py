@@ -16,9 +16,7 @@ from rich.console import Console
 
 from nonprehensile import __version__
 from nonprehensile.config import ConfigError, DistillConfig, PPOConfig, RunnerConfig
-from nonprehensile.distributed import Distributed
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM, STAGE_LABELS
-from nonprehensile.metrics import merge_rank_stats
 from nonprehensile.policies import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -30,14 +28,16 @@ from nonprehensile.policies import (
     make_teacher,
     read_checkpoint,
 )
-from nonprehensile.ppo import PPO
+from nonprehensile.task.vec_env import VecEnv
 from nonprehensile.train.checkpoint import portable, rng_state, save_atomic, set_rng_state
 from nonprehensile.train.distill import PHASES, Distiller, bc_coefficient
+from nonprehensile.train.distributed import Distributed
 from nonprehensile.train.logger import EnvCounters, EpisodeStats, IterationClock, LiveView
+from nonprehensile.train.metrics import merge_rank_stats
 from nonprehensile.train.phases import CriticWarmup, Distill, Learn
+from nonprehensile.train.ppo import PPO
 from nonprehensile.train.signals import defer_sigint, interrupt_for, sigint_sets_flag, sigterm_interrupts
 from nonprehensile.train.signals import stop_signal as stop_signal_of
-from nonprehensile.vec_env import VecEnv
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -22,7 +22,7 @@ from nonprehensile.kernels import contact as contact_k
 from nonprehensile.kernels import control as control_k
 from nonprehensile.kernels import world as world_k
 from nonprehensile.layout import NUM_JOINTS
-from nonprehensile.robots import RobotSpec, get_robot
+from nonprehensile.sim.robots import RobotSpec, get_robot
 
 MIN_IMPACT_SPEED = 0.15
 """Closing speeds (m/s) below which the ball–tray contact is left to MuJoCo (inelastic)."""

@@ -24,7 +24,7 @@ from nonprehensile.config import (
 )
 from nonprehensile.config.learning import CRITIC_INPUTS
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS_DIM
-from nonprehensile.ppo import ActorCritic, StageMLP
+from nonprehensile.policies.network import ActorCritic, StageMLP
 
 CHECKPOINT_FORMAT = "nonprehensile-ppo"
 CHECKPOINT_VERSION = 1
@@ -39,8 +39,8 @@ class IncompatibleCheckpointError(CheckpointError):
 
 
 POLICIES = ("checkpoint", "expert", "scripted")
-"""``--policy``: a checkpoint's deterministic actor, the scripted expert of all six stages (``nonprehensile.expert``)
-or the scripted catcher (``nonprehensile.scripted``)."""
+"""``--policy``: a checkpoint's deterministic actor, the scripted expert of all six stages
+(``nonprehensile.policies.expert``) or the scripted catcher (``nonprehensile.policies.scripted``)."""
 
 
 # --- reading a checkpoint ----------------------------------------------------------------------------------------
@@ -264,9 +264,9 @@ class StudentEnsemble(torch.nn.Module):
 def scripted_actor(name: str, env):
     """The scripted policy ``name`` ("expert" or "scripted") on ``env``, with the trained actor's call signature."""
     if name == "expert":
-        from nonprehensile.expert import Expert
+        from nonprehensile.policies.expert import Expert
 
         return Expert(env)
-    from nonprehensile.scripted import ScriptedCatcher
+    from nonprehensile.policies.scripted import ScriptedCatcher
 
     return ScriptedCatcher(env)

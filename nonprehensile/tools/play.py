@@ -14,13 +14,13 @@ import numpy as np
 import torch
 from rich.console import Console
 
-from nonprehensile import evaluate
-from nonprehensile import video as video_mod
 from nonprehensile.config import training_config
 from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint, resolve_device
 from nonprehensile.policies import POLICIES, load_policy, read_checkpoint, scripted_actor
-from nonprehensile.throwback import release_reference
-from nonprehensile.viz import (
+from nonprehensile.sim.throwback import release_reference
+from nonprehensile.tools import evaluate
+from nonprehensile.tools import video as video_mod
+from nonprehensile.tools.viz import (
     USD_SUFFIXES,
     FrameGrabber,
     RerunLogger,
@@ -88,10 +88,10 @@ def play(
     catcher on the iiwa 7) until each selected world has finished ``episodes`` episodes (or ``max_steps`` control
     steps), logging them to Rerun, USD and/or a video file. Throws come from ``seed`` + EVAL_SEED_OFFSET (never seen
     in training)."""
-    from nonprehensile.env import make_env
-    from nonprehensile.memory import check_worlds_fit
-    from nonprehensile.robots import get_robot
+    from nonprehensile.sim.memory import check_worlds_fit
+    from nonprehensile.sim.robots import get_robot
     from nonprehensile.startup import announce_compile
+    from nonprehensile.task.env import make_env
 
     console = console or Console()
     worlds = list(dict.fromkeys(int(w) for w in worlds))

@@ -388,9 +388,9 @@ def evaluate(
         console.print(f"note: --envs {envs:,} is more than --episodes {episodes:,}: {num_envs:,} worlds run",
                       highlight=False)  # fmt: skip
 
-    from nonprehensile.env import make_env
-    from nonprehensile.memory import check_fits, check_worlds_fit
+    from nonprehensile.sim.memory import check_fits, check_worlds_fit
     from nonprehensile.startup import announce_compile
+    from nonprehensile.task.env import make_env
 
     check_worlds_fit(num_envs, device)
     check_fits(episodes * EPISODE_RECORD_BYTES, device, f"--episodes {episodes:,}: the records of that many episodes")

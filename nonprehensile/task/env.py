@@ -25,7 +25,6 @@ import numpy as np
 import torch
 import warp as wp
 
-from nonprehensile import throwback, throws
 from nonprehensile.config import ConfigError, EnvConfig
 from nonprehensile.kernels import reset as reset_k
 from nonprehensile.kernels import rewards as reward_k
@@ -34,7 +33,8 @@ from nonprehensile.kernels import terminations as term_k
 from nonprehensile.kernels import world as world_k
 from nonprehensile.kernels.task import TaskData
 from nonprehensile.layout import ACTION_DIM, STAGE_LABELS
-from nonprehensile.scene import Scene
+from nonprehensile.sim import throwback, throws
+from nonprehensile.sim.scene import Scene
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,9 @@ kinematics), everything else is a few tensor operations per step.
 
 What it does, stage by stage (the method and numbers of ``docs/results.md``, "The scripted expert"):
 
-- **C**: the catcher of ``scripted.py``: the ball's free flight is known, so the tray is sent by inverse kinematics
-  to the flight point nearest the home tray while the ball descends, its normal turned ``face`` of the way towards
-  the incoming ball (0.5 beat 0.7 and 0.4: fewer bounces off, and a tray nearer level to start from).
+- **C**: the catcher of ``policies/scripted.py``: the ball's free flight is known, so the tray is sent by inverse
+  kinematics to the flight point nearest the home tray while the ball descends, its normal turned ``face`` of the way
+  towards the incoming ball (0.5 beat 0.7 and 0.4: fewer bounces off, and a tray nearer level to start from).
 - **From the first touch on** (S … HT): a ball servo. The ball's wanted horizontal acceleration
   a* = kp (p_ref − p_ball) − kd v_ball is made by tilting the tray (a ball rolling on a plane tilted by θ accelerates
   at 5/7 g sin θ), the tray frame is held under p_ref, and the twist (3 position rows, 2 tilt-rate rows) goes
@@ -37,8 +37,8 @@ import numpy as np
 import torch
 
 from nonprehensile.config import ConfigError
-from nonprehensile.kinematics import ArmKinematics
 from nonprehensile.layout import Stage
+from nonprehensile.sim.kinematics import ArmKinematics
 
 FLIGHT_STEPS = 400
 """Control steps of the known flight searched for the intercept (1.6 s)."""

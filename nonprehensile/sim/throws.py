@@ -4,7 +4,7 @@
   plane; ``in_workspace``), checked by inverse kinematics on the robot's MJCF (``solve_tray_ik``).
 - The ballistic throw: launch velocity through a catch point in a given flight time
   (``ballistic_velocity``), then the paper's launch perturbations (in the reset kernel).
-- The throw-back's v_req (``nonprehensile.throwback``: the release reference, the programme of the tray's top
+- The throw-back's v_req (``nonprehensile.sim.throwback``: the release reference, the programme of the tray's top
   speed), computed per world by the reset kernel.
 - ``ResetSampler``: the per-world reset draws of ``kernels/randomize.py`` with their parameters, counters
   and a graph-capturable launch.
@@ -29,8 +29,8 @@ from nonprehensile.config import (
 )
 from nonprehensile.kernels.randomize import ResetDraws, ResetParams, sample_resets
 from nonprehensile.layout import NUM_JOINTS
-from nonprehensile.robots import RobotSpec
-from nonprehensile.throwback import ReleaseReference, release_reference
+from nonprehensile.sim.robots import RobotSpec
+from nonprehensile.sim.throwback import ReleaseReference, release_reference
 
 TRAY_BODY = "tray"
 """MJCF body whose frame is the tray frame (centre of the tray's top face, +z its normal)."""

@@ -24,8 +24,8 @@ import mujoco
 import numpy as np
 import torch
 
-from nonprehensile import throws
 from nonprehensile.layout import NUM_JOINTS, Stage
+from nonprehensile.sim import throws
 
 FLIGHT_STEPS = 400
 """Control steps of the flight searched for the intercept (1.6 s)."""

@@ -39,8 +39,8 @@ from nonprehensile.deploy.policy import OnnxPolicy
 from nonprehensile.inputs import InputError, check_writable, resolve_checkpoint, shipped_policy
 from nonprehensile.layout import ACTION_DIM, LAYOUT_VERSION, OBS, OBS_DIM, OBS_PARTS, STAGE_LABELS
 from nonprehensile.policies import Teacher, file_sha256, load_policy, read_checkpoint, trained_env_config
-from nonprehensile.ppo import ActorCritic
-from nonprehensile.robots import get_robot
+from nonprehensile.policies.network import ActorCritic
+from nonprehensile.sim.robots import get_robot
 
 FORMATS = ("onnx", "torchscript")
 SUFFIX = {"onnx": ".onnx", "torchscript": ".torchscript.pt"}

@@ -5,7 +5,7 @@ where PyTorch took 150 operations per iteration).
 
 Read from the robot's MJCF (every joint turns about its local +z at its body's origin; ``assets/``), so it is the
 simulator's own chain; ``tests/test_expert.py`` compares it with MuJoCo's ``mj_jacBody``. The scripted expert
-(``nonprehensile.expert``) runs on it, so that a teacher for thousands of worlds needs no host loop.
+(``nonprehensile.policies.expert``) runs on it, so that a teacher for thousands of worlds needs no host loop.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import warp as wp
 
 from nonprehensile.kernels import kinematics as kinematics_k
 from nonprehensile.layout import NUM_JOINTS
-from nonprehensile.robots import RobotSpec
+from nonprehensile.sim.robots import RobotSpec
 
 TRAY_BODY = "tray"
 IK_ITERATIONS, IK_LIMIT_FRACTION, IK_DAMPING, IK_MAX_STEP = 60, 0.95, 1e-3, 0.3

@@ -206,9 +206,7 @@ def evaluate_deploy_sim(
     """
     from rich.console import Console
 
-    from nonprehensile import evaluate
     from nonprehensile.config import training_config
-    from nonprehensile.export import load_policy_file
     from nonprehensile.inputs import (
         EVAL_GPU_ENVS,
         check_writable,
@@ -217,8 +215,10 @@ def evaluate_deploy_sim(
         resolve_device,
         write_results,
     )
-    from nonprehensile.memory import check_worlds_fit
+    from nonprehensile.sim.memory import check_worlds_fit
     from nonprehensile.startup import announce_compile
+    from nonprehensile.tools import evaluate
+    from nonprehensile.tools.export import load_policy_file
 
     console = console or Console()
     sensing = sensing or SensingConfig()
@@ -272,8 +272,8 @@ def _run_ideal_and_deploy(onnx_policy: OnnxPolicy, cfg, sensing: SensingConfig, 
                           seed: int, episodes: int):  # fmt: skip
     """The same episodes twice, each in a fresh env of the same seed: with the simulator's observations, then with
     one ``PolicyRunner`` per world on simulated sensors; (ideal summary, deploy summary, the deploy actor)."""
-    from nonprehensile import evaluate
-    from nonprehensile.env import make_env
+    from nonprehensile.task.env import make_env
+    from nonprehensile.tools import evaluate
 
     runs, deploy_actor = {}, None
     for name in ("ideal", "deploy"):

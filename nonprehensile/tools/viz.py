@@ -40,7 +40,7 @@ import warp as wp
 
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import STAGE_LABELS
-from nonprehensile.video import TRAIL_EVERY, TRAIL_LENGTH
+from nonprehensile.tools.video import TRAIL_EVERY, TRAIL_LENGTH
 
 WORLD_SPACING = 2.0
 """Distance between shown worlds along y, m."""

@@ -1,6 +1,7 @@
 """The contract between a batched env and the training loop (``train/runner.py``) that drives it, like rsl_rl's
-``VecEnv``: the whole of what the loop may assume. ``nonprehensile.env.Env`` keeps it, and so do the tests' toy envs;
-``evaluate`` and ``play`` step an env through it too, but read the task env's own buffers besides (stages, throws).
+``VecEnv``: the whole of what the loop may assume. ``nonprehensile.task.env.Env`` keeps it, and so do the tests' toy
+envs; ``evaluate`` and ``play`` step an env through it too, but read the task env's views besides (``Env.views``:
+stages, throws).
 
     env.num_envs, env.device                   int, torch.device
     env.reset() -> obs                         (N, 52) float32

@@ -45,7 +45,7 @@ def ball_in_contact(task: TaskConfig, ball_pos, tray_pos, normal) -> bool:
 def judge_throw(task: TaskConfig, release_point, ball_pos, ball_vel, v_req, launch_point, gravity):
     """The throw-back test of kernels/stages.py at the release: (success, landing (3,), distance towards the
     thrower, distance short of the thrower)."""
-    from nonprehensile.throwback import floor_landing, thrown_distance, toward_thrower
+    from nonprehensile.sim.throwback import floor_landing, thrown_distance, toward_thrower
 
     pb, vb, vr = (np.asarray(a, dtype=np.float64) for a in (ball_pos, ball_vel, v_req))
     land = floor_landing(pb, vb, gravity)

@@ -33,10 +33,10 @@ from rich.table import Table
 from nonprehensile.config import NetworkSpec, NonprehensileError, PPOConfig, SimConfig
 from nonprehensile.inputs import check_writable, resolve_device
 from nonprehensile.layout import ACTION_DIM, Stage
-from nonprehensile.memory import check_worlds_fit, rollout_bytes_per_world
 from nonprehensile.policies import EXPERT, Teacher
-from nonprehensile.robots import get_robot
-from nonprehensile.scene import Scene, warp_device
+from nonprehensile.sim.memory import check_worlds_fit, rollout_bytes_per_world
+from nonprehensile.sim.robots import get_robot
+from nonprehensile.sim.scene import Scene, warp_device
 from nonprehensile.train.launch import create_env
 
 
@@ -90,7 +90,7 @@ def _time_env(n: int, dev, robot: str, steps: int) -> float:
     import torch
 
     from nonprehensile.config import training_config
-    from nonprehensile.env import make_env
+    from nonprehensile.task.env import make_env
 
     cfg = training_config(robot)
     cfg = dataclasses.replace(cfg, mid_task_share=1.0, mid_task_stages=(int(Stage.STABILIZE),))
@@ -130,8 +130,8 @@ def time_training_iteration(
     the whole process's). ``ppo``: the PPO config (default PPOConfig()), ``variant`` how it differs, for the row."""
     import torch
 
-    from nonprehensile.ppo import PPO
     from nonprehensile.train.logger import EnvCounters, EpisodeStats
+    from nonprehensile.train.ppo import PPO
 
     cuda = torch.device(str(dev)).type == "cuda"
     if cuda:
@@ -200,7 +200,7 @@ def time_teacher_steps(n: int, dev, robot: str, steps: int, teacher: Teacher = E
 
     from nonprehensile.config import DistillConfig
     from nonprehensile.policies import make_teacher
-    from nonprehensile.ppo import ActorCritic
+    from nonprehensile.policies.network import ActorCritic
     from nonprehensile.train.distill import Distiller
 
     env = _training_env(n, dev, robot)
@@ -208,7 +208,7 @@ def time_teacher_steps(n: int, dev, robot: str, steps: int, teacher: Teacher = E
     student = ActorCritic(NetworkSpec.from_config(PPOConfig())).actor.to(env.device)
     distiller = Distiller(cfg, make_teacher(teacher, env), student, n, env.device)
     obs = env.reset()
-    iteration = cfg.round_iterations  # round 1: β = 1/2, both kinds of action executed
+    distiller.iteration = cfg.round_iterations  # round 1: β = 1/2, both kinds of action executed
 
     def rollout(k: int, with_teacher: bool) -> float:
         nonlocal obs
@@ -217,7 +217,7 @@ def time_teacher_steps(n: int, dev, robot: str, steps: int, teacher: Teacher = E
         t0 = time.perf_counter()
         with torch.inference_mode():
             for _ in range(k):
-                obs = env.step(distiller.act(obs, iteration) if with_teacher else fixed)[0]
+                obs = env.step(distiller.act(obs) if with_teacher else fixed)[0]
         _sync(env.device)
         return time.perf_counter() - t0
 
@@ -236,7 +236,7 @@ def profile_env_kernels(n: int, dev, robot: str, steps: int = 20) -> dict:
     import torch
 
     from nonprehensile.config import training_config
-    from nonprehensile.env import make_env
+    from nonprehensile.task.env import make_env
 
     cfg = training_config(robot)
     import dataclasses
@@ -272,7 +272,8 @@ def time_deploy_cycle(cycles: int = 5000) -> dict:
     import tempfile
     from pathlib import Path
 
-    from nonprehensile import deploy, export
+    from nonprehensile import deploy
+    from nonprehensile.tools import export
 
     with tempfile.TemporaryDirectory() as tmp:
         onnx_path = export.export_untrained_policy(Path(tmp) / "policy.onnx")
