@@ -137,8 +137,9 @@ def train(
     set_: list[str] = typer.Option(  # noqa: B008 (typer reads the default; nothing mutates it)
         None,
         "--set",
-        help="Override a config field, repeatable: section.field=value with section ppo, runner, env or distill "
-        "(nested with dots), e.g. --set ppo.init_std=0.3 --set env.reward.potential_scale=5; recorded in config.json.",
+        help="Override a config field, repeatable: section.field=value with section ppo, runner, env, distill or "
+        "expert (the scripted teacher's gains), nested with dots, e.g. --set ppo.init_std=0.3 --set "
+        "env.reward.potential_scale=5; recorded in config.json.",
     ),
     teacher: str = typer.Option(
         None,
@@ -199,7 +200,8 @@ def train(
 _SET_ENV_HELP = (
     "Override a field of the env config, repeatable: env.field=value (nested with dots), e.g. --set "
     "env.task.hover_steps=100 --set env.termination.time_out_steps=5000; on top of the env the checkpoint was trained "
-    "in (its --set included, training's noise off); eval records them in its JSON."
+    "in (its --set included, training's noise off); with --policy expert also expert.field=value (its gains, e.g. "
+    "--set expert.ball_kp=5); eval records them in its JSON."
 )
 
 

@@ -15,7 +15,7 @@ from test_export import assert_one_line_error, invoke, make_bad_layout_checkpoin
 from test_viz import short_config
 
 from nonprehensile import inputs
-from nonprehensile.config import ConfigError, training_config
+from nonprehensile.config import ConfigError, ExpertConfig, training_config
 from nonprehensile.kernels.terminations import Termination
 from nonprehensile.layout import NUM_STAGES, STAGE_LABELS, Stage
 from nonprehensile.task.env import make_env
@@ -183,13 +183,27 @@ def test_env_overrides_are_applied_and_checked():
     assert evaluate.with_env_overrides(cfg, ()) is cfg
     refused = {
         "env.task.nope=1": "unknown field",
-        "ppo.init_std=0.3": "only env",
+        "ppo.init_std=0.3": "use env or expert",
         "env.sim.robot=iiwa14": "checkpoint's",
         "env.task.hover_steps=0": "hover_steps",
     }
     for bad, words in refused.items():
         with pytest.raises(ConfigError, match=words):
             evaluate.with_env_overrides(cfg, (bad,))
+
+
+def test_the_experts_gains_are_set_for_the_expert_alone():
+    assert evaluate.expert_overrides(("env.task.hover_steps=100",), "expert") is None
+    gains = evaluate.expert_overrides(("expert.ball_kp=5", "env.task.hover_steps=100"), "expert")
+    assert gains == ExpertConfig(ball_kp=5.0)
+    refused = {
+        ("expert.ball_kp=5", "checkpoint"): "not --policy expert",
+        ("expert.nope=1", "expert"): "unknown field",
+        ("expert.ball_kp=-1", "expert"): "expert.ball_kp: must be > 0",
+    }
+    for (bad, policy), words in refused.items():
+        with pytest.raises(ConfigError, match=words):
+            evaluate.expert_overrides((bad,), policy)
 
 
 def test_eval_set_changes_the_env_and_is_recorded(checkpoint, tmp_path, monkeypatch):

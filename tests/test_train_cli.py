@@ -448,6 +448,30 @@ def test_a_resumed_teacher_run_prints_and_records_its_distillation_changes(tmp_p
     assert changes["distill.bc_coef"] == {"from": 1.0, "to": 5.0}
 
 
+def test_the_experts_gains_are_set_recorded_and_kept_by_a_resume(tmp_path, toy_env, monkeypatch):
+    taught = []
+
+    def teacher_of(teacher, env):
+        taught.append(teacher)
+        return lambda obs: env.desired().clamp(-1, 1)
+
+    monkeypatch.setattr(runner_module, "make_teacher", teacher_of)
+    common = ("--device", "cpu", "--log-dir", str(tmp_path), "--envs", "8")
+    small = ("--set", "distill.iterations=1", "--set", "distill.updates_per_round=2")
+    gains = ("--set", "expert.ball_kp=5")
+    pure = invoke(*common, "--run-name", "p", "--iterations", "1", *gains)
+    assert_one_line_error(pure, "only a run with --teacher expert")
+    first = invoke(*common, "--run-name", "t", "--teacher", "expert", "--iterations", "1", *small, *gains)
+    assert first.exit_code == 0, first.output
+    assert taught[-1].expert.ball_kp == 5.0
+    record = train.read_checkpoint(tmp_path / "t" / "checkpoints" / "model_000001.pt")["distill"]
+    assert record["expert"]["ball_kp"] == 5.0 and Teacher.from_record(record).expert.ball_kp == 5.0
+    again = invoke(*common, "--resume", "t", "--iterations", "2")
+    assert again.exit_code == 0, again.output
+    assert taught[-1].expert.ball_kp == 5.0  # the recorded gains, not the defaults
+    assert_one_line_error(invoke(*common, "--resume", "t", "--iterations", "3", *gains), "keeps its teacher's gains")
+
+
 def test_students_teach_by_the_mean_of_their_actors_and_a_resume_checks_they_are_the_same(tmp_path, toy_env):
     common = ("--device", "cpu", "--log-dir", str(tmp_path), "--envs", "8")
     small = ("--set", "distill.iterations=1", "--set", "distill.updates_per_round=2")

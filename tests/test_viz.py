@@ -113,7 +113,7 @@ def test_play_bad_input_is_one_line(checkpoint, tmp_path, monkeypatch):
     ck = str(checkpoint)
     assert_one_line_error(invoke("play", "--checkpoint", ck, "--envs", "4", "--worlds", "1,5"), "--worlds 5", "4")
     assert_one_line_error(invoke("play", "--checkpoint", ck, "--worlds", "a,b"), "--worlds")
-    assert_one_line_error(invoke("play", "--checkpoint", ck, "--set", "ppo.init_std=0.3"), "only env")
+    assert_one_line_error(invoke("play", "--checkpoint", ck, "--set", "ppo.init_std=0.3"), "use env or expert")
     missing = tmp_path / "runs" / "x" / "model_000100.pt"
     assert_one_line_error(invoke("play", "--checkpoint", str(missing)), "no checkpoint", str(missing))
     bad = make_bad_layout_checkpoint(tmp_path / "bad" / "model_000001.pt")

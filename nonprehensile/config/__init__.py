@@ -1,7 +1,8 @@
 """Every knob of nonprehensile, as frozen dataclasses, one per concern, in one file per part of the program:
 ``sim`` (the simulation, the impedance law, the contact), ``task`` (stages, terminations, rewards,
 observations), ``throw`` (randomization and throws), ``env`` (the env's sections together, and training's env),
-``sensing`` (the robot cell's sensors and the deployment runner's estimator), ``learning`` (PPO, the distillation,
+``sensing`` (the robot cell's sensors and the deployment runner's estimator), ``expert`` (the scripted expert's
+gains), ``learning`` (PPO, the distillation,
 the network, the training loop), ``overrides`` (``--set``, and configs back from a checkpoint's record);
 ``checks`` holds the errors and the field checks they share.
 
@@ -17,6 +18,7 @@ from nonprehensile.config.env import (
     EnvConfig,
     training_config,
 )
+from nonprehensile.config.expert import ExpertConfig
 from nonprehensile.config.learning import TEACHERS, DistillConfig, NetworkSpec, PPOConfig, RunnerConfig
 from nonprehensile.config.overrides import apply_overrides, config_from_dict, parse_overrides
 from nonprehensile.config.sensing import SensingConfig
@@ -34,6 +36,7 @@ __all__ = [
     "ControlConfig",
     "DistillConfig",
     "EnvConfig",
+    "ExpertConfig",
     "NetworkSpec",
     "NonprehensileError",
     "ObservationConfig",

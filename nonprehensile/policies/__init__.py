@@ -16,6 +16,7 @@ from nonprehensile.config import (
     TRAINING_MID_TASK_SHARE,
     ConfigError,
     EnvConfig,
+    ExpertConfig,
     NetworkSpec,
     NonprehensileError,
     PPOConfig,
@@ -178,6 +179,8 @@ class Teacher:
     """The students' checkpoint files; none: the scripted expert."""
     sha256: tuple[str, ...] = ()
     """Each student file's SHA-256 (a resume refuses files that changed)."""
+    expert: ExpertConfig | None = None
+    """The scripted expert's gains (``--set expert.…``); None: the defaults."""
 
     @property
     def scripted(self) -> bool:
@@ -200,7 +203,7 @@ class Teacher:
         files relative to the run folder, comma-separated, with ``teacher_sha256``. A checkpoint leaves the machine
         that made it, so it names none of its folders."""
         if self.scripted:
-            return {"teacher": "expert"}
+            return {"teacher": "expert", **({"expert": dataclasses.asdict(self.expert)} if self.expert else {})}
         base = Path(run_dir).resolve()
         files = ",".join(os.path.relpath(p.resolve(), base) for p in self.files)
         return {"teacher": files, "teacher_sha256": list(self.sha256)}
@@ -214,7 +217,8 @@ class Teacher:
         if name is None:
             return None
         if name == "expert":
-            return cls()
+            expert = (record or {}).get("expert")
+            return cls(expert=config_from_dict(ExpertConfig, expert) if expert else None)
         base = Path(run_dir) if run_dir is not None else None
         files = tuple((base / p).resolve() if base is not None else Path(p) for p in str(name).split(","))
         return cls(files, tuple((record or {}).get("teacher_sha256") or ()))
@@ -222,7 +226,7 @@ class Teacher:
     def build(self, env):
         """The teacher acting on ``env``: ``expert(obs) -> labels`` with the trained actor's call signature."""
         if self.scripted:
-            return scripted_actor("expert", env)
+            return scripted_actor("expert", env, self.expert)
         return StudentEnsemble.from_files(list(self.files), env.device)
 
 
@@ -261,12 +265,13 @@ class StudentEnsemble(torch.nn.Module):
         return torch.stack([actor(obs) for actor in self.actors]).mean(0)
 
 
-def scripted_actor(name: str, env):
-    """The scripted policy ``name`` ("expert" or "scripted") on ``env``, with the trained actor's call signature."""
+def scripted_actor(name: str, env, expert: ExpertConfig | None = None):
+    """The scripted policy ``name`` ("expert" or "scripted") on ``env``, with the trained actor's call signature;
+    ``expert``: the expert's gains (None: the defaults)."""
     if name == "expert":
         from nonprehensile.policies.expert import Expert
 
-        return Expert(env)
+        return Expert(env, expert)
     from nonprehensile.policies.scripted import ScriptedCatcher
 
     return ScriptedCatcher(env)

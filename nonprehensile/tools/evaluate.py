@@ -318,15 +318,31 @@ def summarize(records: EpisodeRecords, control_dt: float) -> dict:
     }
 
 
+_SET_WHY = " (eval and play run an env and a policy: the checkpoint's, or the expert with its gains)"
+
+
 def with_env_overrides(cfg, overrides: tuple[str, ...] | list[str] = ()):
     """``cfg`` (an EnvConfig) with ``--set env.…=value`` overrides applied and checked (ConfigError, one line);
-    eval and play run an env, so ``env`` is the only section they take."""
+    eval and play run an env, so ``env`` is their section (and ``expert``, read by ``expert_overrides``)."""
     from nonprehensile.config import ConfigError, apply_overrides, parse_overrides
 
-    sets = parse_overrides(list(overrides), ("env",), " (eval and play run an env; the policy is the checkpoint's)")
+    sets = parse_overrides(list(overrides), ("env", "expert"), _SET_WHY)
     if any(path == "sim.robot" for path, _ in sets.get("env", [])):
         raise ConfigError("--set env.sim.robot: the robot is the checkpoint's (a policy runs on the robot it learned)")
-    return apply_overrides(cfg, "env", sets.get("env", [])) if sets else cfg
+    return apply_overrides(cfg, "env", sets["env"]) if sets.get("env") else cfg
+
+
+def expert_overrides(overrides: tuple[str, ...] | list[str], policy: str):
+    """The expert's gains with ``--set expert.…=value`` applied (an ``ExpertConfig``), None without them;
+    ConfigError for them with another ``--policy`` than ``expert``."""
+    from nonprehensile.config import ConfigError, ExpertConfig, apply_overrides, parse_overrides
+
+    sets = parse_overrides(list(overrides), ("env", "expert"), _SET_WHY)
+    if not sets.get("expert"):
+        return None
+    if policy != "expert":
+        raise ConfigError(f"--set expert.…: the expert's gains; this runs --policy {policy}, not --policy expert")
+    return apply_overrides(ExpertConfig(), "expert", sets["expert"])
 
 
 def evaluate(
@@ -376,6 +392,7 @@ def evaluate(
         path, layout, ckpt = None, LAYOUT_VERSION, {}
         cfg = config if config is not None else env_config(training_config(robot), stage, noise)
     cfg = with_env_overrides(cfg, overrides)
+    expert = expert_overrides(overrides, policy)
     robot = cfg.sim.robot
     device = resolve_device(device)
     actor = None
@@ -398,7 +415,7 @@ def evaluate(
     announce_compile(device)
     env = make_env(num_envs, device, env_seed, cfg)
     if actor is None:
-        actor = scripted_actor(policy, env)
+        actor = scripted_actor(policy, env, expert)
     t0 = time.perf_counter()
     records, steps = run_episodes(env, actor, episodes, progress=console)
     wall = time.perf_counter() - t0

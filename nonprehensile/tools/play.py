@@ -103,6 +103,7 @@ def play(
         ckpt = read_checkpoint(path)
         cfg = cfg or evaluate.checkpoint_env_config(ckpt, source=str(path))
     cfg = evaluate.with_env_overrides(cfg or evaluate.env_config(training_config("iiwa7")), overrides)
+    expert = evaluate.expert_overrides(overrides, policy)
     fps = video_mod.DEFAULT_FPS if fps is None else float(fps)
     if video is not None:
         out.video = video_mod.check_video(video, fps, cfg.sim.control_dt)
@@ -124,7 +125,7 @@ def play(
             filmer.close()
         raise
     if actor is None:
-        actor = scripted_actor(policy, env)
+        actor = scripted_actor(policy, env, expert)
     if max_steps is None:
         max_steps = episodes * int(cfg.termination.time_out_steps) + 1
     sinks = [*_open_rerun_and_usd(env, worlds, out, console), *([filmer] if filmer is not None else [])]

@@ -23,6 +23,7 @@ from nonprehensile.config import (
     ConfigError,
     DistillConfig,
     EnvConfig,
+    ExpertConfig,
     NetworkSpec,
     PPOConfig,
     RunnerConfig,
@@ -211,7 +212,7 @@ class TrainOptions:
     save_interval: int | None = None
     mid_task_share: float | None = None
     overrides: tuple[str, ...] = ()
-    """``--set section.field=value`` strings for the sections ppo, runner, env and distill."""
+    """``--set section.field=value`` strings for the sections ppo, runner, env, distill and expert."""
     ppo_cfg: PPOConfig | None = None
     """A new run's PPO config before the ``--set ppo.…`` (default ``PPOConfig()``); not a flag: tests shrink it."""
     teacher: str | None = None
@@ -358,7 +359,8 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
     """The run folder, the checkpoint to resume and the configs; raises before anything is written. A new run: the
     defaults (``training_config`` for ``robot``) with the flags. A resumed run: the checkpoint's configs with the
     flags given now (``--robot`` only if it is the run's). ``overrides``: ``--set section.field=value`` strings for
-    the sections ``ppo``, ``runner`` and ``env``, applied last."""
+    the sections ``ppo``, ``runner``, ``env``, ``distill`` and ``expert``, applied last (a resumed run's on its
+    recorded configs, the expert's gains on the recorded teacher's)."""
     iterations, seed, run_name, resume = options.iterations, options.seed, options.run_name, options.resume
     robot, envs, teacher, overrides = options.robot, options.envs, options.teacher, options.overrides
     save_interval, ppo_cfg, mid_task_share = options.save_interval, options.ppo_cfg, options.mid_task_share
@@ -391,9 +393,17 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
     if teacher is not None and ckpt is None:
         teacher = resolve_teacher(teacher, log_root, robot or "iiwa7")
     try:
-        sets = parse_overrides(overrides, ("ppo", "runner", "env", "distill"))
+        sets = parse_overrides(overrides, ("ppo", "runner", "env", "distill", "expert"))
         if sets.get("distill") and teacher is None:
             raise ConfigError("--set distill.…: only a run with --teacher distills")
+        if sets.get("expert"):
+            if teacher is None or not teacher.scripted:
+                raise ConfigError("--set expert.…: only a run with --teacher expert has the expert's gains")
+            if ckpt is not None:
+                raise ConfigError("--set expert.…: a resumed run keeps its teacher's gains (its checkpoint records "
+                                  "them); a new run may set others")  # fmt: skip
+            teacher = dataclasses.replace(teacher, expert=apply_overrides(teacher.expert or ExpertConfig(), "expert",
+                                                                          sets["expert"]))  # fmt: skip
         distill_base = config_from_dict(DistillConfig, ((ckpt or {}).get("distill") or {}).get("config") or {})
         distill_cfg = apply_overrides(distill_base, "distill", sets.get("distill", [])) if teacher else None
         if ckpt is None:
