@@ -93,6 +93,22 @@ THROW_SUCCESS = wp.constant(int(ThrowResult.SUCCESS))
 THROW_FAILED = wp.constant(int(ThrowResult.FAILED))
 
 
+@wp.func
+def hold_step(on: bool, near: bool, stable: bool, hold: int, needed: int):
+    """The rule of H and HT, (hold after, outcome): the ball off the tray, away from the point it is held over, or
+    unsettled once the hold began, reverts (outcome -1, hold 0); a stable step adds to the hold, and the hold's
+    ``needed``-th completes the stage (outcome 1, hold 0); otherwise the stage goes on (0). ``task_np.hold_step`` is
+    its host twin."""
+    if (not on) or (not near) or ((not stable) and hold > 0):
+        return 0, -1
+    if stable:
+        held = hold + 1
+        if held >= needed:
+            return 0, 1
+        return held, 0
+    return hold, 0
+
+
 @wp.kernel
 def update_stages(
     # In:
@@ -155,16 +171,13 @@ def update_stages(
             hold = 1
     elif s == STAGE_HOVER:
         near = wp.length(pb - hover_point[worldid]) <= params.hover_radius
-        if (not on) or (not near) or ((not stable) and hold > 0):
+        hold, outcome = hold_step(on, near, stable, hold, params.hover_steps)
+        if outcome < 0:
             new_s = STAGE_STABILIZE
             reverted = 1
-            hold = 0
-        elif stable:
-            hold += 1
-            if hold >= params.hover_steps:
-                new_s = STAGE_MOVE_TO_TARGET
-                completed = STAGE_HOVER
-                hold = 0
+        elif outcome > 0:
+            new_s = STAGE_MOVE_TO_TARGET
+            completed = STAGE_HOVER
     elif s == STAGE_MOVE_TO_TARGET:
         if not on:
             new_s = STAGE_HOVER
@@ -176,16 +189,13 @@ def update_stages(
             hold = wp.where(stable, 1, 0)
     elif s == STAGE_HOVER_AT_TARGET:
         near = wp.length(pb - target[worldid]) <= params.target_radius
-        if (not on) or (not near) or ((not stable) and hold > 0):
+        hold, outcome = hold_step(on, near, stable, hold, params.target_hover_steps)
+        if outcome < 0:
             new_s = STAGE_MOVE_TO_TARGET
             reverted = 1
-            hold = 0
-        elif stable:
-            hold += 1
-            if hold >= params.target_hover_steps:
-                new_s = STAGE_THROW_BACK
-                completed = STAGE_HOVER_AT_TARGET
-                hold = 0
+        elif outcome > 0:
+            new_s = STAGE_THROW_BACK
+            completed = STAGE_HOVER_AT_TARGET
     elif s == STAGE_THROW_BACK:
         if not ball_in_contact(params, pb, pt, n):
             vr = v_req[worldid]

@@ -42,6 +42,17 @@ def ball_in_contact(task: TaskConfig, ball_pos, tray_pos, normal) -> bool:
     return h >= 0.0 and h - task.ball_radius <= task.release_gap and r <= task.tray_radius
 
 
+def hold_step(on: bool, near: bool, stable: bool, hold: int, needed: int) -> tuple[int, int]:
+    """The rule of H and HT, (hold after, outcome -1 revert / 0 go on / 1 complete): ``kernels/stages.py:hold_step``
+    on the host."""
+    if (not on) or (not near) or ((not stable) and hold > 0):
+        return 0, -1
+    if stable:
+        held = hold + 1
+        return (0, 1) if held >= needed else (held, 0)
+    return hold, 0
+
+
 def judge_throw(task: TaskConfig, release_point, ball_pos, ball_vel, v_req, launch_point, gravity):
     """The throw-back test of kernels/stages.py at the release: (success, landing (3,), distance towards the
     thrower, distance short of the thrower)."""
@@ -111,12 +122,11 @@ class StageTracker:
                 hold = 1
         elif s == Stage.HOVER:
             near = float(np.linalg.norm(pb - self.hover_point)) <= task.hover_radius
-            if (not on) or (not near) or ((not stable) and hold > 0):
-                new_s, reverted, hold = Stage.STABILIZE, True, 0
-            elif stable:
-                hold += 1
-                if hold >= task.hover_steps:
-                    new_s, completed, hold = Stage.MOVE_TO_TARGET, Stage.HOVER, 0
+            hold, outcome = hold_step(on, near, stable, hold, task.hover_steps)
+            if outcome < 0:
+                new_s, reverted = Stage.STABILIZE, True
+            elif outcome > 0:
+                new_s, completed = Stage.MOVE_TO_TARGET, Stage.HOVER
         elif s == Stage.MOVE_TO_TARGET:
             if not on:
                 new_s, reverted, hold = Stage.HOVER, True, 0
@@ -125,12 +135,11 @@ class StageTracker:
                 hold = 1 if stable else 0
         elif s == Stage.HOVER_AT_TARGET:
             near = float(np.linalg.norm(pb - target)) <= task.target_radius
-            if (not on) or (not near) or ((not stable) and hold > 0):
-                new_s, reverted, hold = Stage.MOVE_TO_TARGET, True, 0
-            elif stable:
-                hold += 1
-                if hold >= task.target_hover_steps:
-                    new_s, completed, hold = Stage.THROW_BACK, Stage.HOVER_AT_TARGET, 0
+            hold, outcome = hold_step(on, near, stable, hold, task.target_hover_steps)
+            if outcome < 0:
+                new_s, reverted = Stage.MOVE_TO_TARGET, True
+            elif outcome > 0:
+                new_s, completed = Stage.THROW_BACK, Stage.HOVER_AT_TARGET
         elif s == Stage.THROW_BACK and not ball_in_contact(task, pb, tray_pos, normal):
             success, self.throw_landing, self.throw_distance, self.throw_short = judge_throw(
                 task, self.release_point, pb, vb, v_req, launch_point, self.gravity
