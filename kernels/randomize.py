@@ -11,6 +11,7 @@ launch can sit inside a captured graph. Host twins of the deterministic parts ar
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import warp as wp
 
@@ -118,6 +119,15 @@ def draw_target(params: ResetParams, rng: wp.uint32, away_from: wp.vec3) -> wp.v
     return target
 
 
+class PhysicsArrays(Protocol):
+    """The per-world physics the simulation reads (``nonprehensile.sim.scene.Scene`` has them): (N,) float32
+    ``restitution`` and ``friction``, (N,) vec3 ``gravity``."""
+
+    restitution: wp.array
+    friction: wp.array
+    gravity: wp.array
+
+
 @dataclass
 class ResetDraws:
     """Outputs of ``sample_resets``, one row per world; allocate once, the kernel writes reset worlds only."""
@@ -151,7 +161,10 @@ class ResetDraws:
     throw that reaches the launch point asks for 4.9–5.9 m/s)."""
 
     @classmethod
-    def allocate(cls, num_worlds: int, device=None) -> ResetDraws:
+    def allocate(cls, num_worlds: int, device=None, physics: PhysicsArrays | None = None) -> ResetDraws:
+        """``physics``: the per-world arrays the simulation reads (the scene's), which the draws of restitution,
+        friction and gravity then are, so that each is held once; None: arrays of their own."""
+
         def scalars(dtype=wp.float32):
             return wp.zeros(num_worlds, dtype=dtype, device=device)
 
@@ -159,10 +172,10 @@ class ResetDraws:
             return wp.zeros(num_worlds, dtype=wp.vec3, device=device)
 
         return cls(
-            restitution=scalars(),
-            friction=scalars(),
+            restitution=physics.restitution if physics is not None else scalars(),
+            friction=physics.friction if physics is not None else scalars(),
             ball_mass_scale=scalars(),
-            gravity=vectors(),
+            gravity=physics.gravity if physics is not None else vectors(),
             joint_q0=wp.zeros((num_worlds, NUM_JOINTS), dtype=wp.float32, device=device),
             catch_point=vectors(),
             flight_time=scalars(),

@@ -3,8 +3,9 @@ per-episode bookkeeping. One thread per world; worlds whose ``reset`` flag is 0 
 
 Physics parameters go straight into MuJoCo Warp's per-world model arrays (exact, inside the graph, no
 ``notify_model_changed``): gravity, and the ball's mass with the quantities MuJoCo derives from it
-(inertia, subtree mass, inverse weight). Restitution, friction and ball mass are kept in the scene's
-buffers, which the impact law reads; it also writes MuJoCo's geom friction of ball and tray from the
+(inertia, subtree mass, inverse weight). The drawn restitution, friction and gravity are the scene's buffers
+themselves (``ResetDraws.allocate(..., physics=scene)``), which the impact and control laws read; the ball's mass is
+written there from its drawn scale. The impact law also writes MuJoCo's geom friction of ball and tray from the
 scene's friction before every physics step (kernels/contact.py).
 """
 
@@ -38,8 +39,6 @@ def apply_world_resets(
     joint_q0: wp.array2d(dtype=wp.float32),
     ball_pos0: wp.array(dtype=wp.vec3),
     ball_vel0: wp.array(dtype=wp.vec3),
-    restitution_draw: wp.array(dtype=wp.float32),
-    friction_draw: wp.array(dtype=wp.float32),
     ball_mass_scale: wp.array(dtype=wp.float32),
     gravity_draw: wp.array(dtype=wp.vec3),
     nominal_ball_mass: float,
@@ -54,10 +53,7 @@ def apply_world_resets(
     action_out: wp.array2d(dtype=wp.float32),
     prev_action_out: wp.array2d(dtype=wp.float32),
     episode_step_out: wp.array(dtype=wp.int32),
-    restitution_out: wp.array(dtype=wp.float32),
-    friction_out: wp.array(dtype=wp.float32),
     ball_mass_out: wp.array(dtype=wp.float32),
-    gravity_out: wp.array(dtype=wp.vec3),
     world_mask_out: wp.array(dtype=wp.bool),
     mjw_gravity_out: wp.array(dtype=wp.vec3),
     mjw_body_mass_out: wp.array2d(dtype=wp.float32),
@@ -86,16 +82,11 @@ def apply_world_resets(
     joint_q_out[bq + 6] = 1.0
     episode_step_out[worldid] = 0
 
-    e = restitution_draw[worldid]
-    mu = friction_draw[worldid]
     s = ball_mass_scale[worldid]
-    g = gravity_draw[worldid]
-    restitution_out[worldid] = e
-    friction_out[worldid] = mu
     ball_mass_out[worldid] = nominal_ball_mass * s
-    gravity_out[worldid] = g
-    mjw_gravity_out[worldid] = g
-    # (MuJoCo's geom friction of ball and tray follows friction_out: the impact kernel writes it every step)
+    mjw_gravity_out[worldid] = gravity_draw[worldid]
+    # (restitution, friction and gravity were drawn into the scene's own arrays, which the draws are; MuJoCo's geom
+    # friction of ball and tray follows the scene's friction: the impact kernel writes it every step)
     # a free body: scaling its mass scales its inertia and inverse weights exactly
     mjw_body_mass_out[worldid, mjc_ball_body] = nominal_ball_mass * s
     mjw_body_subtreemass_out[worldid, mjc_ball_body] = nominal_ball_mass * s
@@ -253,9 +244,5 @@ class ResetScene(Protocol):
     """(N, 7) float32."""
     action: wp.array
     """(N, 7) float32."""
-    restitution: wp.array
-    """(N,) float32; so are ``friction`` and ``ball_mass``."""
-    friction: wp.array
     ball_mass: wp.array
-    gravity: wp.array
-    """(N,) vec3."""
+    """(N,) float32."""

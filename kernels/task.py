@@ -11,6 +11,7 @@ one or two kernels of the modules beside this one. The env writes the launch ord
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import warp as wp
@@ -19,7 +20,7 @@ from nonprehensile.config import EnvConfig
 from nonprehensile.layout import ACTION_DIM, CRITIC_OBS_DIM, NUM_STAGES, OBS_DIM
 
 from . import control, observations, reset, rewards, stages, terminations
-from .randomize import ResetDraws, ResetParams
+from .randomize import PhysicsArrays, ResetDraws, ResetParams
 from .reset import EpisodeCounters, NominalBall, ResetScene
 from .rewards import RewardBuffers
 from .stages import StageEvents, StageState
@@ -71,10 +72,18 @@ class TaskModel:
         )  # fmt: skip
 
 
+class ScenePart(PhysicsArrays, Protocol):
+    """The scene's arrays that the task's data holds as its own (``TaskData.allocate``)."""
+
+    action: wp.array
+    """(N, 7) float32, the control input."""
+
+
 @dataclass
 class TaskData:
     """Every world's task state, one row per world (mujoco_warp's ``d``). ``action`` is the scene's control input
-    (the impedance law reads it), the same array; ``reset_count`` is the reset sampler's."""
+    (the impedance law reads it), the same array, and so are the draws' restitution, friction and gravity (the
+    physics reads them); ``reset_count`` is the reset sampler's."""
 
     actions_in: wp.array
     """(N, 7) float32, the policy's actions as given to ``step``."""
@@ -103,18 +112,19 @@ class TaskData:
     action_noise_counter: wp.array
 
     @classmethod
-    def allocate(cls, num_worlds: int, action: wp.array, reset_count: wp.array, device=None) -> TaskData:
+    def allocate(cls, num_worlds: int, scene: ScenePart, reset_count: wp.array, device=None) -> TaskData:
+        """``scene``: the arrays the data shares with the simulation (its action, and the physics the draws write)."""
         n = num_worlds
 
         def ints(size=n):
             return wp.zeros(size, dtype=wp.int32, device=device)
 
         return cls(
-            actions_in=wp.zeros((n, ACTION_DIM), dtype=wp.float32, device=device), action=action,
+            actions_in=wp.zeros((n, ACTION_DIM), dtype=wp.float32, device=device), action=scene.action,
             prev_action=wp.zeros((n, ACTION_DIM), dtype=wp.float32, device=device), episode_step=ints(),
             start_stage=ints(), world_mask=wp.zeros(n + 1, dtype=wp.bool, device=device),
             all_worlds=wp.ones(n, dtype=wp.int32, device=device), reset_count=reset_count,
-            draws=ResetDraws.allocate(n, device), stages=StageState.allocate(n, device),
+            draws=ResetDraws.allocate(n, device, physics=scene), stages=StageState.allocate(n, device),
             events=StageEvents.allocate(n, device), ends=EpisodeEnds.allocate(n, device),
             rewards=RewardBuffers.allocate(n, device), counters=EpisodeCounters.allocate(n, NUM_STAGES, device),
             obs=wp.zeros((n, OBS_DIM), dtype=wp.float32, device=device),
@@ -197,11 +207,11 @@ def launch_apply_world_resets(m: TaskModel, d: TaskData, scene: ResetScene, flag
     wp.launch(
         reset.apply_world_resets,
         dim=flags.shape[0],
-        inputs=[flags, dr.joint_q0, dr.launch_point, dr.ball_vel, dr.restitution, dr.friction, dr.ball_mass_scale,
-                dr.gravity, b.mass, b.inertia, b.invweight, scene.layout, b.mjc_body],
-        outputs=[s.joint_q, s.joint_qd, scene.joint_target, d.action, d.prev_action, d.episode_step,
-                 scene.restitution, scene.friction, scene.ball_mass, scene.gravity, d.world_mask, mjw.opt.gravity,
-                 mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia, mjw.body_invweight0],
+        inputs=[flags, dr.joint_q0, dr.launch_point, dr.ball_vel, dr.ball_mass_scale, dr.gravity, b.mass, b.inertia,
+                b.invweight, scene.layout, b.mjc_body],
+        outputs=[s.joint_q, s.joint_qd, scene.joint_target, d.action, d.prev_action, d.episode_step, scene.ball_mass,
+                 d.world_mask, mjw.opt.gravity, mjw.body_mass, mjw.body_subtreemass, mjw.body_inertia,
+                 mjw.body_invweight0],
     )  # fmt: skip
 
 

@@ -4,6 +4,7 @@ and launches the task kernels on them (shared by the task tests)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
+from types import SimpleNamespace
 
 import numpy as np
 import warp as wp
@@ -277,7 +278,9 @@ class Task:
                         reward=reward or RewardConfig(), observation=obs or ObservationConfig())  # fmt: skip
         ball = NominalBall(mass=1.0, inertia=wp.vec3(), invweight=wp.vec2(), mjc_body=0)  # the resets are not run here
         self.model = TaskModel.build(cfg, Q_LIMIT, QD_LIMIT, release_point, ball, ResetParams(), seed=0)
-        self.data = TaskData.allocate(n, wp.zeros((n, 7), dtype=wp.float32), wp.zeros(n, dtype=wp.int32))
+        scene = SimpleNamespace(action=wp.zeros((n, 7), dtype=wp.float32), restitution=wp.zeros(n, dtype=wp.float32),
+                                friction=wp.zeros(n, dtype=wp.float32), gravity=wp.zeros(n, dtype=wp.vec3))  # fmt: skip
+        self.data = TaskData.allocate(n, scene, wp.zeros(n, dtype=wp.int32))
 
     def __getattr__(self, name: str):
         model, data = self.__dict__.get("model"), self.__dict__.get("data")

@@ -137,7 +137,7 @@ class Env:
             q_lim, qd_lim, _ = sc.robot.limits()
             self.model = task_k.TaskModel.build(cfg, q_lim, qd_lim, self.release.point, _nominal_ball(sc),
                                                 self.sampler.params, self.seed, self.wp_device)  # fmt: skip
-            self.data = task_k.TaskData.allocate(n, sc.action, self.sampler.reset_count, self.wp_device)
+            self.data = task_k.TaskData.allocate(n, sc, self.sampler.reset_count, self.wp_device)
         self.views = TaskViews.of(self.data)
 
     @property
