@@ -24,7 +24,8 @@ integrated). Non-finite values are written as 0 (such a world is terminated and 
 
 ``compute_critic_observations`` runs last: the critic's 67 values (``layout.CRITIC_OBS``), the 52 above followed by
 the hold's progress, the frontier stage's budget left, the episode's time, the frontier one-hot and the true ball
-state in the tray's frame.
+state in the tray's frame. ``compute_teacher_observations`` beside it: a teacher's 50 values (``layout.TEACHER_OBS``),
+the true state and the episode's task copied as they are, which the scripted expert reads.
 """
 
 from __future__ import annotations
@@ -33,7 +34,15 @@ import numpy as np
 import warp as wp
 
 from nonprehensile.config import ObservationConfig
-from nonprehensile.layout import CRITIC_OBS, CRITIC_OBS_DIM, CRITIC_OBS_SCALE, OBS, OBS_DIM, OBS_SCALE
+from nonprehensile.layout import (
+    CRITIC_OBS,
+    CRITIC_OBS_DIM,
+    CRITIC_OBS_SCALE,
+    OBS,
+    OBS_DIM,
+    OBS_SCALE,
+    TEACHER_OBS,
+)
 
 from .stages import (
     NUM_STAGES,
@@ -256,3 +265,65 @@ def advance_noise_counter(
 ):
     """One thread: move a noise stream (observations or actions) on by one step."""
     counter[0] = counter[0] + 1
+
+
+T_ARM_Q = wp.constant(TEACHER_OBS["arm_q"].start)
+T_ARM_QD = wp.constant(TEACHER_OBS["arm_qd"].start)
+T_TRAY_POS = wp.constant(TEACHER_OBS["tray_pos"].start)
+T_TRAY_VEL = wp.constant(TEACHER_OBS["tray_vel"].start)
+T_BALL_POS = wp.constant(TEACHER_OBS["ball_pos"].start)
+T_BALL_VEL = wp.constant(TEACHER_OBS["ball_vel"].start)
+T_ACTION = wp.constant(TEACHER_OBS["action"].start)
+T_STAGE = wp.constant(TEACHER_OBS["stage"].start)
+T_EPISODE_STEP = wp.constant(TEACHER_OBS["episode_step"].start)
+T_HOVER_POINT = wp.constant(TEACHER_OBS["hover_point"].start)
+T_TARGET = wp.constant(TEACHER_OBS["target"].start)
+T_LAUNCH_POINT = wp.constant(TEACHER_OBS["launch_point"].start)
+T_LAUNCH_VELOCITY = wp.constant(TEACHER_OBS["launch_velocity"].start)
+T_GRAVITY = wp.constant(TEACHER_OBS["gravity"].start)
+
+
+@wp.func
+def _copy3(out: wp.array2d(dtype=wp.float32), worldid: int, start: int, v: wp.vec3):
+    for i in range(3):
+        out[worldid, start + i] = v[i]
+
+
+@wp.kernel(enable_backward=False)
+def compute_teacher_observations(
+    # In:
+    arm_q: wp.array2d(dtype=wp.float32),
+    arm_qd: wp.array2d(dtype=wp.float32),
+    tray_pos: wp.array(dtype=wp.vec3),
+    tray_vel: wp.array(dtype=wp.vec3),
+    ball_pos: wp.array(dtype=wp.vec3),
+    ball_vel: wp.array(dtype=wp.vec3),
+    action: wp.array2d(dtype=wp.float32),
+    stage: wp.array(dtype=wp.int32),
+    episode_step: wp.array(dtype=wp.int32),
+    hover_point: wp.array(dtype=wp.vec3),
+    target: wp.array(dtype=wp.vec3),
+    launch_point: wp.array(dtype=wp.vec3),
+    launch_velocity: wp.array(dtype=wp.vec3),
+    gravity: wp.array(dtype=wp.vec3),
+    # Out:
+    teacher_obs_out: wp.array2d(dtype=wp.float32),
+):
+    """One thread per world: ``layout.TEACHER_OBS``, the true state and the episode's task as they are (a copy:
+    every value exactly the buffer's, the ints as floats)."""
+    w = wp.tid()
+    for j in range(JOINTS):
+        teacher_obs_out[w, T_ARM_Q + j] = arm_q[w, j]
+        teacher_obs_out[w, T_ARM_QD + j] = arm_qd[w, j]
+        teacher_obs_out[w, T_ACTION + j] = action[w, j]
+    _copy3(teacher_obs_out, w, T_TRAY_POS, tray_pos[w])
+    _copy3(teacher_obs_out, w, T_TRAY_VEL, tray_vel[w])
+    _copy3(teacher_obs_out, w, T_BALL_POS, ball_pos[w])
+    _copy3(teacher_obs_out, w, T_BALL_VEL, ball_vel[w])
+    teacher_obs_out[w, T_STAGE] = float(stage[w])
+    teacher_obs_out[w, T_EPISODE_STEP] = float(episode_step[w])
+    _copy3(teacher_obs_out, w, T_HOVER_POINT, hover_point[w])
+    _copy3(teacher_obs_out, w, T_TARGET, target[w])
+    _copy3(teacher_obs_out, w, T_LAUNCH_POINT, launch_point[w])
+    _copy3(teacher_obs_out, w, T_LAUNCH_VELOCITY, launch_velocity[w])
+    _copy3(teacher_obs_out, w, T_GRAVITY, gravity[w])

@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from nonprehensile.config import EnvConfig
-from nonprehensile.layout import ACTION_DIM, CRITIC_OBS_DIM, NUM_STAGES, OBS_DIM
+from nonprehensile.layout import ACTION_DIM, CRITIC_OBS_DIM, NUM_STAGES, OBS_DIM, TEACHER_OBS_DIM
 
 from . import control, observations, reset, rewards, stages, terminations
 from .randomize import PhysicsArrays, ResetDraws, ResetParams
@@ -108,6 +108,8 @@ class TaskData:
     """(N, OBS_DIM) float32, the policy's observation."""
     critic_obs: wp.array
     """(N, CRITIC_OBS_DIM) float32, the critic's (``layout.CRITIC_OBS``)."""
+    teacher_obs: wp.array
+    """(N, TEACHER_OBS_DIM) float32, a teacher's (``layout.TEACHER_OBS``)."""
     obs_noise_counter: wp.array
     action_noise_counter: wp.array
 
@@ -129,6 +131,7 @@ class TaskData:
             rewards=RewardBuffers.allocate(n, device), counters=EpisodeCounters.allocate(n, NUM_STAGES, device),
             obs=wp.zeros((n, OBS_DIM), dtype=wp.float32, device=device),
             critic_obs=wp.zeros((n, CRITIC_OBS_DIM), dtype=wp.float32, device=device),
+            teacher_obs=wp.zeros((n, TEACHER_OBS_DIM), dtype=wp.float32, device=device),
             obs_noise_counter=ints(1), action_noise_counter=ints(1),
         )  # fmt: skip
 
@@ -288,4 +291,16 @@ def launch_critic_observations(m: TaskModel, d: TaskData, kin: WorldKinematics) 
         inputs=[m.params, d.obs, *kin.task_inputs(), s.stage, s.hold_steps, s.frontier, s.frontier_steps,
                 d.episode_step],
         outputs=[d.critic_obs],
+    )  # fmt: skip
+
+
+def launch_teacher_observations(d: TaskData, kin: WorldKinematics) -> None:
+    """``compute_teacher_observations`` into ``d.teacher_obs``: the state the step ends in, for a teacher."""
+    s, dr = d.stages, d.draws
+    wp.launch(
+        observations.compute_teacher_observations,
+        dim=d.teacher_obs.shape[0],
+        inputs=[kin.arm_q, kin.arm_qd, kin.tray_pos, kin.tray_vel, kin.ball_pos, kin.ball_vel, d.action, s.stage,
+                d.episode_step, s.hover_point, dr.target, dr.launch_point, dr.ball_vel, dr.gravity],
+        outputs=[d.teacher_obs],
     )  # fmt: skip

@@ -100,3 +100,37 @@ CRITIC_OBS: dict[str, slice] = {**OBS, **_critic_slices()}
 CRITIC_OBS_SCALE: dict[str, float] = {**OBS_SCALE, **{name: scale for name, _, scale in CRITIC_EXTRA_PARTS}}
 CRITIC_OBS_DIM = OBS_DIM + sum(size for _, size, _ in CRITIC_EXTRA_PARTS)
 assert CRITIC_OBS_DIM == 67
+
+# (name, size): what a teacher reads (``Env.views.teacher_obs``, written by ``compute_teacher_observations``): the true
+# state and the episode's task in SI units, unscaled and noise-free, as rsl_rl's teachers read a privileged group.
+# The scripted expert reads this alone of the env's state; the students the policy's 52.
+TEACHER_OBS_PARTS: tuple[tuple[str, int], ...] = (
+    ("arm_q", NUM_JOINTS),  # rad
+    ("arm_qd", NUM_JOINTS),  # rad/s
+    ("tray_pos", 3),
+    ("tray_vel", 3),
+    ("ball_pos", 3),
+    ("ball_vel", 3),
+    ("action", ACTION_DIM),  # the last action applied (noised and clipped)
+    ("stage", 1),  # the stage id (``Stage``)
+    ("episode_step", 1),  # control steps since the episode began (0: it begins now)
+    ("hover_point", 3),  # where H holds the ball
+    ("target", 3),  # MT's and HT's target
+    ("launch_point", 3),  # where the ball was thrown from
+    ("launch_velocity", 3),  # the velocity it was thrown with
+    ("gravity", 3),
+)
+
+
+def _teacher_slices() -> dict[str, slice]:
+    out, start = {}, 0
+    for name, size in TEACHER_OBS_PARTS:
+        out[name] = slice(start, start + size)
+        start += size
+    return out
+
+
+TEACHER_OBS: dict[str, slice] = _teacher_slices()
+"""Slice of each part of the teacher's observation by name."""
+TEACHER_OBS_DIM = sum(size for _, size in TEACHER_OBS_PARTS)
+assert TEACHER_OBS_DIM == 50

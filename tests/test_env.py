@@ -21,7 +21,7 @@ from nonprehensile.config import (
     training_config,
 )
 from nonprehensile.kernels.terminations import Termination
-from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, Stage
+from nonprehensile.layout import ACTION_DIM, OBS, OBS_DIM, TEACHER_OBS, TEACHER_OBS_DIM, Stage
 from nonprehensile.sim.scene import Scene
 from nonprehensile.task.env import make_env
 from nonprehensile.task.vec_env import VecEnv
@@ -313,3 +313,21 @@ def test_the_critic_observation_is_the_policys_plus_the_clocks_and_the_true_ball
     np.testing.assert_allclose(c[:, CRITIC_OBS["ball_in_tray"]], np.clip(5.0 * rel, -5, 5), atol=1e-5)
     vel = np.einsum("nji,nj->ni", rot, (v.ball_vel - v.tray_vel).numpy())
     np.testing.assert_allclose(c[:, CRITIC_OBS["ball_vel_in_tray"]], np.clip(0.5 * vel, -5, 5), atol=1e-5)
+
+
+def test_the_teachers_observation_is_the_true_state_and_the_task_as_they_are():
+    """``env.views.teacher_obs`` (layout.TEACHER_OBS): each part exactly its source after a step, the scripted expert's
+    only view of the env's state."""
+    env = make_env(6, "cpu", 2, training_config("iiwa7", mid_task_share=0.5))
+    env.reset()
+    for _ in range(30):
+        env.step(torch.rand(6, ACTION_DIM) * 2 - 1)
+    g, v, w = env.views.teacher_obs, env.views, env.scene.views
+    sources = {"arm_q": w.arm_q, "arm_qd": w.arm_qd, "tray_pos": w.tray_pos, "tray_vel": w.tray_vel,
+               "ball_pos": w.ball_pos, "ball_vel": w.ball_vel, "action": w.action, "stage": v.stage[:, None],
+               "episode_step": v.episode_step[:, None], "hover_point": v.hover_point, "target": v.target,
+               "launch_point": v.launch_point, "launch_velocity": v.launch_velocity, "gravity": v.gravity}  # fmt: skip
+    assert set(sources) == set(TEACHER_OBS) and g.shape == (6, TEACHER_OBS_DIM)
+    for name, source in sources.items():
+        torch.testing.assert_close(g[:, TEACHER_OBS[name]], source.float(), rtol=0, atol=0, msg=name)
+    assert int(v.episode_step.max()) > 0 and len(set(v.stage.tolist())) > 1  # not a blank state

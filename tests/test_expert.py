@@ -210,6 +210,7 @@ def test_a_student_that_leans_into_the_push_off_its_path_is_told_to_hold():
         pytest.fail("the expert never reached its wind-up")
     push = expert.push_action.expand(4, -1)
     env.step(action + 0.5 * (push - action))  # the last action (observed) leans half-way into the push
+    expert.observe()
     short = expert.windup - 0.1 * expert.push_span / expert.push_span.abs().max()
     stage = env.views.stage.long()
 

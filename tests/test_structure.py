@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import importlib
 import pkgutil
+import re
 from pathlib import Path
 
 import warp as wp
@@ -285,3 +286,10 @@ def test_the_rooms_stack_without_a_back_arrow_and_few_modules_stand_loose():
     assert floor("tools") > floor("train") > floor("policies") > floor("sim") > floor("kernels")
     loose = sorted(p.name for p in (REPO / "nonprehensile").glob("*.py"))
     assert len(loose) <= 8, loose
+
+
+def test_the_expert_reads_the_env_through_the_teachers_observation():
+    # as rsl_rl's teachers read their privileged group: no view of the scene, and of the env's views only that one
+    text = MODULES["nonprehensile.policies.expert"].read_text()
+    views = set(re.findall(r"env\.views\.(\w+)", text))
+    assert views == {"teacher_obs"} and "scene.views" not in text and "env.data" not in text, views

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from nonprehensile.config import ExpertConfig
-from nonprehensile.layout import Stage
+from nonprehensile.layout import TEACHER_OBS, Stage
 from nonprehensile.sim.kinematics import ArmKinematics
 
 FLIGHT_STEPS = 400
@@ -77,6 +77,26 @@ CARRY_ARRIVED = 0.02
 """The TB carry ends this close to the wind-up pose, in seconds of the slowest joint at top speed."""
 
 
+class TeacherState:
+    """``layout.TEACHER_OBS`` by part: ``arm_q``, ``ball_pos``, … as (N, size) tensors, ``stage`` and ``episode_step``
+    as (N,) int64, each a buffer of its own that ``read`` fills from the env's group (contiguous, as the kinematics'
+    kernels take them; the same values as the group's)."""
+
+    def __init__(self, group: torch.Tensor):
+        self._group = group
+        n, dev = group.shape[0], group.device
+        for name, part in TEACHER_OBS.items():
+            if name in ("stage", "episode_step"):
+                setattr(self, name, torch.zeros(n, dtype=torch.int64, device=dev))
+            else:
+                setattr(self, name, torch.zeros(n, part.stop - part.start, device=dev))
+
+    def read(self) -> None:
+        for name, part in TEACHER_OBS.items():
+            buf = getattr(self, name)
+            buf.copy_(self._group[:, part.start] if buf.dim() == 1 else self._group[:, part])
+
+
 def _ramp(x: torch.Tensor, at: float) -> torch.Tensor:
     """1 up to ``at``, falling linearly to 0 at ``READY_RAMP`` × ``at``."""
     return ((READY_RAMP * at - x) / ((READY_RAMP - 1.0) * at)).clamp(0.0, 1.0)
@@ -102,12 +122,11 @@ class Expert:
         self._top = tuple(float(x) for x in self.top.cpu())
         self._catch_aim = tuple(float(x) for x in (self.home_tray.cpu() + torch.tensor([0.0, 0.0, self.radius])))
         """Where the catch plan aims the ball's centre: on the tray at home."""
-        self._launch, self._ball_vel0, self._gravity = (
-            env.views.launch_point,
-            env.views.launch_velocity,
-            env.views.gravity,
-        )
-        self._hover = env.views.hover_point
+        self.state = TeacherState(env.views.teacher_obs)
+        """What the expert reads of the env: the teacher's observation by part, read at each call (``observe``)."""
+        s = self.state
+        self._launch, self._ball_vel0, self._gravity, self._hover = s.launch_point, s.launch_velocity, s.gravity, \
+            s.hover_point  # fmt: skip
         self.q_goal = self.home.repeat(n, 1)
         self.touched = torch.zeros(n, dtype=torch.bool, device=dev)
         """The ball has touched the tray in this episode (the servo holds it from then on)."""
@@ -131,6 +150,11 @@ class Expert:
         """TB: the carry's levelled joint-space waypoints, (N, CARRY_WAYPOINTS + 1, 7)."""
         self.windup_tray = self.arm.forward(self.windup[None])[2][0]
 
+    def observe(self) -> TeacherState:
+        """Read the env's state (its teacher's observation) as the next label sees it; ``__call__`` does it first."""
+        self.state.read()
+        return self.state
+
     # --- C: the catch plan -----------------------------------------------------------------------------------
 
     def replan(self, worlds: torch.Tensor) -> None:
@@ -146,9 +170,9 @@ class Expert:
 
     @torch.no_grad()
     def __call__(self, obs: torch.Tensor | None = None) -> torch.Tensor:
-        env, v = self.env, self.env.scene.views
-        self.replan(env.views.episode_step == 0)  # no host test of whether an episode begins: one launch a step
-        stage = env.views.stage.long()
+        v = self.observe()
+        self.replan(v.episode_step == 0)  # no host test of whether an episode begins: one launch a step
+        stage = v.stage
         q = v.arm_q
         catch = ((self.q_goal - q) / self.step_rad).clamp(-1.0, 1.0)
 
@@ -189,7 +213,7 @@ class Expert:
         where the arm is, the wrist turned towards the ball servo's tilt), let arm and ball settle there under the
         hover servo, then the reference throw: its action, blended in by the push's share of the label (readiness and
         the student's own start), for its push steps, then zero (the law brakes; the ball is gone)."""
-        env, v, cfg = self.env, self.env.scene.views, self.cfg
+        env, v, cfg = self.env, self.state, self.cfg
         dt = env.control_dt
         entering = (stage == Stage.THROW_BACK) & (self.phase < 0)
         self._plan_carry(entering, q)
@@ -287,7 +311,7 @@ class Expert:
         """C after the first touch (the ball bounces): the catcher's tracker (``scripted.Tracker``): the tray under
         the ball's landing point at the touch height, moving with the ball, tilted against the ball's velocity
         relative to the tray so that rolling slows down."""
-        v, cfg = self.env.scene.views, self.cfg
+        v, cfg = self.state, self.cfg
         pb, vb, pt, vt = v.ball_pos, v.ball_vel, v.tray_pos, v.tray_vel
         g = self._gravity[:, 2]
         dz = pb[:, 2] - (pt[:, 2] + self.radius)
@@ -303,9 +327,9 @@ class Expert:
         return self._track(q, tray_ref, normal, v_ref, gain=cfg.follow_gain, posture=False)
 
     def _servo(self, stage: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        env, v, cfg = self.env, self.env.scene.views, self.cfg
+        v, cfg = self.state, self.cfg
         pb, vb = v.ball_pos, v.ball_vel
-        target = env.views.target
+        target = v.target
         # the reference of each stage (S: the ball itself, damping only)
         to_target = target - pb
         dist = to_target.norm(dim=1, keepdim=True)

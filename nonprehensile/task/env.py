@@ -49,6 +49,8 @@ class TaskViews:
     """(N, 52), the policy's observation (``layout.OBS``)."""
     critic_obs: torch.Tensor
     """(N, 67), the critic's (``layout.CRITIC_OBS``)."""
+    teacher_obs: torch.Tensor
+    """(N, 50), a teacher's: the true state and the episode's task, unscaled (``layout.TEACHER_OBS``)."""
     actions_in: torch.Tensor
     """(N, 7), the actions ``step`` was given."""
     reward: torch.Tensor
@@ -85,7 +87,8 @@ class TaskViews:
     def of(cls, d: TaskData) -> TaskViews:
         t, s, e, c, dr = wp.to_torch, d.stages, d.events, d.counters, d.draws
         return cls(
-            obs=t(d.obs), critic_obs=t(d.critic_obs), actions_in=t(d.actions_in), reward=t(d.rewards.reward),
+            obs=t(d.obs), critic_obs=t(d.critic_obs), teacher_obs=t(d.teacher_obs), actions_in=t(d.actions_in),
+            reward=t(d.rewards.reward),
             reward_terms=t(d.rewards.reward_terms), done=t(d.ends.done), time_out=t(d.ends.time_out),
             success=t(d.ends.success), cause=t(d.ends.cause), stage=t(s.stage), hover_point=t(s.hover_point),
             stage_prev=t(e.stage_prev), completed=t(e.completed), throw_result=t(e.throw_result),
@@ -178,6 +181,7 @@ class Env:
         task_k.launch_update_potentials(m, d, kin, flags)
         task_k.launch_observations(m, d, kin)
         task_k.launch_critic_observations(m, d, kin)
+        task_k.launch_teacher_observations(d, kin)
 
     def _simulate(self) -> None:
         """The one place the launch order of a control step is written (the kernels' docstrings refer here)."""
