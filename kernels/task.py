@@ -44,6 +44,7 @@ class TaskModel:
     """(OBS_DIM,) float32, the observation noise per value; None where every value is noise-free."""
     action_noise_std: float
     action_noise_seed: int
+    """The env's seed offset by a prime, so that the action noise's stream is not the one the seed starts elsewhere."""
     seed: int
     """The env's seed: the curriculum's start draws (``place_mid_task_starts``)."""
     mid_task_share: float
