@@ -56,15 +56,16 @@ OBS_PARTS: tuple[tuple[str, int, float], ...] = (
 )
 
 
-def _slices() -> dict[str, slice]:
-    out, start = {}, 0
-    for name, size, _ in OBS_PARTS:
+def _slices(parts: tuple[tuple, ...], start: int = 0) -> dict[str, slice]:
+    """Each part's slice by name, ``parts`` of (name, size, …) laid out one after another from ``start``."""
+    out = {}
+    for name, size, *_ in parts:
         out[name] = slice(start, start + size)
         start += size
     return out
 
 
-OBS: dict[str, slice] = _slices()
+OBS: dict[str, slice] = _slices(OBS_PARTS)
 """Slice of each observation part by name, e.g. ``obs[:, OBS["ball_pos"]]``."""
 OBS_SCALE: dict[str, float] = {name: scale for name, _, scale in OBS_PARTS}
 OBS_DIM = sum(size for _, size, _ in OBS_PARTS)
@@ -87,15 +88,7 @@ CRITIC_EXTRA_PARTS: tuple[tuple[str, int, float], ...] = (
 )
 
 
-def _critic_slices() -> dict[str, slice]:
-    out, start = {}, OBS_DIM
-    for name, size, _ in CRITIC_EXTRA_PARTS:
-        out[name] = slice(start, start + size)
-        start += size
-    return out
-
-
-CRITIC_OBS: dict[str, slice] = {**OBS, **_critic_slices()}
+CRITIC_OBS: dict[str, slice] = {**OBS, **_slices(CRITIC_EXTRA_PARTS, OBS_DIM)}
 """Slice of each part of the critic's observation: the policy's 52 (``OBS``), then ``CRITIC_EXTRA_PARTS``."""
 CRITIC_OBS_SCALE: dict[str, float] = {**OBS_SCALE, **{name: scale for name, _, scale in CRITIC_EXTRA_PARTS}}
 CRITIC_OBS_DIM = OBS_DIM + sum(size for _, size, _ in CRITIC_EXTRA_PARTS)
@@ -122,15 +115,7 @@ TEACHER_OBS_PARTS: tuple[tuple[str, int], ...] = (
 )
 
 
-def _teacher_slices() -> dict[str, slice]:
-    out, start = {}, 0
-    for name, size in TEACHER_OBS_PARTS:
-        out[name] = slice(start, start + size)
-        start += size
-    return out
-
-
-TEACHER_OBS: dict[str, slice] = _teacher_slices()
+TEACHER_OBS: dict[str, slice] = _slices(TEACHER_OBS_PARTS)
 """Slice of each part of the teacher's observation by name."""
 TEACHER_OBS_DIM = sum(size for _, size in TEACHER_OBS_PARTS)
 assert TEACHER_OBS_DIM == 50
