@@ -402,8 +402,7 @@ def _plan_run(options: TrainOptions) -> _RunPlan:
             if ckpt is not None:
                 raise ConfigError("--set expert.…: a resumed run keeps its teacher's gains (its checkpoint records "
                                   "them); a new run may set others")  # fmt: skip
-            teacher = dataclasses.replace(teacher, expert=apply_overrides(teacher.expert or ExpertConfig(), "expert",
-                                                                          sets["expert"]))  # fmt: skip
+            teacher = dataclasses.replace(teacher, expert=apply_overrides(ExpertConfig(), "expert", sets["expert"]))
         distill_base = config_from_dict(DistillConfig, ((ckpt or {}).get("distill") or {}).get("config") or {})
         distill_cfg = apply_overrides(distill_base, "distill", sets.get("distill", [])) if teacher else None
         if ckpt is None:
