@@ -124,9 +124,6 @@ class Expert:
         """Where the catch plan aims the ball's centre: on the tray at home."""
         self.state = TeacherState(env.views.teacher_obs)
         """What the expert reads of the env: the teacher's observation by part, read at each call (``observe``)."""
-        s = self.state
-        self._launch, self._ball_vel0, self._gravity, self._hover = s.launch_point, s.launch_velocity, s.gravity, \
-            s.hover_point  # fmt: skip
         self.q_goal = self.home.repeat(n, 1)
         self.touched = torch.zeros(n, dtype=torch.bool, device=dev)
         """The ball has touched the tray in this episode (the servo holds it from then on)."""
@@ -160,7 +157,8 @@ class Expert:
     def replan(self, worlds: torch.Tensor) -> None:
         """Plan the catch of ``worlds`` (a mask over the worlds) from their episode's draws: the pose where the tray
         meets the ball's known flight (``ArmKinematics.plan_catches``), one launch for every world."""
-        self.arm.plan_catches(worlds, self._launch, self._ball_vel0, self._gravity, aim=self._catch_aim,
+        s = self.state
+        self.arm.plan_catches(worlds, s.launch_point, s.launch_velocity, s.gravity, aim=self._catch_aim,
                               radius=self.radius, face=self.cfg.face, q_home=self._home_q, dt=self.env.control_dt,
                               flight_steps=FLIGHT_STEPS, out=self.q_goal)  # fmt: skip
         self.touched &= ~worlds
@@ -301,7 +299,7 @@ class Expert:
         """The tray normal that makes the ball's wanted horizontal acceleration a* = kp (ref − p) + kd (v_ref − v) by
         rolling (5/7 g sin θ), at most ``max_tilt``."""
         cfg = self.cfg
-        g = self._gravity.norm(dim=1)
+        g = self.state.gravity.norm(dim=1)
         accel = cfg.ball_kp * (ref - pb)[:, :2] + cfg.ball_kd * (v_ref - vb)[:, :2]
         tilt = accel / (ROLLING * g[:, None])
         tilt = tilt * torch.clamp(math.sin(cfg.max_tilt) / tilt.norm(dim=1, keepdim=True).clamp(min=1e-9), max=1.0)
@@ -313,7 +311,7 @@ class Expert:
         relative to the tray so that rolling slows down."""
         v, cfg = self.state, self.cfg
         pb, vb, pt, vt = v.ball_pos, v.ball_vel, v.tray_pos, v.tray_vel
-        g = self._gravity[:, 2]
+        g = self.state.gravity[:, 2]
         dz = pb[:, 2] - (pt[:, 2] + self.radius)
         disc = vb[:, 2].square() + 2.0 * (-g) * dz.clamp(min=0.0)
         t_land = torch.where(dz > 0.0, (vb[:, 2] + disc.sqrt()) / (-g), 0.0)
@@ -338,7 +336,7 @@ class Expert:
         moving = (stage == Stage.MOVE_TO_TARGET)[:, None]
         v_ref = torch.where(moving, direction * (cfg.ball_kp * dist).clamp(max=cfg.move_speed), 0.0)
         ref = pb.clone()
-        ref = torch.where((stage == Stage.HOVER)[:, None], self._hover, ref)
+        ref = torch.where((stage == Stage.HOVER)[:, None], self.state.hover_point, ref)
         ref = torch.where((stage == Stage.MOVE_TO_TARGET)[:, None], carrot, ref)
         ref = torch.where((stage >= Stage.HOVER_AT_TARGET)[:, None], target, ref)
         # tray height: where it touched in S, under the reference from H on (in H the hover point: a tray pulled back
